@@ -95,7 +95,66 @@ def kernels():
         else:
             face[tid] = -1
 
-    return {"winding": closest_winding, "normal": closest_normal, "hybrid": closest_hybrid}
+    @wp.kernel
+    def unsigned_distance(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), cap: float, dist: wp.array(dtype=wp.float32)):
+        # With a cap the BVH descent prunes every node farther than it: far points cost ~nothing.
+        tid = wp.tid()
+        q = wp.mesh_query_point_no_sign(mesh, points[tid], cap)
+        if q.result:
+            dist[tid] = wp.min(wp.length(points[tid] - wp.mesh_eval_position(mesh, q.face, q.u, q.v)), cap)
+        else:
+            dist[tid] = cap
+
+    @wp.kernel
+    def ray_cast(
+        mesh: wp.uint64,
+        origins: wp.array(dtype=wp.vec3),
+        dirs: wp.array(dtype=wp.vec3),
+        t_max: wp.array(dtype=wp.float32),
+        t: wp.array(dtype=wp.float32),
+        face: wp.array(dtype=wp.int32),
+    ):
+        tid = wp.tid()
+        q = wp.mesh_query_ray(mesh, origins[tid], dirs[tid], t_max[tid])
+        if q.result:
+            t[tid] = q.t
+            face[tid] = q.face
+        else:
+            t[tid] = -1.0
+            face[tid] = -1
+
+    return {
+        "winding": closest_winding,
+        "normal": closest_normal,
+        "hybrid": closest_hybrid,
+        "unsigned": unsigned_distance,
+        "ray": ray_cast,
+    }
+
+
+def _wp_vec3(x: torch.Tensor):
+    return warp().from_torch(x.detach().to(torch.float32).contiguous(), dtype=warp().vec3)
+
+
+def unsigned_distances(mesh, points: torch.Tensor, cap: float = 1.0e6) -> torch.Tensor:
+    """(N,) float32 distance from (N, 3) points to the mesh, at most ``cap`` (no sign, no gradient)."""
+    wp = warp()
+    dist = wp.empty(points.shape[0], dtype=wp.float32, device=str(mesh.device))
+    inputs = [mesh.id, _wp_vec3(points), float(cap)]
+    wp.launch(kernels()["unsigned"], dim=points.shape[0], inputs=inputs, outputs=[dist], device=str(mesh.device))
+    return wp.to_torch(dist)
+
+
+def cast_rays(mesh, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """First hit of (N, 3) rays (unit dirs) within ``t_max`` (N,): t (N,) float32 (-1 on a miss)
+    and the hit face (N,) long (-1 on a miss). Not differentiable."""
+    wp = warp()
+    n, dev = origins.shape[0], str(mesh.device)
+    t = wp.empty(n, dtype=wp.float32, device=dev)
+    face = wp.empty(n, dtype=wp.int32, device=dev)
+    tm = wp.from_torch(t_max.detach().to(torch.float32).contiguous())
+    wp.launch(kernels()["ray"], dim=n, inputs=[mesh.id, _wp_vec3(origins), _wp_vec3(dirs), tm], outputs=[t, face], device=dev)
+    return wp.to_torch(t), wp.to_torch(face).long()
 
 
 def build_mesh(vertices: np.ndarray, faces: np.ndarray, device: str = "cpu"):

@@ -59,6 +59,26 @@ class Field(abc.ABC):
             raise ValueError(f"points batch {points.shape[0]} does not match field batch {self.batch_size}")
         return self.query(points, with_semantics=with_semantics)
 
+    def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
+        """Step sizes for sphere tracing at (B, N, 3) points: (B, N), no gradient.
+
+        Outside the surface a value no larger than the distance to it (times the Lipschitz
+        bound for approximate fields), and no larger than ``cap`` metres (fields use the cap to
+        skip work far from the surface); may be the unsigned distance when that is cheaper,
+        since tracing starts outside. The default is the detached sdf, clamped.
+        """
+        with torch.no_grad():
+            s = self(points, with_semantics=False).sdf.detach()
+        return s if cap is None else s.clamp_max(cap)
+
+    #: True when :meth:`ray_cast` gives exact first hits (a fast path for rendering).
+    supports_ray_cast: bool = False
+
+    def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """Distance t (B, N) along unit rays (B, N, 3) to the first surface hit, inf on a miss
+        or beyond ``t_max`` (B, N). Only fields with ``supports_ray_cast``; no gradient."""
+        raise NotImplementedError(f"{type(self).__name__} has no ray-cast fast path; use sphere tracing")
+
     def select(self, index: int) -> "Field":
         """The field of one batch element (batch size 1)."""
         if self.batch_size == 1 and index in (0, -1):
@@ -82,6 +102,18 @@ class _Selected(Field):
     @property
     def bounds(self) -> torch.Tensor:
         return self.parent.bounds[self.index : self.index + 1]
+
+    @property
+    def supports_ray_cast(self) -> bool:  # type: ignore[override]
+        return self.parent.supports_ray_cast
+
+    def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
+        if hasattr(self.parent, "march_one"):
+            return self.parent.march_one(self.index, points, cap)
+        return super().march(points, cap)
+
+    def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        return self.parent.ray_cast_one(self.index, origins, dirs, t_max)
 
     def query(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
         if hasattr(self.parent, "query_one"):

@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from humanfield.fields._warp import build_mesh, closest_faces, uncertain_faces
+from humanfield.fields._warp import build_mesh, cast_rays, closest_faces, uncertain_faces, unsigned_distances
 from humanfield.fields.base import Field, FieldSample
 from humanfield.geometry.triangles import closest_point_on_triangles
 
@@ -50,6 +50,7 @@ class MeshField(Field):
 
     is_exact = True
     bounds_are_tight = True
+    supports_ray_cast = True
 
     def __init__(
         self,
@@ -131,11 +132,7 @@ class MeshField(Field):
         def run(s: int):
             return closest_faces(mesh, points[s : s + self.chunk], mode, self.accuracy, flags, self._near)
 
-        if n <= self.chunk or self.vertices.is_cuda:
-            parts = [run(s) for s in range(0, max(n, 1), self.chunk)]
-        else:
-            with concurrent.futures.ThreadPoolExecutor(_threads()) as pool:
-                parts = list(pool.map(run, range(0, n, self.chunk)))
+        parts = self._parallel(n, run)
         face = torch.cat([p[0] for p in parts]).to(points.device)
         bary = torch.cat([p[1] for p in parts]).to(points.device)
         sign = torch.cat([p[2] for p in parts]).to(points.device)
@@ -180,6 +177,36 @@ class MeshField(Field):
             corner = bary.detach().argmax(dim=-1, keepdim=True)
             part = self.part[tri_idx.gather(1, corner)[:, 0]]
         return FieldSample(sdf, sem, part)
+
+    def _parallel(self, n: int, run) -> list:
+        """``run(start)`` over chunks of ``self.chunk`` of n items, on threads for CPU meshes."""
+        if n <= self.chunk or self.vertices.is_cuda:
+            return [run(s) for s in range(0, max(n, 1), self.chunk)]
+        with concurrent.futures.ThreadPoolExecutor(_threads()) as pool:
+            return list(pool.map(run, range(0, n, self.chunk)))
+
+    def march_one(self, b: int, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
+        """Unsigned distance (1, N), at most ``cap``, of field ``b`` at (1, N, 3) points."""
+        p = points[0].detach()
+        self.query_count += p.shape[0]
+        c = 1.0e6 if cap is None else float(cap)
+        parts = self._parallel(p.shape[0], lambda s: unsigned_distances(self._meshes[b], p[s : s + self.chunk], c))
+        return torch.cat(parts).to(device=points.device, dtype=points.dtype)[None]
+
+    def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
+        return torch.cat([self.march_one(b, points[b : b + 1], cap) for b in range(self.batch_size)])
+
+    def ray_cast_one(self, b: int, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """First-hit distance (1, N) along (1, N, 3) unit rays of field ``b`` (inf on a miss)."""
+        o, d, tm = origins[0].detach(), dirs[0].detach(), t_max[0].detach()
+        parts = self._parallel(
+            o.shape[0], lambda s: cast_rays(self._meshes[b], o[s : s + self.chunk], d[s : s + self.chunk], tm[s : s + self.chunk])[0]
+        )
+        t = torch.cat(parts).to(device=origins.device, dtype=origins.dtype)
+        return torch.where(t >= 0, t, torch.full_like(t, float("inf")))[None]
+
+    def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.ray_cast_one(b, origins[b : b + 1], dirs[b : b + 1], t_max[b : b + 1]) for b in range(self.batch_size)])
 
     def query(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
         samples = [self._query_single(b, points[b], with_semantics) for b in range(self.batch_size)]

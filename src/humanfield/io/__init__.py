@@ -90,6 +90,45 @@ def save_json(data, path: str | os.PathLike) -> None:
         tmp.write_text(json.dumps(data, indent=1))
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+
+
+def save_image(image: np.ndarray, path: str | os.PathLike) -> None:
+    """Atomically write an (H, W), (H, W, 3) or (H, W, 4) uint8 image; format from the suffix
+    (PNG recommended; JPEG drops the alpha channel onto white)."""
+    from PIL import Image
+
+    path = pathlib.Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise ValueError(f"{path}: unsupported image format {suffix or '(none)'} (use {', '.join(IMAGE_SUFFIXES)})")
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
+        raise ValueError(f"image must be uint8 (H, W[, 3|4]), got {arr.dtype} {arr.shape}")
+    img = Image.fromarray(arr)
+    if suffix in (".jpg", ".jpeg") and img.mode == "RGBA":
+        back = Image.new("RGB", img.size, (255, 255, 255))
+        back.paste(img, mask=img.split()[3])
+        img = back
+    with atomic_path(path) as tmp:
+        img.save(tmp, format=None if suffix != ".jpg" else "JPEG")
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB, EXIF orientation applied."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with Image.open(path) as im:
+            im = ImageOps.exif_transpose(im)
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+
+
 def body_mesh(output, index: int = 0) -> Mesh:
     """The Mesh of body ``index`` of a BodyOutput, coloured by its semantics code."""
     sem = output.semantics.detach().float()
@@ -102,4 +141,14 @@ def body_mesh(output, index: int = 0) -> Mesh:
     )
 
 
-__all__ = ["save_mesh", "load_mesh", "save_json", "atomic_path", "body_mesh", "MESH_SUFFIXES"]
+__all__ = [
+    "save_mesh",
+    "load_mesh",
+    "save_json",
+    "save_image",
+    "load_image",
+    "atomic_path",
+    "body_mesh",
+    "MESH_SUFFIXES",
+    "IMAGE_SUFFIXES",
+]
