@@ -1,4 +1,4 @@
-"""Benchmarks (not tests): extraction, MeshField throughput, body forward/backward.
+"""Benchmarks (not tests): extraction, MeshField throughput, body forward/backward, rendering.
 
     .venv/bin/python benchmarks/run.py [--quick] [--out benchmarks/results/latest.json]
 
@@ -97,6 +97,92 @@ def case_body(batch: int) -> dict:
     return {"case": f"body-{batch}", "batch": batch, "forward_s": fwd, "forward_backward_s": fb}
 
 
+def _median_time(fn, reps: int = 5) -> float:
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2]
+
+
+def case_render(size: int) -> dict:
+    """A normal (shaded) picture of a posed body: ray-cast fast path and general sphere tracing."""
+    from humanfield.body import load_body_model, sample_bodies
+    from humanfield.fields import MeshField
+    from humanfield.render import render
+    from humanfield.render.images import shaded_picture
+    from humanfield.render.views import view_cameras
+
+    model = load_body_model()
+    params = sample_bodies(model, 1, seed=3)
+    with torch.no_grad():
+        out = model(params)
+    field = MeshField.from_body(out)
+    cam = view_cameras(field, 30.0, width=size)
+    shaded_picture(render(field, cam, method="raycast"))  # warm up kernels
+
+    def fresh(method):
+        # From parameters to picture: body, field (BVH), render, shading.
+        with torch.no_grad():
+            f = MeshField.from_body(model(params))
+        return shaded_picture(render(f, cam, method=method))
+
+    res = {"case": f"render-normal-{size}", "pixels": size * size}
+    r = render(field, cam, method="raycast")
+    res["hit_pixels"] = int(r.hit.sum())
+    res["raycast_render_s"] = _median_time(lambda: render(field, cam, method="raycast"))
+    res["raycast_params_to_picture_s"] = _median_time(lambda: fresh("raycast"))
+    res["seconds"] = res["raycast_params_to_picture_s"]
+    res["sphere_render_s"] = _median_time(lambda: render(field, cam, method="sphere"), reps=3)
+    res["sphere_params_to_picture_s"] = _median_time(lambda: fresh("sphere"), reps=3)
+    rs = render(field, cam, method="sphere")
+    res["sphere_field_queries"] = rs.stats["queries"]
+    res["sphere_unfinished_rays"] = rs.stats["unfinished"]
+    return res
+
+
+def case_silhouette(size: int) -> dict:
+    """Differentiable silhouette and its backward pass to BodyParams (one fitting iteration)."""
+    from humanfield.body import load_body_model, sample_bodies
+    from humanfield.fields import MeshField
+    from humanfield.render import render, soft_silhouette
+    from humanfield.render.views import view_cameras
+
+    model = load_body_model()
+    params = sample_bodies(model, 1, seed=3)
+    with torch.no_grad():
+        target_field = MeshField.from_body(model(params))
+    cam = view_cameras(target_field, 0.0, width=size)
+    target = render(target_field, cam, with_semantics=False).hit.double()
+    leaves = [params.global_orient, params.body_pose, params.transl, params.shape]
+    for x in leaves:
+        x.requires_grad_(True)
+    parts = {}
+
+    def step():
+        for x in leaves:
+            x.grad = None
+        t0 = time.perf_counter()
+        field = MeshField.from_body(model(params))
+        t1 = time.perf_counter()
+        b = soft_silhouette(field, cam)
+        t2 = time.perf_counter()
+        ((b - target) ** 2).mean().backward()
+        t3 = time.perf_counter()
+        parts.setdefault("body_and_field", []).append(t1 - t0)
+        parts.setdefault("silhouette", []).append(t2 - t1)
+        parts.setdefault("backward", []).append(t3 - t2)
+
+    step()
+    parts.clear()
+    seconds = _median_time(step, reps=7)
+    res = {"case": f"soft-silhouette-{size}", "seconds": seconds, "steps": 15, "eta": 5000.0}
+    for k, v in parts.items():
+        res[f"{k}_s"] = sorted(v)[len(v) // 2]
+    return res
+
+
 def _sub(name: str, *args) -> dict:
     cmd = [sys.executable, __file__, "--case", name, *map(str, args)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -106,26 +192,43 @@ def _sub(name: str, *args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--case", nargs="+")
+    ap.add_argument("--only", nargs="+", help="run only these cases, e.g. render:512 silhouette:128 (writes --out too)")
     ap.add_argument("--quick", action="store_true", help="skip the slow dense 256 and 1M-point cases")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "latest.json"))
     args = ap.parse_args()
     if args.case:
         name, *rest = args.case
-        fn = {"extract": lambda m, r: case_extract(m, int(r)), "meshfield": lambda n: case_meshfield(int(n)), "body": lambda b: case_body(int(b))}[name]
+        fn = {
+            "extract": lambda m, r: case_extract(m, int(r)),
+            "meshfield": lambda n: case_meshfield(int(n)),
+            "body": lambda b: case_body(int(b)),
+            "render": lambda n: case_render(int(n)),
+            "silhouette": lambda n: case_silhouette(int(n)),
+        }[name]
         print(json.dumps(fn(*rest)))
         return
     rows = []
-    for res in (128, 256, 512):
+    if args.only:
+        for spec in args.only:
+            name, *rest = spec.split(":")
+            rows.append(_sub(name, *rest))
+            print(rows[-1], flush=True)
+    for res in () if args.only else (128, 256, 512):
         rows.append(_sub("extract", "octree", res))
         print(rows[-1], flush=True)
-    for res in (128,) if args.quick else (128, 256):
+    for res in () if args.only else (128,) if args.quick else (128, 256):
         rows.append(_sub("extract", "dense", res))
         print(rows[-1], flush=True)
-    rows.append(_sub("meshfield", 100_000 if args.quick else 1_000_000))
-    print(rows[-1], flush=True)
-    for b in (1, 16, 64):
+    if not args.only:
+        rows.append(_sub("meshfield", 100_000 if args.quick else 1_000_000))
+        print(rows[-1], flush=True)
+    for b in () if args.only else (1, 16, 64):
         rows.append(_sub("body", b))
         print(rows[-1], flush=True)
+    if not args.only:
+        for name, arg in (("render", 512), ("silhouette", 128)):
+            rows.append(_sub(name, arg))
+            print(rows[-1], flush=True)
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     path = pathlib.Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

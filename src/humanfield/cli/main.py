@@ -102,6 +102,83 @@ def cmd_mesh(args: argparse.Namespace) -> None:
     )
 
 
+def _render_field(args: argparse.Namespace):
+    """The field to render: a body from --params (default: the neutral body) or a mesh file."""
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.fields import MeshField
+
+    if args.mesh:
+        from humanfield.io import load_mesh
+
+        if args.params:
+            raise UserError("give --params or --mesh, not both")
+        mesh = load_mesh(args.mesh)
+        return MeshField(mesh.vertices, mesh.faces)
+    model = load_body_model()
+    if args.params:
+        params = BodyParams.load_json(args.params)
+        model = load_body_model(params.model)
+        model.check_params(params)
+    else:
+        params = model.neutral_params()
+    if not 0 <= args.index < params.batch_size:
+        raise UserError(f"--index {args.index} out of range: the file holds {params.batch_size} bodies")
+    import torch
+
+    with torch.no_grad():
+        out = model(params[args.index])
+    return MeshField.from_body(out)
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from humanfield.io import save_image, save_json
+    from humanfield.render import render
+    from humanfield.render.images import downsample, picture, strip
+    from humanfield.render.views import VIEWS, view_cameras
+
+    if not 8 <= args.size <= 8192:
+        raise UserError("--size must lie in [8, 8192]")
+    if not 1 <= args.supersample <= 4:
+        raise UserError("--supersample must lie in [1, 4]")
+    if not 1.0 <= args.fov <= 150.0:
+        raise UserError("--fov must lie in [1, 150] degrees")
+    if not str(args.out).lower().endswith(".png"):
+        raise UserError(f"--out must be a .png file, got {args.out}")
+    t0 = time.perf_counter()
+    field = _render_field(args)
+    if args.kind in ("semantics", "parts") and field.semantics is None:
+        raise UserError(f"--kind {args.kind} needs a body (--params); a bare mesh has no semantics")
+    if args.yaw is not None:
+        yaws, names = [args.yaw], [f"yaw {args.yaw:g}"]
+    elif args.view == "turntable":
+        yaws, names = [VIEWS["front"], VIEWS["side"], VIEWS["back"]], ["front", "side", "back"]
+    else:
+        yaws, names = [VIEWS[args.view]], [args.view]
+    ss = 1 if args.kind == "silhouette" else args.supersample
+    cams = view_cameras(field, yaws, pitch=args.pitch, fov=args.fov, width=args.size * ss)
+    with _progress() as progress:
+        res = render(field, cams, method=args.method, with_semantics=args.kind in ("semantics", "parts"), progress=progress)
+    background = None if args.transparent else (255, 255, 255)
+    pics = [downsample(picture(res, args.kind, v, background=background), ss) for v in range(len(yaws))]
+    save_image(pics[0] if len(pics) == 1 else strip(pics), args.out)
+    out_cams = cams.resized(args.size, args.size)
+    seconds = time.perf_counter() - t0
+    if args.report:
+        report = {
+            "seconds": seconds,
+            "render_seconds": res.stats["seconds"],
+            "method": res.stats["method"],
+            "kind": args.kind,
+            "views": names,
+            "camera": out_cams.to_dict(0),
+            "cameras": [dict(out_cams.to_dict(i), view=names[i], panel_x_offset=i * args.size) for i in range(len(yaws))],
+            "hit_pixels": [int(res.hit[i].sum()) // (ss * ss) for i in range(len(yaws))],
+            "supersample": ss,
+        }
+        save_json(report, args.report)
+    print(f"wrote {args.out}: {args.kind}, {' / '.join(names)}, {args.size}x{args.size}, {res.stats['method']}, {seconds:.2f} s")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -124,6 +201,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dense", action="store_true", help="use the dense reference (full grid + scikit-image)")
     p.add_argument("--report", help="JSON file for figures: resolution, seconds, field_queries, vertices, faces, watertight")
     p.set_defaults(func=cmd_mesh)
+
+    p = sub.add_parser("render", help="render a body (or any mesh) to a PNG by sphere tracing its field")
+    p.add_argument("--params", help="body parameters JSON (default: the neutral body)")
+    p.add_argument("--mesh", help="render this mesh file instead of a body (normal, depth, silhouette)")
+    p.add_argument("--index", type=int, default=0, help="which body of a multi-body parameter file")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--size", type=int, default=512, help="image width and height in pixels (per view)")
+    p.add_argument(
+        "--kind",
+        default="normal",
+        choices=["normal", "normalmap", "depth", "semantics", "parts", "silhouette"],
+        help="normal: shaded surface; normalmap: normals as RGB; depth; semantics: DeepHuman code as RGB; "
+        "parts: body-part colours; silhouette: 255 on the body, 0 elsewhere",
+    )
+    p.add_argument("--view", default="front", choices=["front", "side", "back", "turntable"], help="named view (turntable: front, side and back in one strip)")
+    p.add_argument("--yaw", type=float, help="camera yaw in degrees instead of --view (0 front, 90 the body's left, 180 back)")
+    p.add_argument("--pitch", type=float, default=0.0, help="camera pitch in degrees (positive looks down)")
+    p.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees")
+    p.add_argument("--method", default="auto", choices=["auto", "sphere", "raycast"], help="sphere tracing, or the exact ray cast of mesh fields (auto: ray cast when available)")
+    p.add_argument("--supersample", type=int, default=1, help="render at N times the size and average (anti-aliasing)")
+    p.add_argument("--transparent", action="store_true", help="transparent background (RGBA PNG)")
+    p.add_argument("--report", help="JSON file with seconds and the camera (K, R, t, width, height; pixel = K (R x + t))")
+    p.set_defaults(func=cmd_render)
     return parser
 
 

@@ -59,6 +59,12 @@ class Field(abc.ABC):
             raise ValueError(f"points batch {points.shape[0]} does not match field batch {self.batch_size}")
         return self.query(points, with_semantics=with_semantics)
 
+    def query_outside(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
+        """:meth:`query` for (B, N, 3) points known to lie outside the surface or on it (ray
+        hits, sphere-tracing positions of exact fields): fields may skip the sign there and
+        return the unsigned distance, whose gradient outside is the same. Default: query."""
+        return self(points, with_semantics=with_semantics)
+
     def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         """Step sizes for sphere tracing at (B, N, 3) points: (B, N), no gradient.
 
@@ -106,6 +112,11 @@ class _Selected(Field):
     @property
     def supports_ray_cast(self) -> bool:  # type: ignore[override]
         return self.parent.supports_ray_cast
+
+    def query_outside(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
+        if hasattr(self.parent, "query_one"):
+            return self.parent.query_one(self.index, points, with_semantics, outside=True)
+        return super().query_outside(points, with_semantics)
 
     def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         if hasattr(self.parent, "march_one"):

@@ -106,15 +106,17 @@ class MeshField(Field):
 
     @property
     def bounds(self) -> torch.Tensor:
-        v = self.vertices.detach()
+        """(B, 2, 3) vertex bounding boxes; differentiable w.r.t. the vertices."""
+        v = self.vertices
         return torch.stack([v.min(dim=1).values, v.max(dim=1).values], dim=1)
 
     # ------------------------------------------------------------------ queries
-    def _locate(self, b: int, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Closest face, warp barycentrics and sign for (N, 3) points, chunked and threaded."""
+    def _locate(self, b: int, points: torch.Tensor, outside: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Closest face, warp barycentrics and sign for (N, 3) points, chunked and threaded
+        (``outside``: the caller knows the points are outside; the sign is +1)."""
         n = points.shape[0]
         mesh = self._meshes[b]
-        mode = self.sign
+        mode = "normal" if outside else self.sign
         if mode == "hybrid" and n < 4096 and b not in self._uncertain:
             mode = "winding"  # a few points: not worth classifying the faces
         flags = None
@@ -135,23 +137,23 @@ class MeshField(Field):
         parts = self._parallel(n, run)
         face = torch.cat([p[0] for p in parts]).to(points.device)
         bary = torch.cat([p[1] for p in parts]).to(points.device)
-        sign = torch.cat([p[2] for p in parts]).to(points.device)
+        sign = torch.ones_like(face, dtype=torch.float32) if outside else torch.cat([p[2] for p in parts]).to(points.device)
         if order is not None:
             inv = torch.empty_like(order)
             inv[order] = torch.arange(n, device=order.device)
             face, bary, sign = face[inv], bary[inv], sign[inv]
         return face, bary, sign
 
-    def query_one(self, b: int, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
-        """Query field ``b`` at (1, N, 3) points."""
-        s = self._query_single(b, points[0], with_semantics)
+    def query_one(self, b: int, points: torch.Tensor, with_semantics: bool = True, outside: bool = False) -> FieldSample:
+        """Query field ``b`` at (1, N, 3) points (``outside``: see :meth:`Field.query_outside`)."""
+        s = self._query_single(b, points[0], with_semantics, outside)
         return FieldSample(s.sdf[None], None if s.semantics is None else s.semantics[None], None if s.part is None else s.part[None])
 
-    def _query_single(self, b: int, p: torch.Tensor, with_semantics: bool) -> FieldSample:
+    def _query_single(self, b: int, p: torch.Tensor, with_semantics: bool, outside: bool = False) -> FieldSample:
         self.query_count += p.shape[0]
         dtype = p.dtype
         with torch.no_grad():
-            face, uv, sign = self._locate(b, p)
+            face, uv, sign = self._locate(b, p, outside)
         if (face < 0).any():
             raise RuntimeError("BVH query found no closest triangle (empty mesh?)")
         verts = self.vertices[b].to(dtype)
@@ -208,8 +210,11 @@ class MeshField(Field):
     def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.ray_cast_one(b, origins[b : b + 1], dirs[b : b + 1], t_max[b : b + 1]) for b in range(self.batch_size)])
 
-    def query(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
-        samples = [self._query_single(b, points[b], with_semantics) for b in range(self.batch_size)]
+    def query_outside(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
+        return self.query(points, with_semantics, outside=True)
+
+    def query(self, points: torch.Tensor, with_semantics: bool = True, outside: bool = False) -> FieldSample:
+        samples = [self._query_single(b, points[b], with_semantics, outside) for b in range(self.batch_size)]
         sdf = torch.stack([s.sdf for s in samples])
         sem = None if samples[0].semantics is None else torch.stack([s.semantics for s in samples])
         part = None if samples[0].part is None else torch.stack([s.part for s in samples])

@@ -32,6 +32,13 @@ def zup_to_yup(points: torch.Tensor) -> torch.Tensor:
     return points @ ZUP_FROM_YUP.to(points)
 
 
+def _float(x) -> torch.Tensor:
+    """A floating tensor, keeping a tensor's own float dtype (default dtype otherwise)."""
+    if isinstance(x, torch.Tensor) and x.is_floating_point():
+        return x
+    return torch.as_tensor(x, dtype=torch.get_default_dtype())
+
+
 def _batch(x, n: int, like: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
     x = torch.as_tensor(x, dtype=dtype if like is None else like.dtype, device=None if like is None else like.device)
     if x.ndim == 0:
@@ -117,7 +124,7 @@ class Camera:
     ) -> "Camera":
         """Cameras at ``eye`` (C, 3) looking at ``target`` (C, 3) with world ``up`` towards the
         top of the image (default +Z, the body's up)."""
-        eye = torch.as_tensor(eye, dtype=torch.get_default_dtype()).reshape(-1, 3)
+        eye = _float(eye).reshape(-1, 3)
         target = torch.as_tensor(target, dtype=eye.dtype).reshape(-1, 3).expand_as(eye)
         up = torch.as_tensor(up, dtype=eye.dtype).reshape(-1, 3).expand_as(eye)
         R = look_at_rotation(eye, target, up)
@@ -140,7 +147,7 @@ class Camera:
         yaw 0 puts the camera in front of the body (on -Y, where Anny faces), 90 on the body's
         left (+X), 180 behind; positive pitch looks down from above.
         """
-        target = torch.as_tensor(target, dtype=torch.get_default_dtype()).reshape(-1, 3)
+        target = _float(target).reshape(-1, 3)
         yaw = torch.deg2rad(torch.as_tensor(yaw_deg, dtype=target.dtype)).reshape(-1)
         pitch = torch.deg2rad(torch.as_tensor(pitch_deg, dtype=target.dtype)).reshape(-1)
         dist = torch.as_tensor(distance, dtype=target.dtype).reshape(-1)

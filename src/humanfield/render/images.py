@@ -53,7 +53,7 @@ def lighting(res: RenderResult, view: int = 0, specular: float = 0.18) -> np.nda
 
 
 def _compose(rgb: np.ndarray, hit: np.ndarray, background: Colour | None) -> np.ndarray:
-    rgb = np.clip(rgb, 0, 255)
+    rgb = np.clip(rgb, 0, 255).round()
     if background is None:
         alpha = np.where(hit, 255, 0)[..., None]
         return np.concatenate([np.where(hit[..., None], rgb, 0), alpha], axis=-1).astype(np.uint8)

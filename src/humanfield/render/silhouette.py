@@ -52,20 +52,22 @@ def soft_silhouette(
     views = pair_views(field, camera)
     dtype = field.bounds.dtype
     cam = camera.to(dtype=dtype)
-    boxes = padded_bounds(field, cutoff)
+    # Unrolled, the box entry where tracing starts is differentiated too (it moves with the body).
+    boxes = padded_bounds(field, cutoff, keep_grad=unroll)
     images = []
     for bi, ci in views:
         fb = field.select(bi)
         o, d = cam[ci].rays()
         o, d = o[0], d[0]
-        with torch.no_grad():
-            near, far = ray_box(o.detach(), d.detach(), boxes[bi])
+        with torch.set_grad_enabled(unroll and torch.is_grad_enabled()):
+            near, far = ray_box(o, d, boxes[bi])
         idx = torch.nonzero(far > near).flatten()
         img = torch.zeros(o.shape[0], dtype=dtype)
         if idx.numel():
             p, close = _trace_fixed(fb, o[idx], d[idx], near[idx], far[idx], steps, at, unroll, cutoff)
             idx, p = idx[close], p[close]
-            s = fb(p[None], with_semantics=False).sdf[0]
+            # Tracing an exact field from outside never crosses the surface: p_T is outside.
+            s = (fb.query_outside if fb.is_exact else fb)(p[None], with_semantics=False).sdf[0]
             img = img.index_put((idx,), 1.0 / (eta * s * s + 1.0))
         images.append(img.reshape(cam.height, cam.width))
     return torch.stack(images)
@@ -75,10 +77,10 @@ def _trace_fixed(fb: Field, o, d, near, far, steps: int, at: str, unroll: bool, 
     """Final points (N, 3) after ``steps`` sphere-tracing steps (clamped to the box exit) and
     a mask (N,) of those closer than ``cutoff`` to the surface."""
     if unroll:
-        t = near.detach()
+        t = near
         best_t, best_s = t, None
         for _ in range(steps):
-            s = fb(o[None] + t[None, :, None] * d[None], with_semantics=False).sdf[0]
+            s = (fb.query_outside if fb.is_exact else fb)(o[None] + t[None, :, None] * d[None], with_semantics=False).sdf[0]
             if at == "min":
                 better = s.abs() < best_s.abs() if best_s is not None else torch.ones_like(s, dtype=torch.bool)
                 best_t = torch.where(better, t, best_t)

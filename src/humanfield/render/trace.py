@@ -63,13 +63,12 @@ def ray_box(origins: torch.Tensor, dirs: torch.Tensor, box: torch.Tensor) -> tup
     return near, far
 
 
-def padded_bounds(field: Field, pad: float) -> torch.Tensor:
-    """(B, 2, 3) bounds of the field grown by ``pad`` metres (plus 1 % for non-tight bounds)."""
-    box = field.bounds.detach().clone()
-    extra = pad + (0.0 if field.bounds_are_tight else 0.01 * float((box[:, 1] - box[:, 0]).max()))
-    box[:, 0] -= extra
-    box[:, 1] += extra
-    return box
+def padded_bounds(field: Field, pad: float, keep_grad: bool = False) -> torch.Tensor:
+    """(B, 2, 3) bounds of the field grown by ``pad`` metres (plus 1 % for non-tight bounds);
+    detached unless ``keep_grad``."""
+    box = field.bounds if keep_grad else field.bounds.detach()
+    extra = pad + (0.0 if field.bounds_are_tight else 0.01 * float((box[:, 1] - box[:, 0]).detach().max()))
+    return box + torch.tensor([-extra, extra], dtype=box.dtype, device=box.device)[None, :, None]
 
 
 def sphere_trace(
@@ -218,7 +217,7 @@ def _shade(fb: Field, cam: Camera, o, d, idx, ti, with_semantics: bool, normal_o
         normals[rays] = field_normals(fb, p - normal_offset * d[rays])
         if with_semantics:
             with torch.no_grad():
-                s = fb(p[None], with_semantics=True)
+                s = fb.query_outside(p[None], with_semantics=True)
             if s.semantics is not None:
                 sem[rays] = s.semantics[0].detach().to(o.dtype)
             else:
@@ -231,9 +230,9 @@ def _shade(fb: Field, cam: Camera, o, d, idx, ti, with_semantics: bool, normal_o
 
 
 def field_normals(field: Field, points: torch.Tensor) -> torch.Tensor:
-    """Unit gradients (N, 3) of a one-element field's sdf at (N, 3) points (detached)."""
+    """Unit gradients (N, 3) of a one-element field's sdf at (N, 3) points outside it (detached)."""
     with torch.enable_grad():
         p = points.detach().clone().requires_grad_(True)
-        sdf = field(p[None], with_semantics=False).sdf
+        sdf = field.query_outside(p[None], with_semantics=False).sdf
         (g,) = torch.autograd.grad(sdf.sum(), p)
     return torch.nn.functional.normalize(g.detach(), dim=-1)
