@@ -139,6 +139,24 @@ def case_render(size: int) -> dict:
     rs = render(field, cam, method="sphere")
     res["sphere_field_queries"] = rs.stats["queries"]
     res["sphere_unfinished_rays"] = rs.stats["unfinished"]
+    # Accuracy against open3d's ray caster through the same rays.
+    import numpy as np
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(out.vertices[0].numpy().astype(np.float32)), o3d.core.Tensor(out.faces.numpy().astype(np.uint32)))
+    o, d = cam.rays()
+    t_hit = torch.from_numpy(scene.cast_rays(o3d.core.Tensor(torch.cat([o[0], d[0]], -1).numpy()))["t_hit"].numpy()).double()
+    ref_hit = torch.isfinite(t_hit).reshape(size, size)
+    p = o[0].double() + torch.where(torch.isfinite(t_hit), t_hit, 0)[:, None] * d[0].double()
+    ref_depth = (p @ cam.R[0].double().T + cam.t[0].double())[:, 2].reshape(size, size)
+    for name, rr in (("raycast", r), ("sphere", rs)):
+        hit = rr.hit[0]
+        both = hit & ref_hit
+        err = (rr.depth[0].double() - ref_depth).abs()[both]
+        res[f"{name}_iou_vs_open3d"] = float((both.sum() / (hit | ref_hit).sum()))
+        res[f"{name}_median_depth_error_m"] = float(err.median())
+        res[f"{name}_p99_depth_error_m"] = float(err.quantile(0.99))
     return res
 
 
@@ -180,6 +198,16 @@ def case_silhouette(size: int) -> dict:
     res = {"case": f"soft-silhouette-{size}", "seconds": seconds, "steps": 15, "eta": 5000.0}
     for k, v in parts.items():
         res[f"{k}_s"] = sorted(v)[len(v) // 2]
+    # How the soft outline (b > 0.5) compares with the hard silhouette (docs/rendering.md).
+    hard = target[0] > 0.5
+    res["hard_pixels"] = int(hard.sum())
+    with torch.no_grad():
+        for steps, at in ((15, "last"), (15, "min"), (30, "last")):
+            soft = soft_silhouette(target_field, cam, steps=steps, at=at)[0] > 0.5
+            key = f"T{steps}_{at}"
+            res[f"iou_{key}"] = float((soft & hard).sum() / (soft | hard).sum())
+            res[f"extra_pixels_{key}"] = int((soft & ~hard).sum())
+            res[f"missing_pixels_{key}"] = int((~soft & hard).sum())
     return res
 
 
@@ -232,6 +260,11 @@ def main() -> None:
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     path = pathlib.Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if args.only and path.exists():
+        # Partial runs update their rows of the existing file and keep the others.
+        old = json.loads(path.read_text())
+        fresh = {r["case"] for r in rows}
+        rows = [r for r in old.get("rows", []) if r["case"] not in fresh] + rows
     path.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     from rich.console import Console
     from rich.table import Table

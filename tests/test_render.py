@@ -160,6 +160,27 @@ def test_silhouette_fitting_recovers_translation_and_elbow_bend(body_model):
     assert abs(float(bend.detach()) - float(true_bend)) < 0.03, float(bend.detach())
 
 
+def test_batched_views_equal_one_by_one(body_model):
+    from humanfield.body import sample_bodies
+
+    with torch.no_grad():
+        out = body_model(sample_bodies(body_model, 2, seed=11))
+    field = MeshField.from_body(out)
+    cams = Camera.framing(field.bounds, torch.tensor([0.0, 120.0]), 5.0, 35.0, 48, 40)
+    both = soft_silhouette(field, cams)  # field i through camera i
+    assert both.shape == (2, 40, 48)
+    for i in range(2):
+        one = soft_silhouette(MeshField(out.vertices[i], out.faces), cams[i])
+        assert torch.allclose(both[i], one[0], atol=1e-6)
+    fan = render(field.select(1), cams)  # one field, two cameras
+    for i in range(2):
+        assert torch.equal(fan.hit[i], render(MeshField(out.vertices[1], out.faces), cams[i]).hit[0])
+    with pytest.raises(ValueError):  # two fields, three cameras
+        render(field, Camera.framing(field.bounds[:1], torch.tensor([0.0, 1.0, 2.0])))
+    with pytest.raises(ValueError):
+        Camera.framing(field.bounds, torch.tensor([0.0, 1.0, 2.0]))
+
+
 def test_pictures_encode_what_they_show(posed_field):
     cam = Camera.framing(posed_field.bounds, 0.0, 0.0, 30.0, 96, 128)
     res = render(posed_field, cam)
@@ -230,6 +251,17 @@ def test_render_cli_writes_png_and_camera_report(tmp_path, body_model):
     cam = Camera.from_dict(rep["camera"], dtype=torch.float64)
     hit = _open3d_cast(torch.from_numpy(v), body_model.faces, cam)[0].numpy()
     assert ((sil == 255) != hit).sum() <= 0.005 * hit.sum()
+
+    # Over a photo through the reported camera, rescaled to the photo: the render covers exactly
+    # the body's pixels at that resolution.
+    Image.fromarray(np.full((80, 80, 3), 30, np.uint8)).save(tmp_path / "photo.jpg")
+    r = _cli("render", "--params", "body.json", "--camera", "rep.json", "--overlay", "photo.jpg", "--out", "over.png", "--alpha", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    over = np.asarray(Image.open(tmp_path / "over.png"))
+    assert over.shape == (80, 80, 3)
+    small = render(MeshField(torch.from_numpy(v), body_model.faces), cam.resized(80, 80)).hit[0].numpy()
+    body = (over != 30).any(-1)
+    assert small.sum() > 300 and (body != small).sum() <= 0.002 * small.sum()
 
     r = _cli("render", "--params", "body.json", "--out", "tt.png", "--size", "64", "--view", "turntable", "--kind", "parts", "--supersample", "2", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -131,6 +131,8 @@ def _render_field(args: argparse.Namespace):
 
 
 def cmd_render(args: argparse.Namespace) -> None:
+    import numpy as np
+
     from humanfield.io import save_image, save_json
     from humanfield.render import render
     from humanfield.render.images import downsample, picture, strip
@@ -155,13 +157,31 @@ def cmd_render(args: argparse.Namespace) -> None:
     else:
         yaws, names = [VIEWS[args.view]], [args.view]
     ss = 1 if args.kind == "silhouette" else args.supersample
-    cams = view_cameras(field, yaws, pitch=args.pitch, fov=args.fov, width=args.size * ss)
+    photo = None
+    if args.overlay and not args.camera:
+        raise UserError("--overlay needs --camera (the photo's camera: K, R, t, width, height as JSON)")
+    if args.camera:
+        out_cams = _load_camera(args.camera)
+        if args.overlay:
+            from humanfield.io import load_image
+
+            photo = load_image(args.overlay)
+            out_cams = out_cams.resized(photo.shape[1], photo.shape[0])
+        names = ["camera"]
+        cams = out_cams.resized(out_cams.width * ss, out_cams.height * ss)
+    else:
+        cams = view_cameras(field, yaws, pitch=args.pitch, fov=args.fov, width=args.size * ss)
+        out_cams = cams.resized(args.size, args.size)
     with _progress() as progress:
         res = render(field, cams, method=args.method, with_semantics=args.kind in ("semantics", "parts"), progress=progress)
     background = None if args.transparent else (255, 255, 255)
-    pics = [downsample(picture(res, args.kind, v, background=background), ss) for v in range(len(yaws))]
+    pics = [downsample(picture(res, args.kind, v, background=background), ss) for v in range(len(names))]
+    if photo is not None:
+        from humanfield.render.images import overlay
+
+        mask = downsample(np.where(res.hit[0].numpy(), 255, 0).astype(np.uint8), ss) >= 128
+        pics = [overlay(photo, pics[0], mask, alpha=args.alpha)]
     save_image(pics[0] if len(pics) == 1 else strip(pics), args.out)
-    out_cams = cams.resized(args.size, args.size)
     seconds = time.perf_counter() - t0
     if args.report:
         report = {
@@ -171,12 +191,33 @@ def cmd_render(args: argparse.Namespace) -> None:
             "kind": args.kind,
             "views": names,
             "camera": out_cams.to_dict(0),
-            "cameras": [dict(out_cams.to_dict(i), view=names[i], panel_x_offset=i * args.size) for i in range(len(yaws))],
-            "hit_pixels": [int(res.hit[i].sum()) // (ss * ss) for i in range(len(yaws))],
+            "cameras": [dict(out_cams.to_dict(i), view=names[i], panel_x_offset=i * out_cams.width) for i in range(len(names))],
+            "hit_pixels": [int(res.hit[i].sum()) // (ss * ss) for i in range(len(names))],
             "supersample": ss,
         }
         save_json(report, args.report)
-    print(f"wrote {args.out}: {args.kind}, {' / '.join(names)}, {args.size}x{args.size}, {res.stats['method']}, {seconds:.2f} s")
+    print(
+        f"wrote {args.out}: {args.kind}{' over ' + args.overlay if photo is not None else ''}, {' / '.join(names)}, "
+        f"{out_cams.width}x{out_cams.height}, {res.stats['method']}, {seconds:.2f} s"
+    )
+
+
+def _load_camera(path: str):
+    """A camera from JSON: {K, R, t, width, height}, or a report holding one under "camera"."""
+    import json
+    import pathlib
+
+    from humanfield.geometry.camera import Camera
+
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path}: not JSON ({exc})") from None
+    if isinstance(data, dict) and isinstance(data.get("camera"), dict):
+        data = data["camera"]
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object with K, R, t, width, height")
+    return Camera.from_dict(data)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -222,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="auto", choices=["auto", "sphere", "raycast"], help="sphere tracing, or the exact ray cast of mesh fields (auto: ray cast when available)")
     p.add_argument("--supersample", type=int, default=1, help="render at N times the size and average (anti-aliasing)")
     p.add_argument("--transparent", action="store_true", help="transparent background (RGBA PNG)")
+    p.add_argument("--camera", help="render through this camera (JSON: K, R, t, width, height; e.g. another --report) instead of a named view")
+    p.add_argument("--overlay", help="photo to draw the render over (needs --camera; the camera is rescaled to the photo's size)")
+    p.add_argument("--alpha", type=float, default=0.6, help="opacity of the render in --overlay")
     p.add_argument("--report", help="JSON file with seconds and the camera (K, R, t, width, height; pixel = K (R x + t))")
     p.set_defaults(func=cmd_render)
     return parser

@@ -152,6 +152,11 @@ class Camera:
         pitch = torch.deg2rad(torch.as_tensor(pitch_deg, dtype=target.dtype)).reshape(-1)
         dist = torch.as_tensor(distance, dtype=target.dtype).reshape(-1)
         n = max(target.shape[0], yaw.shape[0], pitch.shape[0], dist.shape[0])
+        if any(k not in (1, n) for k in (target.shape[0], yaw.shape[0], pitch.shape[0], dist.shape[0])):
+            raise ValueError(
+                f"orbit: batch sizes differ (targets {target.shape[0]}, yaws {yaw.shape[0]}, "
+                f"pitches {pitch.shape[0]}, distances {dist.shape[0]}); give one or C of each"
+            )
         target, yaw, pitch, dist = target.expand(n, 3), yaw.expand(n), pitch.expand(n), dist.expand(n)
         offset = torch.stack(
             [torch.sin(yaw) * torch.cos(pitch), -torch.cos(yaw) * torch.cos(pitch), torch.sin(pitch)], dim=-1
