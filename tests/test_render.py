@@ -103,6 +103,21 @@ def test_sphere_tracing_an_analytic_sphere_and_an_approximate_field():
         render(exact, cam, method="raycast")  # a sphere field has no ray cast
 
 
+def test_mesh_shading_normals_are_smoother_than_face_normals():
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    field = MeshField(torch.tensor(ico.vertices, dtype=torch.float32), torch.tensor(ico.faces))
+    cam = Camera.orbit(torch.zeros(1, 3), 2.0, 10.0, 5.0, 40.0, 64, 64)
+    res = render(field, cam)
+    hit = res.hit[0]
+    exact = torch.nn.functional.normalize(res.points[0][hit], dim=-1)  # the sphere's normal
+    face_err = (res.normals[0][hit] * exact).sum(-1).clamp(-1, 1).acos()
+    smooth_err = (res.shading_normals[0][hit] * exact).sum(-1).clamp(-1, 1).acos()
+    assert float(smooth_err.mean()) < 0.5 * float(face_err.mean())
+    assert render(SphereField(torch.zeros(3), torch.tensor(0.5)), cam, method="sphere").shading_normals is None
+
+
 def test_soft_silhouette_gradcheck_through_body_params(body_model):
     params = body_model.neutral_params(dtype=torch.float64)
     with torch.no_grad():

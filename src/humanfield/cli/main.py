@@ -113,7 +113,12 @@ def _render_field(args: argparse.Namespace):
         if args.params:
             raise UserError("give --params or --mesh, not both")
         mesh = load_mesh(args.mesh)
-        return MeshField(mesh.vertices, mesh.faces)
+        vertices = mesh.vertices
+        if args.up == "y":
+            from humanfield.geometry.camera import yup_to_zup
+
+            vertices = yup_to_zup(vertices)
+        return MeshField(vertices, mesh.faces)
     model = load_body_model()
     if args.params:
         params = BodyParams.load_json(args.params)
@@ -246,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a body (or any mesh) to a PNG by sphere tracing its field")
     p.add_argument("--params", help="body parameters JSON (default: the neutral body)")
     p.add_argument("--mesh", help="render this mesh file instead of a body (normal, depth, silhouette)")
+    p.add_argument("--up", default="z", choices=["z", "y"], help="up axis of a --mesh file (y: Y-up data facing +z, e.g. glTF)")
     p.add_argument("--index", type=int, default=0, help="which body of a multi-body parameter file")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--size", type=int, default=512, help="image width and height in pixels (per view)")

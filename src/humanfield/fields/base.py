@@ -65,6 +65,12 @@ class Field(abc.ABC):
         return the unsigned distance, whose gradient outside is the same. Default: query."""
         return self(points, with_semantics=with_semantics)
 
+    def smooth_normals(self, points: torch.Tensor) -> torch.Tensor | None:
+        """Optional shading normals (B, N, 3) at surface points, smoother than the gradient of a
+        faceted field (e.g. interpolated vertex normals of a mesh); None when the field has
+        none. Pictures only: geometry uses the gradient."""
+        return None
+
     def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         """Step sizes for sphere tracing at (B, N, 3) points: (B, N), no gradient.
 
@@ -117,6 +123,11 @@ class _Selected(Field):
         if hasattr(self.parent, "query_one"):
             return self.parent.query_one(self.index, points, with_semantics, outside=True)
         return super().query_outside(points, with_semantics)
+
+    def smooth_normals(self, points: torch.Tensor) -> torch.Tensor | None:
+        if hasattr(self.parent, "smooth_normals_one"):
+            return self.parent.smooth_normals_one(self.index, points)
+        return None
 
     def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         if hasattr(self.parent, "march_one"):

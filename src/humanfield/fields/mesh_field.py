@@ -11,7 +11,7 @@ import torch
 
 from humanfield.fields._warp import build_mesh, cast_rays, closest_faces, uncertain_faces, unsigned_distances
 from humanfield.fields.base import Field, FieldSample
-from humanfield.geometry.triangles import closest_point_on_triangles
+from humanfield.geometry.triangles import closest_point_on_triangles, vertex_normals
 
 SignMode = Literal["hybrid", "winding", "normal"]
 
@@ -186,6 +186,20 @@ class MeshField(Field):
             return [run(s) for s in range(0, max(n, 1), self.chunk)]
         with concurrent.futures.ThreadPoolExecutor(_threads()) as pool:
             return list(pool.map(run, range(0, n, self.chunk)))
+
+    def smooth_normals_one(self, b: int, points: torch.Tensor) -> torch.Tensor:
+        """(1, N, 3) vertex normals interpolated at the closest points of (1, N, 3) points
+        (Phong shading normals for pictures; not the field's gradient). No gradient."""
+        with torch.no_grad():
+            face, uv, _ = self._locate(b, points[0].detach(), outside=True)
+            vn = vertex_normals(self.vertices[b].detach().to(points.dtype), self.faces)
+            u, v = uv[:, 0].to(points.dtype), uv[:, 1].to(points.dtype)
+            tri = vn[self.faces[face]]
+            n = u[:, None] * tri[:, 0] + v[:, None] * tri[:, 1] + (1 - u - v)[:, None] * tri[:, 2]
+        return torch.nn.functional.normalize(n, dim=-1)[None]
+
+    def smooth_normals(self, points: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.smooth_normals_one(b, points[b : b + 1]) for b in range(self.batch_size)])
 
     def march_one(self, b: int, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         """Unsigned distance (1, N), at most ``cap``, of field ``b`` at (1, N, 3) points."""

@@ -30,8 +30,9 @@ _VIRIDIS = np.array(
 )
 
 
-def _camera_normals(res: RenderResult, view: int) -> np.ndarray:
-    n = res.normals[view].double() @ res.camera.R[view].double().T
+def _camera_normals(res: RenderResult, view: int, smooth: bool = True) -> np.ndarray:
+    src = res.shading_normals if smooth and res.shading_normals is not None else res.normals
+    n = src[view].double() @ res.camera.R[view].double().T
     return n.numpy()
 
 
@@ -72,8 +73,9 @@ def shaded_picture(
 
 
 def normal_picture(res: RenderResult, view: int = 0, background: Colour | None = WHITE) -> np.ndarray:
-    """Normal map: camera-space normal (x right, y up, z towards the viewer) as RGB = 255 (n + 1) / 2."""
-    n = _camera_normals(res, view) * np.array([1.0, -1.0, -1.0])
+    """Normal map of the field's gradient: camera-space normal (x right, y up, z towards the
+    viewer) as RGB = 255 (n + 1) / 2."""
+    n = _camera_normals(res, view, smooth=False) * np.array([1.0, -1.0, -1.0])
     return _compose(127.5 * (n + 1.0), res.hit[view].numpy(), background)
 
 

@@ -27,6 +27,8 @@ class RenderResult:
         semantics: (C, H, W, 3) semantics code at the hit (zero where missed), or None.
         part: (C, H, W) long part label, -1 where missed, or None.
         stats: seconds, method, rays traced, field queries, steps.
+        shading_normals: (C, H, W, 3) smoother normals for pictures where the field offers them
+            (:meth:`Field.smooth_normals`, e.g. a mesh's interpolated vertex normals), or None.
     All tensors are detached (use :func:`soft_silhouette` for gradients).
     """
 
@@ -38,6 +40,7 @@ class RenderResult:
     semantics: torch.Tensor | None
     part: torch.Tensor | None
     stats: dict
+    shading_normals: torch.Tensor | None = None
 
 
 def pair_views(field: Field, camera: Camera) -> list[tuple[int, int]]:
@@ -186,7 +189,7 @@ def render(
         cam.cy[[c for _, c in views]], cam.R[[c for _, c in views]], cam.t[[c for _, c in views]], w, h,
     )
     stats["seconds"] = time.perf_counter() - t0
-    res = RenderResult(cams, *(stack(i) for i in range(6)), stats)
+    res = RenderResult(cams, *(stack(i) for i in range(6)), stats, stack(6))
     shape = (len(views), h, w)
     res.hit, res.depth = res.hit.reshape(shape), res.depth.reshape(shape)
     res.points, res.normals = res.points.reshape(*shape, 3), res.normals.reshape(*shape, 3)
@@ -194,6 +197,8 @@ def render(
         res.semantics = res.semantics.reshape(*shape, 3)
     if res.part is not None:
         res.part = res.part.reshape(shape)
+    if res.shading_normals is not None:
+        res.shading_normals = res.shading_normals.reshape(*shape, 3)
     return res
 
 
@@ -213,8 +218,16 @@ def _shade(fb: Field, cam: Camera, o, d, idx, ti, with_semantics: bool, normal_o
     normals = torch.zeros(n, 3, dtype=o.dtype)
     sem = torch.zeros(n, 3, dtype=o.dtype) if with_semantics else None
     part = torch.full((n,), -1, dtype=torch.long) if with_semantics else None
+    shading = None
     if rays.numel():
         normals[rays] = field_normals(fb, p - normal_offset * d[rays])
+        smooth = fb.smooth_normals(p[None])
+        if smooth is not None:
+            shading = normals.clone()
+            shading[rays] = smooth[0].to(o.dtype)
+            # Face the viewer (a hole may show a mesh's inside).
+            flip = (shading[rays] * d[rays]).sum(-1) > 0
+            shading[rays[flip]] *= -1
         if with_semantics:
             with torch.no_grad():
                 s = fb.query_outside(p[None], with_semantics=True)
@@ -226,7 +239,7 @@ def _shade(fb: Field, cam: Camera, o, d, idx, ti, with_semantics: bool, normal_o
                 part[rays] = s.part[0].detach()
             else:
                 part = None
-    return hit, depth, points, normals, sem, part
+    return hit, depth, points, normals, sem, part, shading
 
 
 def field_normals(field: Field, points: torch.Tensor) -> torch.Tensor:
