@@ -188,3 +188,34 @@ def _gamma(alpha: float, n: int, g: torch.Generator) -> torch.Tensor:
         u = torch.rand(n, generator=g, dtype=torch.float64)
         out = out * u ** (1.0 / alpha)
     return out
+
+
+def pose_limits(model) -> tuple[list[int], torch.Tensor, torch.Tensor]:
+    """The joints the sampler poses and their plausible ranges, for pose priors in fitting.
+
+    Returns (joint indices into ``body_pose``, lo (K, 3), hi (K, 3)): box limits per rotation-
+    vector component. Hinges (elbows, knees) get their flexion range along the hinge axis and
+    +-0.15 rad off it, expressed as a box in a rotated frame; see :class:`humanfield.body.priors.PosePrior`.
+    """
+    joints = model.joint_names
+    idx, lo, hi = [], [], []
+    for left, limits in _BALL_LIMITS.items():
+        for bone in dict.fromkeys((left, _mirror(left))):
+            sign = (1.0, -1.0, -1.0) if bone != left else (1.0, 1.0, 1.0)
+            box = [(l, h) if sg > 0 else (-h, -l) for (l, h), sg in zip(limits, sign)]
+            idx.append(joints.index(bone))
+            lo.append([b[0] for b in box])
+            hi.append([b[1] for b in box])
+    return idx, torch.tensor(lo), torch.tensor(hi)
+
+
+def hinge_limits(model) -> list[tuple[int, torch.Tensor, float, float]]:
+    """(joint index, unit hinge axis (3,), min angle, max angle) of each elbow and knee."""
+    joints = model.joint_names
+    axes = hinge_axes(["root"] + joints, model.rest_joints.double())
+    out = []
+    for left, (_, _, _, max_flex) in _HINGES.items():
+        for bone in (left, _mirror(left)):
+            axis, rest_angle = axes[bone]
+            out.append((joints.index(bone), axis.float(), -rest_angle, max_flex - rest_angle))
+    return out

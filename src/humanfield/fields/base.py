@@ -59,6 +59,19 @@ class Field(abc.ABC):
             raise ValueError(f"points batch {points.shape[0]} does not match field batch {self.batch_size}")
         return self.query(points, with_semantics=with_semantics)
 
+    def sdf_and_normal(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """sdf (B, N) and unit outward normals (B, N, 3) at points near the surface, both
+        differentiable w.r.t. the field's parameters (for normal-alignment losses).
+
+        Default: the normalised autograd gradient, built with ``create_graph``. Mesh fields
+        return the closest triangle's normal instead, which equals the gradient wherever the
+        closest point is inside a triangle and stays well conditioned at edges."""
+        with torch.enable_grad():
+            p = points if points.requires_grad else points.detach().clone().requires_grad_(True)
+            sdf = self(p, with_semantics=False).sdf
+            (g,) = torch.autograd.grad(sdf.sum(), p, create_graph=True)
+        return sdf, torch.nn.functional.normalize(g, dim=-1)
+
     def query_outside(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
         """:meth:`query` for (B, N, 3) points known to lie outside the surface or on it (ray
         hits, sphere-tracing positions of exact fields): fields may skip the sign there and

@@ -117,8 +117,10 @@ class MeshField(Field):
         n = points.shape[0]
         mesh = self._meshes[b]
         mode = "normal" if outside else self.sign
-        if mode == "hybrid" and n < 4096 and b not in self._uncertain:
-            mode = "winding"  # a few points: not worth classifying the faces
+        if mode == "hybrid" and n < 4 * self.faces.shape[0] and b not in self._uncertain:
+            # Classifying the faces costs ~2F winding queries and saves ~2/3 of one per point:
+            # not worth it for fewer than ~4F points (e.g. the queries of one fitting step).
+            mode = "winding"
         flags = None
         if mode == "hybrid":
             if b not in self._uncertain:
@@ -156,6 +158,7 @@ class MeshField(Field):
             face, uv, sign = self._locate(b, p, outside)
         if (face < 0).any():
             raise RuntimeError("BVH query found no closest triangle (empty mesh?)")
+        self._last_face = face
         verts = self.vertices[b].to(dtype)
         tri_idx = self.faces[face]  # (N, 3)
         a, bb, c = verts[tri_idx[:, 0]], verts[tri_idx[:, 1]], verts[tri_idx[:, 2]]
@@ -223,6 +226,20 @@ class MeshField(Field):
 
     def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.ray_cast_one(b, origins[b : b + 1], dirs[b : b + 1], t_max[b : b + 1]) for b in range(self.batch_size)])
+
+    def sdf_and_normal(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """sdf (B, N) and the closest triangle's outward normal (B, N, 3), differentiable in the
+        vertices (and the sdf in the points)."""
+        sdfs, normals = [], []
+        for b in range(self.batch_size):
+            p = points[b]
+            sdfs.append(self._query_single(b, p, False).sdf)
+            face = self._last_face
+            verts = self.vertices[b].to(p.dtype)
+            tri = verts[self.faces[face]]
+            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            normals.append(torch.nn.functional.normalize(n, dim=-1))
+        return torch.stack(sdfs), torch.stack(normals)
 
     def query_outside(self, points: torch.Tensor, with_semantics: bool = True) -> FieldSample:
         return self.query(points, with_semantics, outside=True)

@@ -1,0 +1,1 @@
+"""Synthetic data with known truth (scans, point clouds) for tests and benchmarks."""

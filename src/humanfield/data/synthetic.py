@@ -1,0 +1,197 @@
+"""Synthetic scans with known truth, for tests and benchmarks.
+
+A random plausible body (the sampler) is turned into a field, optionally dressed (garments as
+per-part offsets of the body field, hair as an offset over the top and back of the head) or
+given a limb difference (a forearm or lower leg cut by a plane and capped), re-meshed by octree
+marching cubes (so the vertex order says nothing about the body model's), noised along the
+normals, given holes, and placed in a random frame: units (m, cm or mm), up axis (Z or Y),
+facing direction and offset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import torch
+
+from humanfield.body import BodyParams, sample_bodies
+from humanfield.body.parts import PART_NAMES
+from humanfield.fields import MeshField
+from humanfield.fields.base import Field, FieldSample
+from humanfield.fields.combinators import CutField, OffsetField
+from humanfield.geometry.mesh import Mesh
+from humanfield.geometry.transform import Similarity, rotation_about
+
+Kind = Literal["naked", "dressed", "limb"]
+
+P = {name: i for i, name in enumerate(PART_NAMES)}
+
+# Garments: part -> thickness (metres). Each outfit is a union of these.
+SHIRT = {"torso": 0.012, "neck": 0.004, "upperarm_l": 0.012, "upperarm_r": 0.012, "pelvis": 0.012}
+TROUSERS = {"pelvis": 0.015, "upperleg_l": 0.015, "upperleg_r": 0.015, "lowerleg_l": 0.012, "lowerleg_r": 0.012}
+DRESS = {"torso": 0.012, "pelvis": 0.05, "upperleg_l": 0.06, "upperleg_r": 0.06}
+OUTFITS = {"shirt+trousers": (SHIRT, TROUSERS), "dress": (DRESS,), "shirt+trousers+hair": (SHIRT, TROUSERS)}
+HAIR = 0.025
+
+
+@dataclasses.dataclass
+class SyntheticScan:
+    """A scan with its truth.
+
+    Attributes:
+        mesh: the scan (scan frame: ``to_scan`` applied, e.g. millimetres and Y up).
+        params: the true body parameters (body world).
+        vertices: (V, 3) true body vertices, body world, metres.
+        joints: (J + 1, 3) true joints, body world.
+        to_scan: body world -> scan frame.
+        kind: naked, dressed or limb; outfit: the garments (dressed) or the removed limb (limb).
+        max_offset: the largest garment thickness (metres; 0 when naked).
+        field: the field the scan was extracted from (body world; dressed or cut).
+    """
+
+    mesh: Mesh
+    params: BodyParams
+    vertices: torch.Tensor
+    joints: torch.Tensor
+    to_scan: Similarity
+    kind: str
+    outfit: str
+    max_offset: float
+    field: Field
+
+
+def garment_offset(outfit: str, semantics_hair: bool):
+    """An offset function (FieldSample -> (B, N) metres) for an outfit name."""
+    table = torch.zeros(len(PART_NAMES), dtype=torch.float64)
+    for garment in OUTFITS[outfit]:
+        for part, thick in garment.items():
+            table[P[part]] = max(float(table[P[part]]), thick)
+
+    def offset(s: FieldSample) -> torch.Tensor:
+        off = table.to(s.sdf)[s.part]
+        if semantics_hair:
+            # Hair over the top and the back of the head (semantics: z up, y towards the back).
+            c = s.semantics
+            on_head = (s.part == P["head"]) & (c[..., 2] > 0.93) & ((c[..., 1] > 0.45) | (c[..., 2] > 0.97))
+            off = torch.where(on_head, torch.full_like(off, HAIR), off)
+        return off
+
+    return offset
+
+
+def make_scan(
+    model,
+    seed: int = 0,
+    kind: Kind = "naked",
+    resolution: int = 160,
+    noise: float = 0.001,
+    holes: int = 0,
+    frame: Literal["random", "body"] = "random",
+    adult_fraction: float = 0.75,
+    pose_scale: float = 0.6,
+) -> SyntheticScan:
+    """A synthetic scan of a random body (seeded; same seed, same scan).
+
+    Args:
+        kind: "naked", "dressed" (a random outfit) or "limb" (a forearm or lower leg cut off).
+        resolution: marching-cubes cells across the body's box (128-256 as in the issue).
+        noise: standard deviation (metres) of vertex noise along the normals.
+        holes: number of holes (faces removed within 3-6 cm of random surface points).
+        frame: "random" puts the scan in random units, up axis, yaw and offset; "body" keeps
+            the body world (metres, Z up).
+        pose_scale: the sampler's joint ranges are scaled by this (0.6: the poses people
+            are scanned in; 1.0: the sampler's full ranges, with crossed and raised legs).
+    """
+    from humanfield.body.sampler import SamplerConfig
+    from humanfield.extract import extract_mesh
+    from humanfield.geometry import vertex_normals
+
+    g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
+    params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(adult_fraction=adult_fraction, pose_scale=pose_scale))
+    with torch.no_grad():
+        out = model(params)
+    body = MeshField.from_body(out)
+    field: Field = body
+    outfit, max_offset = "", 0.0
+    if kind == "dressed":
+        names = list(OUTFITS)
+        outfit = names[int(torch.randint(len(names), (1,), generator=g))]
+        hair = outfit.endswith("hair")
+        max_offset = max(max(t.values()) for t in OUTFITS[outfit]) if not hair else max(HAIR, max(max(t.values()) for t in OUTFITS[outfit]))
+        field = OffsetField(body, garment_offset(outfit, hair), max_offset)
+    elif kind == "limb":
+        arm = bool(torch.rand(1, generator=g) < 0.5)
+        side = "L" if torch.rand(1, generator=g) < 0.5 else "R"
+        names = ["root"] + model.joint_names
+        if arm:
+            a, b, parts, outfit = f"lowerarm01.{side}", f"wrist.{side}", ("lowerarm", "hand"), f"forearm_{side.lower()}"
+        else:
+            a, b, parts, outfit = f"lowerleg01.{side}", f"foot.{side}", ("lowerleg", "foot"), f"lowerleg_{side.lower()}"
+        ja, jb = out.joints[0, names.index(a)], out.joints[0, names.index(b)]
+        frac = 0.35 + 0.3 * float(torch.rand(1, generator=g))
+        point = ja + frac * (jb - ja)
+        labels = [P[f"{p}_{side.lower()}"] for p in parts]
+        field = CutField(body, point.double(), (jb - ja).double(), labels)
+    elif kind != "naked":
+        raise ValueError(f"kind must be naked, dressed or limb, got {kind!r}")
+
+    mesh = extract_mesh(field, resolution, method="octree", with_semantics=False).mesh
+    v, f = mesh.vertices.double(), mesh.faces
+    if noise > 0:
+        n = vertex_normals(v, f)
+        v = v + n * noise * torch.randn(v.shape[0], 1, generator=g, dtype=torch.float64)
+    for _ in range(holes):
+        centre = v[int(torch.randint(v.shape[0], (1,), generator=g))]
+        radius = 0.03 + 0.03 * float(torch.rand(1, generator=g))
+        far = ((v[f].mean(1) - centre).norm(dim=-1) > radius)
+        f = f[far]
+    used = torch.unique(f)
+    remap = torch.full((v.shape[0],), -1, dtype=torch.long)
+    remap[used] = torch.arange(used.numel())
+    v, f = v[used], remap[f]
+
+    if frame == "random":
+        units = [1.0, 100.0, 1000.0][int(torch.randint(3, (1,), generator=g))]
+        yaw = 2 * math.pi * float(torch.rand(1, generator=g))
+        R = rotation_about((0, 0, 1), yaw)
+        if torch.rand(1, generator=g) < 0.5:  # Y-up convention (x, y, z) -> (x, z, -y)
+            R = torch.tensor([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]], dtype=torch.float64) @ R
+        t = (torch.rand(3, generator=g, dtype=torch.float64) - 0.5) * 2.0 * units
+        to_scan = Similarity(units, R, t)
+    else:
+        to_scan = Similarity.identity()
+    return SyntheticScan(
+        mesh=Mesh(to_scan.apply(v), f),
+        params=params,
+        vertices=out.vertices[0].double(),
+        joints=out.joints[0].double(),
+        to_scan=to_scan,
+        kind=kind,
+        outfit=outfit,
+        max_offset=max_offset,
+        field=field,
+    )
+
+
+def partial_view(scan: SyntheticScan, yaw_deg: float = 0.0, size: int = 160, noise: float = 0.002, outliers: float = 0.01, seed: int = 0) -> torch.Tensor:
+    """A single-view depth point cloud (M, 3) of the scan's field, in the scan's frame: the
+    visible surface from a camera at ``yaw_deg`` (body world), depth noise along the rays and a
+    fraction of ``outliers`` spread over the box."""
+    from humanfield.render import render
+    from humanfield.render.views import view_cameras
+
+    g = torch.Generator().manual_seed(seed)
+    fld = MeshField(scan.to_scan.inverse().apply(scan.mesh.vertices), scan.mesh.faces)
+    cam = view_cameras(fld, yaw_deg, width=size, fov=35.0)
+    res = render(fld, cam, with_semantics=False)
+    pts = res.points[0][res.hit[0]].double()
+    o = cam.center[0].double()
+    d = torch.nn.functional.normalize(pts - o, dim=-1)
+    pts = pts + d * noise * torch.randn(pts.shape[0], 1, generator=g, dtype=torch.float64)
+    k = int(outliers * pts.shape[0])
+    if k:
+        lo, hi = fld.bounds[0].double()
+        pts = torch.cat([pts, lo + (hi - lo) * torch.rand(k, 3, generator=g, dtype=torch.float64)])
+    return scan.to_scan.apply(pts)
