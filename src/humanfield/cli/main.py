@@ -225,6 +225,166 @@ def _load_camera(path: str):
     return Camera.from_dict(data)
 
 
+@contextlib.contextmanager
+def _output_dir(path: str):
+    """A temporary directory next to ``path`` whose files move into ``path`` only on success."""
+    import pathlib
+    import shutil
+    import tempfile
+
+    out = pathlib.Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield tmp
+        out.mkdir(exist_ok=True)
+        for f in tmp.iterdir():
+            f.replace(out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _preview(fit, data_field, points=None, size: int = 384):
+    """Front views side by side: the data (scan, or the cloud's points as dots), the fitted
+    body, and the dressed surface when there is one."""
+    import numpy as np
+    import torch
+
+    from humanfield.fields import MeshField
+    from humanfield.render import render
+    from humanfield.render.images import shaded_picture, strip
+    from humanfield.render.views import view_cameras
+
+    body = MeshField(fit.fit.vertices, fit.fit.faces)
+    cam = view_cameras(body, 0.0, width=size, margin=0.12)
+    panels = []
+    if data_field is not None:
+        panels.append(shaded_picture(render(data_field, cam, with_semantics=False), colour=(199, 180, 160)))
+    if points is not None:
+        img = np.full((size, size, 3), 255, np.uint8)
+        uv, z = cam.project(points[None].float())
+        px = uv[0].round().long()
+        ok = (z[0] > 0) & (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
+        img[px[ok, 1].numpy(), px[ok, 0].numpy()] = (150, 90, 60)
+        panels.append(img)
+    panels.append(shaded_picture(render(body, cam, with_semantics=False)))
+    if fit.dressed is not None:
+        dressed = MeshField(fit.dressed.vertices.float(), fit.dressed.faces)
+        panels.append(shaded_picture(render(dressed, cam, with_semantics=False), colour=(170, 190, 170)))
+    return strip(panels, gap=8)
+
+
+def cmd_fit(args: argparse.Namespace) -> None:
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualTrainConfig
+    from humanfield.fit import FitConfig
+    from humanfield.fit.pipeline import fit_observation
+    from humanfield.geometry.mesh import Mesh
+    from humanfield.io import body_mesh, save_image, save_json, save_mesh
+    from humanfield.observe import load_observation
+
+    points_mode = args.command == "fit-points"
+    obs = load_observation(args.input, as_points=points_mode)
+    if not points_mode and obs.mesh is None:
+        raise UserError(f"{args.input}: has no triangles; use `humanfield fit-points` for point clouds")
+    model = load_body_model()
+    config = FitConfig(
+        partial=points_mode and not args.complete,
+        robust_scale=0.03 if points_mode else None,
+        units=args.units,
+        up=args.up,
+        clothing=args.dressed,
+        iters_pose=int(150 * args.effort),
+        iters_full=int(100 * args.effort),
+        seed=args.seed,
+    )
+    rconf = ResidualTrainConfig(steps=int(1500 * args.effort), seed=args.seed)
+    with _progress() as progress:
+        fit = fit_observation(model, obs, config, residual=not args.no_residual, residual_config=rconf, resolution=args.resolution, progress=progress)
+    to_data = fit.fit.to_body.inverse()
+    with torch.no_grad():
+        out = model(fit.fit.params)
+    with _output_dir(args.out) as tmp:
+        fit.fit.params.save_json(tmp / "params.json", joint_names=model.joint_names, shape_names=model.shape_names)
+        bm = body_mesh(out, 0)
+        bm.vertices = to_data.apply(bm.vertices.double()).float()
+        save_mesh(bm, tmp / "body.ply")
+        if fit.dressed is not None:
+            save_mesh(Mesh(to_data.apply(fit.dressed.vertices.double()).float(), fit.dressed.faces), tmp / "dressed.ply")
+            fit.mlp.save(tmp / "residual.safetensors")
+        frame = fit.fit.to_body
+        data_field = MeshField(frame.apply(obs.mesh.vertices.double()).float(), obs.mesh.faces) if obs.mesh is not None else None
+        pts = None if obs.mesh is not None else frame.apply(obs.points.double())
+        save_image(_preview(fit, data_field, pts), tmp / "preview.png")
+        report = dict(fit.report)
+        report["input"] = str(args.input)
+        report["kind"] = "points" if points_mode else "scan"
+        report["units_note"] = "metrics in metres in the body world; body.ply and dressed.ply in the input's frame and units"
+        save_json(report, tmp / "report.json")
+    s = fit.report["seconds"]["total"]
+    m = fit.report["body_vs_data"]
+    extra = f", dressed P2S {1000 * fit.report['dressed_vs_data']['p2s_m']:.1f} mm" if fit.dressed is not None else ""
+    print(f"wrote {args.out}/: body P2S {1000 * m['p2s_m']:.1f} mm{extra}; frame {fit.report['frame']}; {s:.0f} s")
+
+
+def cmd_repose(args: argparse.Namespace) -> None:
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.extract import extract_mesh
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField, ResidualMLP
+    from humanfield.geometry.mesh import Mesh
+    from humanfield.geometry.transform import Similarity
+    from humanfield.io import save_mesh
+
+    d = pathlib.Path(args.dir)
+    for name in ("params.json", "residual.safetensors", "report.json"):
+        if not (d / name).is_file():
+            raise UserError(f"{d}: no {name} (make the directory with fit-scan or fit-points)")
+    if not args.params and not args.shape:
+        raise UserError("give --params NEW.json (a new pose and shape) or --shape (new phenotypes)")
+    base = BodyParams.load_json(d / "params.json")
+    model = load_body_model(base.model)
+    if args.params:
+        new = BodyParams.load_json(args.params)
+        model.check_params(new)
+        new = new[0] if new.batch_size > 1 else new
+    else:
+        new = base
+    if args.shape:
+        shape = new.shape.clone()
+        text = pathlib.Path(args.shape).read_text() if pathlib.Path(args.shape).is_file() else args.shape
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise UserError(f"--shape: not JSON ({exc}); e.g. '{{\"weight\": 0.8}}'") from None
+        if "shape" in values and isinstance(values["shape"], dict):
+            values = values["shape"]
+        for k, v in values.items():
+            if k not in model.shape_names:
+                raise UserError(f"--shape: unknown phenotype {k!r} (known: {', '.join(model.shape_names)})")
+            shape[0, model.shape_names.index(k)] = float(v)
+        new = BodyParams(new.global_orient, new.body_pose, new.transl, shape, new.model)
+    mlp = ResidualMLP.load(d / "residual.safetensors")
+    with torch.no_grad():
+        out = model(new)
+    field = ResidualField(MeshField.from_body(out), mlp)
+    with _progress() as progress:
+        mesh = extract_mesh(field, args.resolution, progress=progress).mesh
+    if args.frame == "data":
+        to_data = Similarity.from_dict(json.loads((d / "report.json").read_text())["to_body"]).inverse()
+        mesh = Mesh(to_data.apply(mesh.vertices.double()).float(), mesh.faces, colors=mesh.colors)
+    save_mesh(mesh, args.out)
+    print(f"wrote {args.out}: {mesh.num_vertices} vertices ({'new pose and shape' if args.params else 'new shape'}, {args.frame} frame)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -274,6 +434,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=float, default=0.6, help="opacity of the render in --overlay")
     p.add_argument("--report", help="JSON file with seconds and the camera (K, R, t, width, height; pixel = K (R x + t))")
     p.set_defaults(func=cmd_render)
+
+    for name, what in (("fit-scan", "a scan (triangle mesh: PLY, OBJ, STL, OFF, GLB)"), ("fit-points", "a point cloud (PLY, XYZ/TXT, NPY, NPZ)")):
+        p = sub.add_parser(name, help=f"fit the body to {what} in any frame and units, plus a dressed residual surface")
+        p.add_argument("input", help=what)
+        p.add_argument("--out", required=True, help="directory for params.json, body.ply, dressed.ply, residual.safetensors, report.json, preview.png")
+        p.add_argument("--units", choices=["m", "cm", "mm"], help="the input's units (default: guessed from its size)")
+        p.add_argument("--up", help="the input's up axis: x, y, z, -x, -y or -z (default: tried)")
+        p.add_argument("--dressed", action="store_true", help="the person wears clothes: keep the body inside them")
+        p.add_argument("--no-residual", action="store_true", help="fit the body only (no dressed surface)")
+        p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution of dressed.ply")
+        p.add_argument("--effort", type=float, default=1.0, help="scale the optimisation steps (0.3 quick, 2 thorough)")
+        p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
+        if name == "fit-points":
+            p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
+        p.set_defaults(func=cmd_fit, complete=False)
+
+    p = sub.add_parser("repose", help="repose or reshape a dressed fit (a fit-scan / fit-points directory)")
+    p.add_argument("dir", help="directory written by fit-scan or fit-points")
+    p.add_argument("--params", help="new body parameters JSON (pose and shape)")
+    p.add_argument("--shape", help='new phenotypes, JSON or a JSON file, e.g. \'{"weight": 0.8}\' (pose kept)')
+    p.add_argument("--out", required=True, help="mesh file to write (.ply, .obj, .glb)")
+    p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution")
+    p.add_argument("--frame", choices=["data", "body"], default="data", help="write in the input's frame and units (data) or the body world (metres, Z up)")
+    p.set_defaults(func=cmd_repose)
     return parser
 
 

@@ -20,22 +20,34 @@ def robust(x: torch.Tensor, scale: float | None) -> torch.Tensor:
 
 
 def surface_terms(
-    field: Field, points: torch.Tensor, normals: torch.Tensor | None, robust_scale: float | None = None
+    field: Field,
+    points: torch.Tensor,
+    normals: torch.Tensor | None,
+    robust_scale: float | None = None,
+    outside_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """imGHUM eq. 2-3: (mean rho(S(v_i)), mean ||grad S(v_i) - n_i||) over (N, 3) data points.
 
     The field's normal comes from :meth:`Field.sdf_and_normal` (differentiable; for meshes the
     closest triangle's normal, which is the gradient away from edges). The normal term is 0
     when ``normals`` is None. Points farther than 3 robust scales count with weight 0 in it
-    (they are probably outliers).
+    (they are probably outliers). ``outside_weight`` < 1 discounts data points outside the body
+    (S > 0): clothing may lie off the skin, the skin may not lie outside the clothing.
     """
     p = points.detach()
+
+    def weighted(s: torch.Tensor) -> torch.Tensor:
+        r = robust(s, robust_scale)
+        if outside_weight != 1.0:
+            r = torch.where(s.detach() > 0, outside_weight * r, r)
+        return r.mean()
+
     if normals is None:
         s = field(p[None], with_semantics=False).sdf[0]
-        return robust(s, robust_scale).mean(), s.new_zeros(())
+        return weighted(s), s.new_zeros(())
     s, g = field.sdf_and_normal(p[None])
     s, g = s[0], g[0]
-    dist = robust(s, robust_scale).mean()
+    dist = weighted(s)
     err = (g - normals.to(g)).norm(dim=-1)
     if robust_scale is not None:
         w = (s.detach().abs() < 3 * robust_scale).to(err)

@@ -45,6 +45,9 @@ class FitConfig:
         units: force the data's units ("m", "cm", "mm") instead of guessing.
         up: force the data's up axis ("x", "y", "z", "-x", "-y", "-z").
         seed: for the data subsets and the sign-term offsets.
+        clothing: the data may be dressed: the body may lie inside it but not outside, so
+            data-to-body distances outside the body and body-to-data distances inside the
+            data count only ``clothing_weight``.
     """
 
     partial: bool = False
@@ -58,6 +61,8 @@ class FitConfig:
     units: str | None = None
     up: str | None = None
     seed: int = 0
+    clothing: bool = False
+    clothing_weight: float = 0.2
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
@@ -339,7 +344,8 @@ def fit_body(
         field = MeshField(v, faces)
         idx = torch.randint(pts.shape[0], (config.samples,), generator=g)
         sp, sn = pts[idx], None if nrm is None else nrm[idx]
-        dist, normal = surface_terms(field, sp, sn, config.robust_scale)
+        w_out = config.clothing_weight if config.clothing else 1.0
+        dist, normal = surface_terms(field, sp, sn, config.robust_scale, w_out)
         loss = dist / 0.01 * 0.01 + config.w_normal * normal  # metres, plus a dimensionless term
         if sn is not None and config.w_sign > 0:
             m = max(1, config.samples // 3)  # winding-number signs: the costly queries
@@ -355,7 +361,10 @@ def fit_body(
                 d = (d * nrm[j]).sum(-1)  # point-to-plane: unbiased for dense samples
             else:
                 d = d.norm(dim=-1)
-            loss = loss + robust(d, config.robust_scale).mean()
+            r = robust(d, config.robust_scale)
+            if config.clothing and nrm is not None:
+                r = torch.where(d.detach() < 0, config.clothing_weight * r, r)  # body inside the data
+            loss = loss + r.mean()
         return loss
 
     # Stages 1-2 from the best frame hypotheses; keep the best after the pose stage.
