@@ -211,9 +211,89 @@ def case_silhouette(size: int) -> dict:
     return res
 
 
+def case_fit(kind: str, count: int) -> dict:
+    """Fit synthetic scans with known truth (humanfield.data.synthetic): naked scans, dressed
+    scans (body under the clothes + residual surface), single-view partial clouds, repose."""
+    from humanfield.body import load_body_model, sample_bodies
+    from humanfield.body.sampler import SamplerConfig
+    from humanfield.data.synthetic import make_scan, partial_view
+    from humanfield.extract import extract_mesh
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+    from humanfield.fit import FitConfig, fit_body
+    from humanfield.fit.pipeline import fit_observation
+    from humanfield.geometry.mesh import Mesh
+    from humanfield.metrics import point_to_surface
+    from humanfield.observe import points_observation, scan_observation
+
+    model = load_body_model()
+    rows = []
+    for seed in range(100, 100 + count):
+        scan = make_scan(model, seed, "dressed" if kind == "dressed" else "naked")
+        t = time.perf_counter()
+        row = {"seed": seed}
+        if kind == "naked":
+            obs = scan_observation(scan.mesh)
+            fit = fit_body(model, obs, FitConfig())
+        elif kind == "partial":
+            pts, sensor = partial_view(scan, yaw_deg=float((seed * 37) % 360), seed=seed)
+            obs = points_observation(pts)
+            fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())))
+        else:
+            obs = scan_observation(scan.mesh)
+            full = fit_observation(model, obs, FitConfig(clothing=True))
+            fit = full.fit
+            row["outfit"] = scan.outfit
+            row["dressed_chamfer_l2_x1e-3"] = full.report["dressed_vs_data"]["chamfer_l2_x1e-3"]
+            row["dressed_normal_consistency"] = full.report["dressed_vs_data"]["normal_consistency"]
+            row["body_chamfer_l2_x1e-3"] = full.report["body_vs_data"]["chamfer_l2_x1e-3"]
+            row["body_normal_consistency"] = full.report["body_vs_data"]["normal_consistency"]
+            # Repose: the garment stays within its thickness of the reposed body.
+            new = sample_bodies(model, 1, seed=seed + 1000, config=SamplerConfig(pose_scale=0.6))
+            new = type(new)(new.global_orient, new.body_pose, new.transl, fit.params.shape)
+            with torch.no_grad():
+                nb = MeshField.from_body(model(new))
+            moved = extract_mesh(ResidualField(nb, full.mlp), 128).mesh
+            sd = nb(moved.vertices[None].float(), with_semantics=False).sdf[0]
+            row["repose_within_garment"] = float(((sd > -0.005) & (sd < scan.max_offset + 0.01)).double().mean())
+            # Ceiling: the scan's own agreement with the smooth surface it was made from.
+            from humanfield.fit.pipeline import surface_metrics
+
+            truth = extract_mesh(scan.field, 256, with_semantics=False).mesh
+            row["scan_vs_true_surface_normal_consistency"] = surface_metrics(Mesh(scan.to_scan.inverse().apply(scan.mesh.vertices), scan.mesh.faces), truth)["normal_consistency"]
+        row["seconds"] = time.perf_counter() - t
+        back = scan.to_scan.inverse().compose(fit.to_body.inverse())
+        v = back.apply(fit.vertices.double())
+        with torch.no_grad():
+            j = back.apply(model(fit.params).joints[0].double())
+        row["pve_mm"] = 1000 * float((v - scan.vertices).norm(dim=-1).mean())
+        row["mpjpe_mm"] = 1000 * float((j - scan.joints).norm(dim=-1).mean())
+        data = scan.to_scan.inverse().apply(obs.points.double()).float()
+        row["p2s_mm"] = 1000 * float(point_to_surface(data, v.float(), fit.faces))
+        row["frame"] = fit.report["frame"]
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    def med(k):
+        vals = sorted(r[k] for r in rows if k in r)
+        return vals[len(vals) // 2] if vals else None
+
+    def mean(k):
+        vals = [r[k] for r in rows if k in r]
+        return sum(vals) / len(vals) if vals else None
+
+    keys = [k for k in rows[0] if isinstance(rows[0][k], float)]
+    res = {"case": f"fit-{kind}-{count}", "scans": count, "seconds": mean("seconds")}
+    for k in keys:
+        res[f"mean_{k}"] = mean(k)
+        res[f"median_{k}"] = med(k)
+    res["max_pve_mm"] = max(r["pve_mm"] for r in rows)
+    res["per_scan"] = rows
+    return res
+
+
 def _sub(name: str, *args) -> dict:
     cmd = [sys.executable, __file__, "--case", name, *map(str, args)]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -232,6 +312,7 @@ def main() -> None:
             "body": lambda b: case_body(int(b)),
             "render": lambda n: case_render(int(n)),
             "silhouette": lambda n: case_silhouette(int(n)),
+            "fit": lambda k, n: case_fit(k, int(n)),
         }[name]
         print(json.dumps(fn(*rest)))
         return
@@ -256,6 +337,9 @@ def main() -> None:
     if not args.only:
         for name, arg in (("render", 512), ("silhouette", 128)):
             rows.append(_sub(name, arg))
+            print(rows[-1], flush=True)
+        for kind, n in (("naked", 20), ("partial", 5), ("dressed", 3)):
+            rows.append(_sub("fit", kind, n))
             print(rows[-1], flush=True)
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     path = pathlib.Path(args.out)

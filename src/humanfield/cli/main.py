@@ -297,6 +297,8 @@ def cmd_fit(args: argparse.Namespace) -> None:
         units=args.units,
         up=args.up,
         clothing=args.dressed,
+        viewpoint=tuple(args.viewpoint) if args.viewpoint else None,
+        retries=max(0, args.retries),
         iters_pose=int(150 * args.effort),
         iters_full=int(100 * args.effort),
         seed=args.seed,
@@ -385,6 +387,27 @@ def cmd_repose(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}: {mesh.num_vertices} vertices ({'new pose and shape' if args.params else 'new shape'}, {args.frame} frame)")
 
 
+def cmd_synthetic_scan(args: argparse.Namespace) -> None:
+    from humanfield.body import load_body_model
+    from humanfield.data.synthetic import make_scan
+    from humanfield.io import save_json, save_mesh
+
+    if not 32 <= args.resolution <= 512:
+        raise UserError("--resolution must lie in [32, 512]")
+    model = load_body_model()
+    scan = make_scan(model, args.seed, args.kind, resolution=args.resolution, noise=args.noise, holes=args.holes, frame=args.frame)
+    save_mesh(scan.mesh, args.out)
+    if args.truth:
+        truth = {
+            "params": scan.params.to_dict(joint_names=model.joint_names, shape_names=model.shape_names),
+            "to_scan": scan.to_scan.to_dict(),
+            "kind": scan.kind,
+            "outfit": scan.outfit,
+        }
+        save_json(truth, args.truth)
+    print(f"wrote {args.out}: {args.kind} {scan.outfit or ''} scan, {scan.mesh.num_vertices} vertices, units x{scan.to_scan.scale:g}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -446,9 +469,22 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution of dressed.ply")
         p.add_argument("--effort", type=float, default=1.0, help="scale the optimisation steps (0.3 quick, 2 thorough)")
         p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
+        p.add_argument("--retries", type=int, default=2, help="further frame hypotheses to try when the fit stays far from the data")
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
-        p.set_defaults(func=cmd_fit, complete=False)
+            p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"), help="sensor position in the cloud's frame (a depth camera's own frame: 0 0 0); tells front from back")
+        p.set_defaults(func=cmd_fit, complete=False, viewpoint=None)
+
+    p = sub.add_parser("synthetic-scan", help="write a synthetic scan of a random body (known truth), for trying the fitters")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--kind", default="naked", choices=["naked", "dressed", "limb"])
+    p.add_argument("--out", required=True, help="mesh file to write")
+    p.add_argument("--truth", help="JSON file for the true body parameters and the body-to-scan transform")
+    p.add_argument("--resolution", type=int, default=160, help="marching-cubes resolution")
+    p.add_argument("--noise", type=float, default=0.001, help="vertex noise along the normals (metres)")
+    p.add_argument("--holes", type=int, default=0, help="number of holes")
+    p.add_argument("--frame", default="random", choices=["random", "body"], help="random units / up axis / yaw / offset, or the body world")
+    p.set_defaults(func=cmd_synthetic_scan)
 
     p = sub.add_parser("repose", help="repose or reshape a dressed fit (a fit-scan / fit-points directory)")
     p.add_argument("dir", help="directory written by fit-scan or fit-points")

@@ -175,10 +175,12 @@ def make_scan(
     )
 
 
-def partial_view(scan: SyntheticScan, yaw_deg: float = 0.0, size: int = 160, noise: float = 0.002, outliers: float = 0.01, seed: int = 0) -> torch.Tensor:
-    """A single-view depth point cloud (M, 3) of the scan's field, in the scan's frame: the
-    visible surface from a camera at ``yaw_deg`` (body world), depth noise along the rays and a
-    fraction of ``outliers`` spread over the box."""
+def partial_view(
+    scan: SyntheticScan, yaw_deg: float = 0.0, size: int = 160, noise: float = 0.002, outliers: float = 0.01, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A single-view depth point cloud (M, 3) of the scan, in the scan's frame, and the sensor
+    position (3,) in that frame: the surface visible from a camera at ``yaw_deg`` (body
+    world), depth noise along the rays, and a fraction of ``outliers`` spread over the box."""
     from humanfield.render import render
     from humanfield.render.views import view_cameras
 
@@ -194,4 +196,4 @@ def partial_view(scan: SyntheticScan, yaw_deg: float = 0.0, size: int = 160, noi
     if k:
         lo, hi = fld.bounds[0].double()
         pts = torch.cat([pts, lo + (hi - lo) * torch.rand(k, 3, generator=g, dtype=torch.float64)])
-    return scan.to_scan.apply(pts)
+    return scan.to_scan.apply(pts), scan.to_scan.apply(o[None])[0]

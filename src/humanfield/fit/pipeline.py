@@ -112,6 +112,7 @@ def fit_observation(
     measure both against the data. Metrics are in metres in the body world."""
     from humanfield.extract import extract_mesh
 
+    progress = progress or (lambda stage, fraction: None)
     t0 = time.perf_counter()
     fit = fit_body(model, obs, config, progress)
     frame = fit.to_body

@@ -45,6 +45,12 @@ class FitConfig:
         units: force the data's units ("m", "cm", "mm") instead of guessing.
         up: force the data's up axis ("x", "y", "z", "-x", "-y", "-z").
         seed: for the data subsets and the sign-term offsets.
+        viewpoint: the sensor position in the data frame (single-view clouds; a depth
+            camera's own frame has it at the origin): normals are turned towards it, and body
+            parts facing it must be near the data (the ones facing away are never penalised).
+        retry_above, retries: when the mean data-to-body distance after the full stage
+            exceeds ``retry_above`` metres (a wrong basin), the next frame hypotheses are tried
+            (up to ``retries`` more) and the closest fit is kept.
         clothing: the data may be dressed: the body may lie inside it but not outside, so
             data-to-body distances outside the body and body-to-data distances inside the
             data count only ``clothing_weight``.
@@ -63,6 +69,9 @@ class FitConfig:
     seed: int = 0
     clothing: bool = False
     clothing_weight: float = 0.2
+    viewpoint: tuple[float, float, float] | None = None
+    retry_above: float = 0.006
+    retries: int = 2
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
@@ -189,7 +198,11 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig, template: _Te
     # Phase 1, rigid (cheap, all hypotheses); phase 2, a short pose-aware fit of the best 8.
     rigid = _rigid_scores(data, torch.stack([template.vertices[template.nearest_shape(sh)] for sh in shapes]), g)
     keep = sorted(range(len(frames)), key=lambda i: rigid[i])[:8]
-    scores, states = _quick_fits(model, [data[i] for i in keep], torch.stack([shapes[i] for i in keep]), config, g)
+    views = None
+    if config.viewpoint is not None:
+        vp = torch.tensor(config.viewpoint, dtype=torch.float64)
+        views = torch.stack([frames[i].apply(vp) for i in keep]).float()
+    scores, states = _quick_fits(model, [data[i] for i in keep], torch.stack([shapes[i] for i in keep]), config, g, views=views)
     out = sorted(zip(scores, keep, states), key=lambda x: x[0])
     return [(sc, frames[i], st, labels[i]) for sc, i, st in out]
 
@@ -213,7 +226,21 @@ def _rigid_scores(data: list[torch.Tensor], templates: torch.Tensor, g: torch.Ge
     return [float(v) for v in per.detach()]
 
 
-def _quick_fits(model, data: list[torch.Tensor], shapes: torch.Tensor, config: FitConfig, g: torch.Generator, iters: int = 30) -> tuple[list[float], list]:
+def _visible_term(v: torch.Tensor, faces: torch.Tensor, idx: torch.Tensor, view: torch.Tensor, x: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B,) mean robust distance from the body vertices ``idx`` that face the sensor ``view``
+    (B, 3) to the data x (B, N, 3): what the sensor should have seen must be in the data."""
+    from humanfield.geometry import vertex_normals
+
+    n = vertex_normals(v, faces)[:, idx]
+    vs = v[:, idx]
+    facing = ((n * (view[:, None] - vs)).sum(-1) > 0).to(vs.dtype).detach()
+    d = torch.cdist(vs, x).min(dim=2).values
+    return (facing * robust(d, scale)).sum(1) / facing.sum(1).clamp_min(1)
+
+
+def _quick_fits(
+    model, data: list[torch.Tensor], shapes: torch.Tensor, config: FitConfig, g: torch.Generator, iters: int = 30, views: torch.Tensor | None = None
+) -> tuple[list[float], list]:
     """Score frame hypotheses by a short batched fit each (orientation, translation, pose and
     shape against a robust symmetric Chamfer): rigid scores cannot tell a posed person's
     facing, a little pose freedom can. Returns the final loss of each hypothesis."""
@@ -231,11 +258,14 @@ def _quick_fits(model, data: list[torch.Tensor], shapes: torch.Tensor, config: F
     for _ in range(iters):
         opt.zero_grad()
         full = torch.zeros(b, model.num_joints, 3).index_copy(1, free, pose)
-        v = model(BodyParams(orient, full, transl, torch.sigmoid(logit))).vertices[:, vidx]
+        vall = model(BodyParams(orient, full, transl, torch.sigmoid(logit))).vertices
+        v = vall[:, vidx]
         d = torch.cdist(x, v)
         per = robust(d.min(dim=2).values, 0.05).mean(1)
         if not config.partial:
             per = per + robust(d.min(dim=1).values, 0.05).mean(1)
+        elif views is not None:
+            per = per + _visible_term(vall, model.faces, vidx, views, x, 0.05)
         loss = per + config.w_pose * prior(full)
         loss.sum().backward()
         opt.step()
@@ -300,9 +330,19 @@ def fit_body(
     def data_in(frame: Similarity):
         pts = frame.apply(obs.points.double()).float()
         nrm = frame.apply_vectors(obs.normals.double()).float() if obs.normals is not None else None
+        if nrm is not None and config.viewpoint is not None and obs.mesh is None:
+            vp = frame.apply(torch.tensor(config.viewpoint, dtype=torch.float64)).float()
+            nrm = torch.where(((nrm * (vp - pts)).sum(-1) < 0)[:, None], -nrm, nrm)
         return pts, nrm
 
+    def view_in(frame: Similarity):
+        if config.viewpoint is None:
+            return None
+        return frame.apply(torch.tensor(config.viewpoint, dtype=torch.float64)).float()[None]
+
     vert_idx = torch.randperm(faces.max().item() + 1, generator=g)[: config.chamfer_points]
+
+    view = None
 
     def chamfer_loss(p: _Params, pts: torch.Tensor, tree) -> tuple[torch.Tensor, object]:
         out = model(p.params())
@@ -315,6 +355,8 @@ def fit_body(
             vs = v[vert_idx]
             _, j = tree.query(vs.detach().numpy())
             loss = loss + robust((vs - pts[torch.from_numpy(j)]).norm(dim=-1), config.robust_scale or 0.05).mean()
+        elif view is not None:
+            loss = loss + _visible_term(out.vertices, faces, vert_idx, view, sub_d[None], config.robust_scale or 0.05)[0]
         return loss, out
 
     def run(p: _Params, stage: str, iters: int, pts, nrm, tree, label: str) -> float:
@@ -352,6 +394,9 @@ def fit_body(
             gamma = sample_gamma(m, g, dtype=sp.dtype)
             plus, minus = sign_terms(field, sp[:m], sn[:m], gamma)
             loss = loss + config.w_sign * (plus + minus)
+        if config.partial and view is not None:
+            vis = _visible_term(out.vertices, faces, vert_idx, view, sp[None], config.robust_scale or 0.05)[0]
+            loss = loss + vis
         if not config.partial:
             vs = v[vert_idx]
             _, j = tree.query(vs.detach().numpy())
@@ -367,19 +412,22 @@ def fit_body(
             loss = loss + r.mean()
         return loss
 
-    # Stages 1-2 from the best frame hypotheses; keep the best after the pose stage.
-    best = None
+    # Stages 1-2 from the best frame hypotheses; the full stage from the best of them, and
+    # from the next ones while the data stay far from the body (a wrong basin).
     t1 = time.perf_counter()
     # The best hypothesis, and the best ones whose orientation differs by more than 60 degrees
     # (another basin: typically the same person seen from behind).
-    starts = [cands[0]]
+    distinct = [cands[0]]
     for c in cands[1:]:
-        if len(starts) >= max(1, config.starts):
-            break
-        if all(_angle(c[1].R, o[1].R) > math.radians(60) for o in starts):
-            starts.append(c)
-    for k, (score, frame, state0, label) in enumerate(starts):
+        if all(_angle(c[1].R, o[1].R) > math.radians(60) for o in distinct):
+            distinct.append(c)
+    posed = []
+
+    def pose_start(k: int) -> None:
+        nonlocal view
+        score, frame, state0, label = distinct[k]
         pts, nrm = data_in(frame)
+        view = view_in(frame)
         tree = cKDTree(pts.numpy())
         p = _Params(model, prior, torch.full((model.num_shape,), 0.5))
         p.load(state0)
@@ -390,30 +438,51 @@ def fit_body(
         if on_stage:
             on_stage(f"pose {k + 1}", p.params().detach(), frame)
         report.setdefault("starts", []).append({"frame": label, "loss": loss})
-        if best is None or loss < best[0]:
-            best = (loss, p.state(), frame, label)
+        posed.append((loss, p.state(), frame, label))
+
+    for k in range(min(max(1, config.starts), len(distinct))):
+        pose_start(k)
     seconds["global_and_pose"] = time.perf_counter() - t1
-    loss, state, frame, label = best
-    p = _Params(model, prior, torch.full((model.num_shape,), 0.5))
-    p.load(state)
-    pts, nrm = data_in(frame)
-    tree = cKDTree(pts.numpy())
-    if nrm is not None and obs.mesh is None:
-        # Point-cloud normals may have any sign: orient them by the body found so far.
-        with torch.no_grad():
-            field = MeshField(model(p.params()).vertices[0], faces)
-        grad = _field_gradients(field, pts)
-        nrm = torch.where(((nrm * grad).sum(-1) < 0)[:, None], -nrm, nrm)
     t2 = time.perf_counter()
-    final = run(p, "full", config.iters_full, pts, nrm, tree, "full")
-    if on_stage:
-        on_stage("full", p.params().detach(), frame)
+    tried, results = set(), []
+    while True:
+        k = min((i for i in range(len(posed)) if i not in tried), key=lambda i: posed[i][0], default=None)
+        if k is None:
+            if len(posed) < len(distinct) and len(posed) < config.starts + config.retries:
+                pose_start(len(posed))
+                continue
+            break
+        tried.add(k)
+        loss, state, frame, label = posed[k]
+        p = _Params(model, prior, torch.full((model.num_shape,), 0.5))
+        p.load(state)
+        pts, nrm = data_in(frame)
+        view = view_in(frame)
+        tree = cKDTree(pts.numpy())
+        if nrm is not None and obs.mesh is None and config.viewpoint is None:
+            # Point-cloud normals may have any sign: orient them by the body found so far.
+            with torch.no_grad():
+                field = MeshField(model(p.params()).vertices[0], faces)
+            grad = _field_gradients(field, pts)
+            nrm = torch.where(((nrm * grad).sum(-1) < 0)[:, None], -nrm, nrm)
+        final = run(p, "full", config.iters_full, pts, nrm, tree, "full")
+        if on_stage:
+            on_stage("full", p.params().detach(), frame)
+        params = p.params().detach()
+        with torch.no_grad():
+            vertices = model(params).vertices[0]
+            sub = pts[torch.randperm(pts.shape[0], generator=g)[:5000]]
+            d = MeshField(vertices, faces).query_outside(sub[None], with_semantics=False).sdf[0]
+            fit_err = float(robust(d, config.robust_scale).mean()) if config.robust_scale else float(d.mean())
+        results.append((fit_err, params, frame, label, loss, final, vertices))
+        report.setdefault("attempts", []).append({"frame": label, "data_to_body_m": fit_err})
+        # Clothes keep dressed data ~1-2 cm off the body: a wrong basin is farther still.
+        if fit_err <= config.retry_above * (3.0 if config.clothing else 1.0):
+            break
+    fit_err, params, frame, label, loss, final, vertices = min(results, key=lambda r: r[0])
     seconds["full"] = time.perf_counter() - t2
-    params = p.params().detach()
-    with torch.no_grad():
-        vertices = model(params).vertices[0]
     seconds["total"] = time.perf_counter() - t_start
-    report.update({"frame": label, "to_body": frame.to_dict(), "loss_pose_stage": loss, "loss_full_stage": final, "seconds": seconds})
+    report.update({"frame": label, "to_body": frame.to_dict(), "loss_pose_stage": loss, "loss_full_stage": final, "data_to_body_m": fit_err, "seconds": seconds})
     return FitResult(params, frame, vertices, faces, report)
 
 

@@ -1,0 +1,203 @@
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from humanfield.body import sample_bodies
+from humanfield.body.priors import PosePrior
+from humanfield.body.sampler import SamplerConfig
+from humanfield.fields import MeshField, SphereField
+from humanfield.fields.residual import ResidualField, ResidualMLP, ResidualTrainConfig, fit_residual
+from humanfield.fit import FitConfig, fit_body, guess_units
+from humanfield.fit.objectives import sign_terms, surface_terms
+from humanfield.geometry.transform import Similarity, rotation_about
+from humanfield.observe import clean_mesh, estimate_normals, load_observation, points_observation, scan_observation
+
+
+def test_surface_and_sign_terms_against_an_analytic_sphere():
+    sphere = SphereField(torch.zeros(3, dtype=torch.float64), torch.tensor(0.5, dtype=torch.float64))
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(500, 3, generator=g, dtype=torch.float64), dim=-1)
+    on = 0.5 * n
+    dist, normal = surface_terms(sphere, on, n)
+    assert float(dist) < 1e-12 and float(normal) < 1e-6
+    # 1 cm outside with normals turned by 90 degrees: |S| = 0.01, ||grad - n|| = sqrt(2).
+    turned = torch.nn.functional.normalize(torch.linalg.cross(n, torch.randn(500, 3, generator=g, dtype=torch.float64)), dim=-1)
+    dist, normal = surface_terms(sphere, 0.51 * n, turned)
+    assert abs(float(dist) - 0.01) < 1e-9 and abs(float(normal) - math.sqrt(2)) < 1e-6
+    gamma = torch.full((500,), 0.02, dtype=torch.float64)
+    plus, minus = sign_terms(sphere, on, n, gamma, k=100.0)
+    sig = 1 / (1 + math.exp(-2.0))  # sigmoid(k * gamma)
+    assert abs(float(plus) - (sig - 1) ** 2) < 1e-9 and abs(float(minus) - (1 - sig) ** 2) < 1e-9
+    # Flipped normals (an inside-out fit) are what the sign terms punish.
+    plus_f, minus_f = sign_terms(sphere, on, -n, gamma, k=100.0)
+    assert float(plus_f) > 10 * float(plus) and float(minus_f) > 10 * float(minus)
+
+
+def test_mesh_normals_for_fitting_equal_the_gradient_inside_triangles(posed_output):
+    field = MeshField(posed_output.vertices[0].double(), posed_output.faces)
+    from humanfield.geometry import sample_surface
+
+    g = torch.Generator().manual_seed(1)
+    pts, nrm, _, _ = sample_surface(posed_output.vertices[0].double(), posed_output.faces, 300, generator=g)
+    q = (pts + 0.002 * nrm)[None]
+    sdf, normal = field.sdf_and_normal(q)
+    p = q.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(field(p, with_semantics=False).sdf.sum(), p)
+    cos = (normal[0] * grad[0]).sum(-1)
+    assert float((cos > 0.9999).double().mean()) > 0.9  # equal away from edges
+    assert torch.allclose(sdf, field(q, with_semantics=False).sdf)
+
+
+def test_pose_prior_is_zero_on_sampled_poses_and_grows_outside(body_model):
+    prior = PosePrior(body_model, rest_weight=0.0)
+    poses = sample_bodies(body_model, 16, seed=4).body_pose
+    assert float(prior(poses).max()) < 1e-8
+    bad = poses.clone()
+    j = body_model.joint_names.index("upperleg01.L")
+    bad[:, j, 0] = -3.0  # a hip flexed far past its range
+    assert (prior(bad) > 1.0).all()
+    knee = body_model.joint_names.index("lowerleg01.L")
+    twisted = poses.clone()
+    twisted[:, knee] += torch.tensor([0.0, 0.0, 0.5])  # off the hinge axis
+    assert (prior(twisted) > prior(poses) + 0.01).all()
+
+
+def test_unit_guess_and_observation_cleaning(tmp_path):
+    assert guess_units(1.7) == "m" and guess_units(170.0) == "cm" and guess_units(1700.0) == "mm"
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [np.nan, 0, 0], [2, 0, 0]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2], [0, 1, 5], [0, 4, 1], [1, 2, 0]])
+    mesh, notes = clean_mesh(v, f, "t")
+    assert mesh.faces.shape[0] == 4 and mesh.vertices.shape[0] == 4  # NaN, degenerate, duplicate gone
+    assert len(notes) == 3
+    # A plane's PCA normals are +-z.
+    g = torch.Generator().manual_seed(0)
+    pts = torch.cat([torch.rand(400, 2, generator=g, dtype=torch.float64), torch.zeros(400, 1, dtype=torch.float64)], 1)
+    assert torch.allclose(estimate_normals(pts)[:, 2].abs(), torch.ones(400, dtype=torch.float64), atol=1e-9)
+    (tmp_path / "empty.ply").write_bytes(b"")
+    (tmp_path / "junk.obj").write_text("this is not a mesh\n")
+    (tmp_path / "few.xyz").write_text("\n".join("%f %f %f" % tuple(np.random.rand(3)) for _ in range(20)))
+    (tmp_path / "nan.xyz").write_text("\n".join(["nan 0 0"] * 300))
+    for name in ("empty.ply", "junk.obj", "few.xyz", "nan.xyz"):
+        with pytest.raises(ValueError):
+            load_observation(tmp_path / name)
+    with pytest.raises(FileNotFoundError):
+        load_observation(tmp_path / "missing.ply")
+
+
+@pytest.fixture(scope="module")
+def scan(body_model):
+    from humanfield.data.synthetic import make_scan
+
+    return make_scan(body_model, 2, "naked", resolution=128)
+
+
+def test_fit_recovers_a_synthetic_scan_in_a_random_frame(body_model, scan):
+    assert scan.to_scan.scale != 1.0 or not torch.allclose(scan.to_scan.R, torch.eye(3, dtype=torch.float64))
+    obs = scan_observation(scan.mesh, samples=8000)
+    r = fit_body(body_model, obs, FitConfig(iters_pose=90, iters_full=40, retries=0))
+    back = scan.to_scan.inverse().compose(r.to_body.inverse())
+    v = back.apply(r.vertices.double())
+    pve = float((v - scan.vertices).norm(dim=-1).mean())
+    assert pve < 0.015, pve
+    # The recovered frame undoes the scan's units and rotation.
+    assert abs(r.to_body.scale * scan.to_scan.scale - 1) < 1e-9
+    est = r.to_body.R @ scan.to_scan.R  # ~ the identity up to the body's own yaw, now in the params
+    assert abs(float(est[2, 2]) - 1) < 0.05  # the up axis is found
+
+
+def test_partial_cloud_fit_with_outliers(body_model, scan):
+    from humanfield.data.synthetic import partial_view
+
+    pts, sensor = partial_view(scan, yaw_deg=30.0, size=128, outliers=0.02)
+    obs = points_observation(pts)
+    config = FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist()), iters_pose=90, iters_full=40, retries=0)
+    r = fit_body(body_model, obs, config)
+    v = scan.to_scan.inverse().compose(r.to_body.inverse()).apply(r.vertices.double())
+    pve = float((v - scan.vertices).norm(dim=-1).mean())
+    assert pve < 0.025, pve
+
+
+def test_residual_layer_learns_clothes_and_moves_with_the_body(body_model):
+    from humanfield.data.synthetic import make_scan
+    from humanfield.extract import extract_mesh
+    from humanfield.fit.pipeline import surface_metrics
+    from humanfield.geometry.mesh import Mesh
+
+    dressed = make_scan(body_model, 1, "dressed", resolution=96, noise=0.0, frame="body")
+    with torch.no_grad():
+        out = body_model(dressed.params)
+    body = MeshField.from_body(out)
+    # Untrained, the layer is the body itself.
+    probe = torch.randn(1, 2000, 3, generator=torch.Generator().manual_seed(0)) * 0.5
+    assert torch.allclose(ResidualField(body, ResidualMLP())(probe).sdf, body(probe).sdf, atol=1e-6)
+    mlp, _ = fit_residual(body, dressed.mesh.vertices.float(), dressed.mesh.faces, ResidualTrainConfig(surface_samples=60000, space_samples=15000, steps=800, batch=2048))
+    surf = extract_mesh(ResidualField(body, mlp), 96).mesh
+    m_res = surface_metrics(dressed.mesh, surf, samples=20000)
+    m_body = surface_metrics(dressed.mesh, Mesh(out.vertices[0], out.faces), samples=20000)
+    assert m_res["chamfer_l2_x1e-3"] < 0.5 * m_body["chamfer_l2_x1e-3"], (m_res, m_body)
+    # Repose: a new pose of the same body carries the garment along (it stays within the
+    # garment thickness of the new body, not where the old body was).
+    new = sample_bodies(body_model, 1, seed=9, config=SamplerConfig(pose_scale=0.6))
+    new = type(new)(new.global_orient, new.body_pose, new.transl, dressed.params.shape)
+    with torch.no_grad():
+        new_body = MeshField.from_body(body_model(new))
+    moved = extract_mesh(ResidualField(new_body, mlp), 96).mesh
+    s = new_body(moved.vertices[None].float(), with_semantics=False).sdf[0]
+    inside_band = ((s > -0.006) & (s < dressed.max_offset + 0.012)).double().mean()
+    assert float(inside_band) > 0.95, float(inside_band)
+    # Saved and loaded (safetensors), the layer gives the same field.
+    import tempfile, pathlib  # noqa: E401
+
+    with tempfile.TemporaryDirectory() as d:
+        mlp.save(pathlib.Path(d) / "r.safetensors")
+        again = ResidualMLP.load(pathlib.Path(d) / "r.safetensors")
+    assert torch.allclose(ResidualField(body, again)(probe).sdf, ResidualField(body, mlp)(probe).sdf)
+
+
+def test_similarity_round_trip():
+    t = Similarity(0.001, rotation_about((1, 2, 3), 0.7), torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    x = torch.randn(20, 3, dtype=torch.float64)
+    assert torch.allclose(t.inverse().apply(t.apply(x)), x, atol=1e-12)
+    u = Similarity(3.0, rotation_about((0, 0, 1), 1.0), torch.zeros(3, dtype=torch.float64))
+    assert torch.allclose(u.compose(t).apply(x), u.apply(t.apply(x)), atol=1e-12)
+    assert torch.allclose(Similarity.from_dict(json.loads(json.dumps(t.to_dict()))).apply(x), t.apply(x))
+
+
+def test_cli_fit_scan_then_repose(tmp_path, body_model, scan):
+    from humanfield.cli.main import main
+    from humanfield.io import load_mesh, save_mesh
+
+    save_mesh(scan.mesh, tmp_path / "scan.ply")
+    out = tmp_path / "fit"
+    assert main(["fit-scan", str(tmp_path / "scan.ply"), "--out", str(out), "--effort", "0.3", "--resolution", "64", "--retries", "0"]) == 0
+    for name in ("params.json", "body.ply", "dressed.ply", "residual.safetensors", "report.json", "preview.png"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())
+    for key in ("seconds", "body_vs_data", "dressed_vs_data", "frame", "to_body"):
+        assert key in rep
+    assert {"p2s_m", "s2p_m", "chamfer_l2_x1e-3", "normal_consistency"} <= set(rep["body_vs_data"])
+    # body.ply is in the scan's own frame and units: it overlaps the scan.
+    body = load_mesh(out / "body.ply")
+    lo, hi = scan.mesh.vertices.amin(0), scan.mesh.vertices.amax(0)
+    blo, bhi = body.vertices.double().amin(0), body.vertices.double().amax(0)
+    assert float(((bhi - blo) - (hi - lo)).abs().max()) < 0.15 * float((hi - lo).max())
+    assert float((blo - lo).abs().max()) < 0.15 * float((hi - lo).max())
+    assert main(["repose", str(out), "--shape", '{"weight": 0.9}', "--out", str(tmp_path / "heavy.ply"), "--resolution", "64"]) == 0
+    assert load_mesh(tmp_path / "heavy.ply").num_vertices > 1000
+
+
+def test_cli_fit_bad_input(tmp_path, capsys):
+    from humanfield.cli.main import main
+
+    np.savetxt(tmp_path / "few.xyz", np.random.rand(50, 3))
+    assert main(["fit-points", str(tmp_path / "few.xyz"), "--out", str(tmp_path / "a")]) == 2
+    assert not (tmp_path / "a").exists()
+    assert main(["fit-scan", str(tmp_path / "few.xyz"), "--out", str(tmp_path / "b")]) == 2
+    (tmp_path / "bad.ply").write_text("ply\nformat nonsense\n")
+    assert main(["fit-scan", str(tmp_path / "bad.ply"), "--out", str(tmp_path / "c")]) == 2
+    assert main(["repose", str(tmp_path), "--out", str(tmp_path / "d.ply")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 4 and not any((tmp_path / n).exists() for n in ("b", "c", "d.ply"))
