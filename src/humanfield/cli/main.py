@@ -408,9 +408,54 @@ def cmd_synthetic_scan(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}: {args.kind} {scan.outfit or ''} scan, {scan.mesh.num_vertices} vertices, units x{scan.to_scan.scale:g}")
 
 
+def cmd_reconstruct(args: argparse.Namespace) -> None:
+    import pathlib
+
+    from humanfield.fit.reconstruct import ReconstructConfig, reconstruct, write_outputs
+    from humanfield.observe.photo import NoPersonError, load_photo
+
+    if args.height is not None and not 0.4 <= args.height <= 2.6:
+        raise UserError(f"--height {args.height} m is not a person's height (0.4 to 2.6 m)")
+    if args.fov is not None and not 1.0 <= args.fov <= 170.0:
+        raise UserError(f"--fov {args.fov} must lie between 1 and 170 degrees")
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    photo = load_photo(args.photo)
+    config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed)
+    try:
+        with _progress() as progress:
+            rec = reconstruct(photo, config=config, progress=progress)
+    except NoPersonError as exc:
+        raise UserError(f"{args.photo}: {exc}") from None
+    with _output_dir(args.out) as tmp:
+        names = write_outputs(rec, tmp)
+    r = rec.report
+    iou = r["mask_iou_vs_detector"]
+    person = r["person"]
+    kp = r["fit"]["keypoint_error_px"]
+    extra = f", {person['people_found']} people found, fitted the {person['chosen_by']}" if person["people_found"] > 1 or args.bbox else ""
+    dressed = f", dressed {iou['dressed']:.3f}" if iou["dressed"] is not None else ""
+    print(
+        f"wrote {args.out}/ ({len(names)} files): keypoint error {kp['mean_confident']} px mean, "
+        f"mask IoU body {iou['body']:.3f}{dressed}{extra}, {r['seconds']['total']:.1f} s"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reconstruct", help="one photo to a 3D human: body fit, dressed surface, semantic map and volume")
+    p.add_argument("photo", help="photo of one person (PNG, JPEG, WebP, TIFF; any size)")
+    p.add_argument("--out", required=True, help="directory for params.json, body.ply/.glb, dressed.ply, overlay.png, views.png, "
+                   "silhouette.png, keypoints_2d.json, semantic_map.png, semantic_volume.npz, report.json")
+    p.add_argument("--fov", type=float, help="camera field of view across the longer side, degrees (default: EXIF, else 55)")
+    p.add_argument("--focal", type=float, help="focal length in pixels (overrides --fov and EXIF)")
+    p.add_argument("--height", type=float, help="the person's height in metres (a metric scale cue)")
+    p.add_argument("--bbox", type=float, nargs=4, metavar=("U0", "V0", "U1", "V1"), help="box around the person to fit (pixels), when the photo shows several")
+    p.add_argument("--no-dressed", action="store_true", help="fit the body only (no dressed surface)")
+    p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("sample", help="draw plausible random bodies and write their meshes")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bodies)")

@@ -115,7 +115,8 @@ class ResidualField(Field):
 
 @dataclasses.dataclass
 class ResidualTrainConfig:
-    """Options of :func:`fit_residual`: sample counts, steps, batch, learning rate, clamp (m)."""
+    """Options of :func:`fit_residual`: sample counts, steps, batch, learning rate, clamp (m),
+    and the MLP's width."""
 
     surface_samples: int = 120000
     space_samples: int = 30000
@@ -124,6 +125,7 @@ class ResidualTrainConfig:
     lr: float = 1e-3
     clamp: float = 0.05
     seed: int = 0
+    width: int = 256
 
 
 def fit_residual(
@@ -173,7 +175,7 @@ def train_residual(
     progress = progress or (lambda stage, f: None)
     t0 = time.perf_counter()
     g = torch.Generator().manual_seed(config.seed)
-    mlp = ResidualMLP()
+    mlp = ResidualMLP(width=config.width)
     opt = torch.optim.Adam(mlp.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr * 0.05)
     tgt = target.float().clamp(-config.clamp, config.clamp)

@@ -1,0 +1,331 @@
+"""Fit the body to one photo: 2D keypoints, metric landmarks and the person mask.
+
+The camera sits at the world origin looking along +Y (the body's front faces it at yaw 0), so
+the fitted body keeps the project's Z-up world and the camera is a plain OpenCV pinhole.
+
+Stages (Adam over batched BodyParams; SMPLify-style, imGHUM §4.3 for the silhouette):
+
+1. **Global**: orientation and translation from the torso keypoints, from several facing
+   directions at once (front, back and both sides), the depth started from the person's size.
+2. **Keypoints**: pose and shape as well, against all keypoints (confidence-weighted,
+   Geman-McClure robust, in units of the person's height in pixels), the detector's metric
+   landmarks (root-relative, in camera axes: they fix limb depth order and the metric scale),
+   the pose prior (joint limits) and a weak shape prior. The best start continues alone.
+3. **Silhouette**: the differentiable sphere-traced silhouette of the body's exact field
+   against the person mask, asymmetric (body outside the mask costs more than mask pixels the
+   body leaves uncovered: those are clothes and hair), with the keypoint terms kept.
+
+Where keypoints are missing or occluded (low confidence) the priors and the metric landmarks
+take over, so the result stays a plausible body.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+from humanfield.body import BodyParams
+from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+from humanfield.body.priors import PosePrior, shape_prior
+from humanfield.fit.objectives import robust
+from humanfield.geometry.camera import Camera
+from humanfield.observe.photo import Observation2D, Photo
+
+Progress = Callable[[str, float], None]
+
+# World -> camera rotation of the photo camera: x right = +X, y down = -Z, z forward = +Y.
+PHOTO_R = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+DEFAULT_FOV = 55.0  # degrees across the longer image side when the photo does not say
+
+_IDX = {n: i for i, n in enumerate(BLAZEPOSE33_NAMES)}
+TORSO = [_IDX[n] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")]
+_FACE = [_IDX[n] for n in BLAZEPOSE33_NAMES[1:11]]
+_HANDS = [_IDX[n] for n in BLAZEPOSE33_NAMES[17:23]]
+
+
+def landmark_weights() -> torch.Tensor:
+    """(33,) relative weights: the ten eye/ear/mouth landmarks share little information (0.2
+    each), the six hand landmarks are small and noisy (0.3), the rest count fully."""
+    w = torch.ones(len(BLAZEPOSE33_NAMES))
+    w[_FACE] = 0.2
+    w[_IDX["left_ear"]] = w[_IDX["right_ear"]] = 0.5
+    w[_HANDS] = 0.3
+    return w
+
+
+def photo_camera(photo: Photo | tuple[int, int], fov: float | None = None, focal: float | None = None) -> tuple[Camera, str]:
+    """The photo's camera and where its focal length came from ("--focal", "--fov", "exif",
+    "default 55 deg"). ``photo`` may be a Photo or (width, height). The camera is at the world
+    origin looking along +Y; principal point at the image centre.
+    """
+    if isinstance(photo, Photo):
+        w, h, exif = photo.width, photo.height, photo.focal_pixels()
+    else:
+        (w, h), exif = photo, None
+    if focal is not None:
+        if focal <= 0:
+            raise ValueError(f"--focal must be positive (pixels), got {focal}")
+        f, source = float(focal), "--focal"
+    elif fov is not None:
+        f, source = Camera.focal_from_fov(fov, max(w, h)), "--fov"
+    elif exif is not None:
+        f, source = exif, "exif"
+    else:
+        f, source = Camera.focal_from_fov(DEFAULT_FOV, max(w, h)), f"default {DEFAULT_FOV:g} deg"
+    cam = Camera(f, f, (w - 1) / 2, (h - 1) / 2, PHOTO_R.clone(), torch.zeros(3), w, h)
+    return cam, source
+
+
+@dataclasses.dataclass
+class PhotoFitConfig:
+    """Options of :func:`fit_photo`.
+
+    Attributes:
+        yaws: facing directions tried at the start (degrees; 0 faces the camera).
+        iters_global, iters_keypoints, iters_refine, iters_silhouette: Adam steps per stage
+            (keypoints: all starts together; refine: the best start alone).
+        silhouette_size: long side (pixels) of the silhouette comparison.
+        height: the person's height in metres, when known (a metric scale cue).
+        robust_scale: Geman-McClure scale of keypoint residuals, in person heights.
+        min_confidence: keypoints below it are ignored.
+        w_world: weight of the metric-landmark term (0 turns it off).
+        w_sil: weight of the silhouette term; sil_outside: extra cost of body pixels outside
+            the mask (relative to mask pixels the body leaves uncovered).
+    """
+
+    yaws: tuple[float, ...] = (0.0, 180.0, 90.0, -90.0)
+    iters_global: int = 30
+    iters_keypoints: int = 40
+    iters_refine: int = 80
+    iters_silhouette: int = 25
+    silhouette_size: int = 96
+    height: float | None = None
+    robust_scale: float = 0.05
+    min_confidence: float = 0.3
+    w_world: float = 0.5
+    w_pose: float = 0.002
+    w_shape: float = 0.0005
+    w_height: float = 20.0
+    w_sil: float = 1.0
+    sil_outside: float = 3.0
+    lr: float = 0.03
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class PhotoFit:
+    """A body fitted to a photo.
+
+    Attributes:
+        params: (batch 1) body parameters in the world (metres, Z up).
+        camera: the photo's camera (world origin, looking along +Y).
+        vertices: (V, 3) fitted body vertices; faces (F, 3).
+        report: seconds per stage, losses, the chosen start.
+    """
+
+    params: BodyParams
+    camera: Camera
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    report: dict
+
+
+class _Batch:
+    """B optimised bodies (free joints only; shape through a sigmoid)."""
+
+    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor) -> None:
+        b = len(yaws)
+        self.model = model
+        self.free = torch.tensor(prior.free)
+        self.orient = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws]).requires_grad_(True)
+        self.transl = centre.float().reshape(1, 3).repeat(b, 1).requires_grad_(True)
+        self.pose = torch.zeros(b, len(prior.free), 3, requires_grad=True)
+        self.logit = torch.zeros(b, model.num_shape, requires_grad=True)
+
+    @property
+    def size(self) -> int:
+        return self.orient.shape[0]
+
+    def params(self) -> BodyParams:
+        b = self.size
+        pose = torch.zeros(b, self.model.num_joints, 3)
+        pose = pose.index_copy(1, self.free, self.pose)
+        return BodyParams(self.orient, pose, self.transl, torch.sigmoid(self.logit), model=self.model.name)
+
+    def groups(self, stage: str, lr: float) -> list[dict]:
+        g = [{"params": [self.orient], "lr": lr}, {"params": [self.transl], "lr": lr}]
+        if stage != "global":
+            g += [{"params": [self.pose], "lr": lr}, {"params": [self.logit], "lr": 2 * lr}]
+        return g
+
+    def keep(self, i: int) -> None:
+        with torch.no_grad():
+            for name in ("orient", "transl", "pose", "logit"):
+                setattr(self, name, getattr(self, name)[i : i + 1].detach().clone().requires_grad_(True))
+
+
+def _rest_height(model, shape: torch.Tensor) -> torch.Tensor:
+    """(B,) standing height (m) of bodies with phenotypes (B, S) in the rest pose."""
+    p = model.neutral_params(shape.shape[0])
+    p = BodyParams(p.global_orient, p.body_pose, p.transl, shape, model=model.name)
+    z = model(p).vertices[..., 2]
+    return z.amax(1) - z.amin(1)
+
+
+def fit_photo(
+    model,
+    obs: Observation2D,
+    camera: Camera,
+    config: PhotoFitConfig = PhotoFitConfig(),
+    landmarks: Callable | None = None,
+    progress: Progress | None = None,
+) -> PhotoFit:
+    """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
+
+    ``landmarks(output) -> (B, 33, 3)`` gives the body's BlazePose landmarks (default: the
+    model's ``blazepose33`` keypoints; a detector-calibrated regressor compares like with like).
+    """
+    from humanfield.fields import MeshField
+    from humanfield.render.silhouette import soft_silhouette
+
+    progress = progress or (lambda stage, f: None)
+    landmarks = landmarks or (lambda out: out.keypoints["blazepose33"])
+    t0 = time.perf_counter()
+    seconds: dict[str, float] = {}
+    prior = PosePrior(model)
+    kp = torch.as_tensor(obs.keypoints, dtype=torch.float32)
+    conf = torch.as_tensor(obs.confidence, dtype=torch.float32)
+    w = landmark_weights() * conf * (conf >= config.min_confidence)
+    u0, v0, u1, v1 = obs.bbox
+    size_px = max(v1 - v0, u1 - u0, 8.0)
+    scale = config.robust_scale * size_px
+    cam = camera.to(dtype=torch.float32)
+    f = float(cam.fx[0])
+
+    world = None
+    if obs.world is not None and config.w_world > 0:
+        wl = torch.as_tensor(obs.world, dtype=torch.float32)
+        world = wl - 0.5 * (wl[_IDX["left_hip"]] + wl[_IDX["right_hip"]])
+
+    # Depth from the torso's size (shoulder-hip lengths against the mean body's, ~0.5 m), or
+    # from the box height against ~1.7 m when the torso is not seen.
+    tv = conf[TORSO] >= config.min_confidence
+    if bool(tv.all()):
+        ls, rs, lh, rh = (kp[i] for i in TORSO)
+        torso_px = 0.5 * (float((ls - lh).norm()) + float((rs - rh).norm()))
+        torso_m = 0.5 * (config.height or 1.7) / 1.7
+        depth = f * torso_m / max(torso_px, 1.0)
+        centre_px = 0.25 * (ls + rs + lh + rh)
+    else:
+        depth = f * (config.height or 1.7) / size_px
+        centre_px = torch.tensor([(u0 + u1) / 2, (v0 + v1) / 2])
+    centre = cam.unproject(centre_px.reshape(1, 1, 2), torch.tensor([[depth]]))[0, 0]
+
+    batch = _Batch(model, prior, list(config.yaws), depth, centre)
+    with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
+        lm0 = landmarks(model(batch.params()))
+        mid0 = 0.25 * sum(lm0[:, i] for i in TORSO)
+        batch.transl += centre - mid0
+    wt = torch.zeros_like(w)
+    wt[TORSO] = w[TORSO]
+
+    def loss_terms(params: BodyParams, weights: torch.Tensor, stage: str):
+        out = model(params)
+        lm = landmarks(out)
+        uv, z = cam.project(lm)
+        r = (uv - kp).norm(dim=-1)
+        e2d = (weights * robust(r, scale)).sum(-1) / weights.sum().clamp_min(1e-6) / scale
+        total = e2d
+        terms = {"keypoints_px": r.detach()}
+        if stage != "global":
+            if world is not None:
+                pc = cam.world_to_camera(lm)
+                rel = pc - 0.5 * (pc[:, _IDX["left_hip"] : _IDX["left_hip"] + 1] + pc[:, _IDX["right_hip"] : _IDX["right_hip"] + 1])
+                d3 = (rel - world).norm(dim=-1)
+                ww = landmark_weights() * conf
+                total = total + config.w_world * (ww * robust(d3, 0.1)).sum(-1) / ww.sum() / 0.1
+            total = total + config.w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
+            if config.height is not None:
+                total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
+        return total, out, terms
+
+    def run(stage: str, iters: int, weights: torch.Tensor, extra=None) -> torch.Tensor:
+        opt = torch.optim.Adam(batch.groups(stage, config.lr))
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=0.1 * config.lr)
+        per = torch.zeros(batch.size)
+        for it in range(iters):
+            opt.zero_grad()
+            params = batch.params()
+            total, out, _ = loss_terms(params, weights, stage)
+            if extra is not None:
+                total = total + extra(out)
+            total.sum().backward()
+            opt.step()
+            sched.step()
+            per = total.detach()
+            progress(stage, (it + 1) / iters)
+        return per
+
+    ta = time.perf_counter()
+    run("global", config.iters_global, wt)
+    seconds["global"] = time.perf_counter() - ta
+    ta = time.perf_counter()
+    per = run("keypoints", config.iters_keypoints, w)
+    best = int(per.argmin())
+    start_losses = [round(float(x), 5) for x in per]
+    batch.keep(best)
+    per = run("refine", config.iters_refine, w)
+    seconds["keypoints"] = time.perf_counter() - ta
+
+    ta = time.perf_counter()
+    sil_iou = None
+    if obs.mask is not None and config.iters_silhouette > 0 and config.w_sil > 0:
+        s = config.silhouette_size / max(cam.width, cam.height)
+        sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
+        small = cam.resized(sw, sh)
+        target = torch.from_numpy(_area_resize(obs.mask, sw, sh))
+        faces = model.faces
+
+        def sil_term(out):
+            field = MeshField(out.vertices[0], faces)
+            b = soft_silhouette(field, small)[0]
+            wgt = torch.where(b.detach() > target, config.sil_outside, 1.0)
+            return config.w_sil * (wgt * (b - target) ** 2).mean() / 0.05
+
+        run("silhouette", config.iters_silhouette, w, sil_term)
+    seconds["silhouette"] = time.perf_counter() - ta
+
+    params = batch.params().detach()
+    with torch.no_grad():
+        out = model(params)
+        uv, _ = cam.project(landmarks(out))
+        r = (uv[0] - kp).norm(dim=-1)
+    ok = conf >= 0.5
+    seconds["total"] = time.perf_counter() - t0
+    report = {
+        "start_yaw_deg": config.yaws[best],
+        "start_losses": start_losses,
+        "depth_init_m": round(depth, 3),
+        "keypoint_error_px": {
+            "mean_confident": round(float(r[ok].mean()), 2) if ok.any() else None,
+            "max_confident": round(float(r[ok].max()), 2) if ok.any() else None,
+            "mean_confident_over_height": round(float(r[ok].mean()) / size_px, 4) if ok.any() else None,
+            "max_confident_over_height": round(float(r[ok].max()) / size_px, 4) if ok.any() else None,
+            "per_landmark": {n: round(float(x), 2) for n, x in zip(BLAZEPOSE33_NAMES, r)},
+        },
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "silhouette_iou": sil_iou,
+    }
+    return PhotoFit(params=params, camera=camera, vertices=out.vertices[0], faces=model.faces, report=report)
+
+
+def _area_resize(mask: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) float mask -> (height, width) by area averaging (PIL box filter)."""
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(np.asarray(mask, np.float32), mode="F").resize((width, height), Image.BOX), dtype=np.float32)

@@ -1,0 +1,237 @@
+"""From one photo to a 3D human: detection, camera, body fit, dressed surface, and DeepHuman's
+dense semantic representation (semantic map and semantic volume), as one call.
+
+``reconstruct`` returns a :class:`Reconstruction` holding everything; ``write_outputs`` turns
+it into the files ``humanfield reconstruct`` writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from humanfield.fit.dressed import DressedConfig, dressed_from_mask
+from humanfield.fit.photo import PhotoFit, PhotoFitConfig, fit_photo, photo_camera
+from humanfield.geometry.camera import Camera
+from humanfield.observe.photo import Detector, Observation2D, Photo, observe_photo
+
+Progress = Callable[[str, float], None]
+RENDER_MAX = 2048  # long side of overlay / semantic map renders (silhouette.png is upsampled)
+
+
+@dataclasses.dataclass
+class ReconstructConfig:
+    """Options of :func:`reconstruct`.
+
+    Attributes:
+        fov, focal: the camera (degrees across the longer side / pixels); default EXIF or 55 deg.
+        height: the person's height in metres, if known.
+        bbox: (u0, v0, u1, v1) of the person to fit when the photo shows several.
+        dressed: fit the dressed surface (residual layer) as well.
+        dressed_resolution: marching-cubes resolution of the dressed mesh.
+        volume_shape: the semantic volume's (x, y, z) size.
+    """
+
+    fov: float | None = None
+    focal: float | None = None
+    height: float | None = None
+    bbox: Sequence[float] | None = None
+    dressed: bool = True
+    dressed_resolution: int = 128
+    volume_shape: tuple[int, int, int] = (128, 192, 128)
+    fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
+    dressed_config: DressedConfig = dataclasses.field(default_factory=DressedConfig)
+
+
+@dataclasses.dataclass
+class Reconstruction:
+    """Everything :func:`reconstruct` found (see ``write_outputs`` for the files)."""
+
+    photo: Photo
+    observation: Observation2D
+    camera: Camera
+    focal_source: str
+    fit: PhotoFit
+    output: object  # BodyOutput of the fitted body
+    body_hit: np.ndarray  # (H, W) bool: the body's silhouette at the photo's resolution
+    dressed_mlp: object | None
+    dressed_mesh: object | None
+    dressed_hit: np.ndarray | None
+    volume: object
+    report: dict
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (H, W) boolean masks (1.0 when both are empty)."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def render_camera(camera: Camera, limit: int = RENDER_MAX) -> Camera:
+    """The camera at most ``limit`` pixels on its long side (same view)."""
+    s = min(1.0, limit / max(camera.width, camera.height))
+    if s >= 1.0:
+        return camera
+    return camera.resized(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
+
+
+def _upsample_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
+    if mask.shape == (height, width):
+        return mask
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize((width, height), Image.NEAREST)) > 127
+
+
+def reconstruct(
+    photo: Photo,
+    model=None,
+    detector: Detector | None = None,
+    config: ReconstructConfig = ReconstructConfig(),
+    landmarks: Callable | None = None,
+    progress: Progress | None = None,
+) -> Reconstruction:
+    """Photo -> body (and dressed surface) with every derived product. Raises
+    :class:`~humanfield.observe.photo.NoPersonError` when nobody is found."""
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.extract import extract_octree
+    from humanfield.extract.volume import semantic_volume
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+    from humanfield.render import render
+
+    progress = progress or (lambda stage, f: None)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model = model or load_body_model()
+    seconds["load_model"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    obs = observe_photo(photo, detector, bbox=config.bbox)
+    seconds["detect"] = time.perf_counter() - t
+    camera, focal_source = photo_camera(photo, config.fov, config.focal)
+    fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
+    landmarks = landmarks or default_landmarks(model)
+    t = time.perf_counter()
+    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress)
+    seconds["fit"] = time.perf_counter() - t
+    for k, v in fit.report["seconds"].items():
+        if k != "total":
+            seconds[f"fit_{k}"] = v
+
+    with torch.no_grad():
+        output = model(fit.params)
+    body = MeshField.from_body(output)
+    rcam = render_camera(camera)
+    t = time.perf_counter()
+    res = render(body, rcam, with_semantics=False)
+    body_hit = _upsample_mask(res.hit[0].numpy(), camera.width, camera.height)
+    seconds["silhouette"] = time.perf_counter() - t
+    det_mask = obs.mask >= 0.5 if obs.mask is not None else None
+
+    mlp = dmesh = dhit = None
+    dressed_info: dict = {}
+    if config.dressed and obs.mask is not None:
+        t = time.perf_counter()
+        with torch.no_grad():
+            rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+        mlp, _, dressed_info = dressed_from_mask(
+            output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress
+        )
+        field = ResidualField(MeshField.from_body(output), mlp)
+        dmesh = extract_octree(field, config.dressed_resolution, progress=progress).mesh
+        dres = render(MeshField(dmesh.vertices.float(), dmesh.faces), rcam, with_semantics=False)
+        dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
+        seconds["dressed"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    volume = semantic_volume(output.vertices[0], output.faces, output.semantics, camera, config.volume_shape)
+    seconds["semantic_volume"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - t0
+
+    report = {
+        "photo": {"path": photo.path, "width": photo.width, "height": photo.height, "mode": photo.source_mode},
+        "camera": {**camera.to_dict(), "focal_source": focal_source},
+        "person": obs.report(),
+        "fit": {k: v for k, v in fit.report.items() if k != "seconds"},
+        "mask_iou_vs_detector": {
+            "body": mask_iou(body_hit, det_mask) if det_mask is not None else None,
+            "dressed": mask_iou(dhit, det_mask) if (dhit is not None and det_mask is not None) else None,
+        },
+        "dressed": dressed_info or None,
+        "semantic_volume": {"shape": list(config.volume_shape), "voxel_size_m": volume.voxel_size, "occupied": int(volume.occupancy.sum())},
+        "body": {"shape": dict(zip(model.shape_names, [round(float(x), 4) for x in fit.params.shape[0]]))},
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "to_body": {"scale": 1.0, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0]},
+    }
+    return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report)
+
+
+def coco17_pixels(rec: Reconstruction) -> dict:
+    """The fitted body's COCO-17 keypoints projected to the photo's pixels, by name."""
+    from humanfield.body.keypoints import COCO17_NAMES
+
+    uv, z = rec.camera.to(dtype=torch.float32).project(rec.output.keypoints["coco17"].float())
+    return {n: {"u": round(float(p[0]), 2), "v": round(float(p[1]), 2), "depth_m": round(float(d), 4)} for n, p, d in zip(COCO17_NAMES, uv[0], z[0])}
+
+
+def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
+    """Write the reconstruction's files into the directory ``out``; returns their names."""
+    import json
+
+    from humanfield.fields import MeshField
+    from humanfield.io import body_mesh, save_image, save_json, save_mesh
+    from humanfield.render import render
+    from humanfield.render.images import overlay, semantic_picture, shaded_picture, silhouette_picture, strip
+    from humanfield.render.views import view_cameras
+
+    out = pathlib.Path(out)
+    params = rec.fit.params
+    data = {"body": params.to_dict(), "camera": {**rec.camera.to_dict(), "focal_source": rec.focal_source}}
+    save_json(data, out / "params.json")
+    mesh = body_mesh(rec.output)
+    save_mesh(mesh, out / "body.ply")
+    save_mesh(mesh, out / "body.glb")
+    if rec.dressed_mesh is not None:
+        save_mesh(rec.dressed_mesh, out / "dressed.ply")
+        rec.dressed_mlp.save(out / "residual.safetensors")
+
+    body = MeshField.from_body(rec.output)
+    rcam = render_camera(rec.camera)
+    res = render(body, rcam)
+    small = _resize_rgb(rec.photo.rgb, rcam.width, rcam.height)
+    save_image(overlay(small, shaded_picture(res), res.hit[0].numpy()), out / "overlay.png")
+    save_image(semantic_picture(res), out / "semantic_map.png")
+    save_image(silhouette_picture(rec.body_hit), out / "silhouette.png")
+    if rec.dressed_hit is not None:
+        save_image(silhouette_picture(rec.dressed_hit), out / "dressed_silhouette.png")
+
+    # Front / side / back of the body, and of the dressed surface below it.
+    views = []
+    for field, colour in ((body, None), (None if rec.dressed_mesh is None else MeshField(rec.dressed_mesh.vertices.float(), rec.dressed_mesh.faces), (170, 190, 170))):
+        if field is None:
+            continue
+        cams = view_cameras(body, [0.0, 90.0, 180.0], width=320, height=480, margin=0.08)
+        r = render(field, cams, with_semantics=False)
+        row = [shaded_picture(r, i) if colour is None else shaded_picture(r, i, colour=colour) for i in range(3)]
+        views.append(strip(row, gap=6))
+    save_image(np.concatenate(views, axis=0) if len(views) > 1 else views[0], out / "views.png")
+
+    save_json(coco17_pixels(rec), out / "keypoints_2d.json")
+    rec.volume.save(out / "semantic_volume.npz")
+    save_json(json.loads(json.dumps(rec.report, default=float)), out / "report.json")
+    return sorted(p.name for p in out.iterdir())
+
+
+def _resize_rgb(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    if rgb.shape[:2] == (height, width):
+        return rgb
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(rgb).resize((width, height), Image.LANCZOS))
