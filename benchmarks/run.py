@@ -291,6 +291,160 @@ def case_fit(kind: str, count: int) -> dict:
     return res
 
 
+TESTDATA = pathlib.Path(__file__).resolve().parents[2] / "shared" / "testdata"
+
+
+def _coco_pck(rec, ann: dict, threshold: float = 0.1) -> tuple[int, int, list[float]]:
+    """(correct, labelled-visible, errors as fractions of the box) of the fitted COCO-17."""
+    from humanfield.fit.reconstruct import coco17_pixels
+
+    kp = coco17_pixels(rec)
+    gt = ann["keypoints"]
+    size = max(ann["bbox"][2], ann["bbox"][3])
+    ok = n = 0
+    errs = []
+    for i, name in enumerate(kp):
+        x, y, v = gt[3 * i : 3 * i + 3]
+        if v != 2:
+            continue
+        e = ((kp[name]["u"] - x) ** 2 + (kp[name]["v"] - y) ** 2) ** 0.5 / size
+        errs.append(e)
+        n += 1
+        ok += e <= threshold
+    return ok, n, errs
+
+
+def case_photo(kind: str, count: int = 20) -> dict:
+    """Photo reconstruction. ``real``: ryota.png against its hand-made mask (body and dressed
+    IoU), every labelled person of photos_coco (PCK@0.1 of the box, keypoints labelled
+    visible, the person picked by its box), seconds per photo. ``synthetic``: ``count``
+    renders of random bodies (yaw within +-90 deg), the real detector, the fit; PA-MPJPE
+    (COCO-17) and PA-PVE against the truth, pelvis-aligned MPJPE and PVE beside them."""
+    import numpy as np
+    from PIL import Image
+
+    from humanfield.body import load_body_model
+    from humanfield.fit.reconstruct import ReconstructConfig, mask_iou, reconstruct
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, load_photo
+
+    model = load_body_model()
+    det = MediapipeDetector()
+    if kind == "real":
+        rows = []
+        photo = load_photo(TESTDATA / "photos" / "ryota.png")
+        gt = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png"))
+        gt = (gt[..., 0] if gt.ndim == 3 else gt) > 127
+        t = time.perf_counter()
+        rec = reconstruct(photo, model, det)
+        ryota = {
+            "seconds": time.perf_counter() - t,
+            "stage_seconds": rec.report["seconds"],
+            "body_iou_vs_hand_mask": mask_iou(rec.body_hit, gt),
+            "dressed_iou_vs_hand_mask": mask_iou(rec.dressed_hit, gt),
+            "detector_mask_iou_vs_hand_mask": mask_iou(rec.observation.mask >= 0.5, gt),
+            "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
+        }
+        print(json.dumps({"ryota": ryota}), file=sys.stderr, flush=True)
+        coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
+        files = {im["id"]: im["file_name"] for im in coco["images"]}
+        total_ok = total_n = found = labelled = 0
+        for ann in coco["annotations"]:
+            if sum(1 for i in range(17) if ann["keypoints"][3 * i + 2] == 2) == 0:
+                continue
+            labelled += 1
+            x, y, w, h = ann["bbox"]
+            photo = load_photo(TESTDATA / "photos_coco" / files[ann["image_id"]])
+            t = time.perf_counter()
+            try:
+                rec = reconstruct(photo, model, det, ReconstructConfig(bbox=(x, y, x + w, y + h)))
+            except NoPersonError:
+                rows.append({"image": files[ann["image_id"]], "bbox": ann["bbox"], "found": False})
+                continue
+            found += 1
+            ok, n, errs = _coco_pck(rec, ann)
+            total_ok += ok
+            total_n += n
+            row = {
+                "image": files[ann["image_id"]], "bbox": [round(v, 1) for v in ann["bbox"]], "found": True, "pck": ok / max(n, 1), "visible": n,
+                "max_err_over_box": max(errs) if errs else None, "seconds": time.perf_counter() - t,
+                "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
+                "body_iou_vs_detector": rec.report["mask_iou_vs_detector"]["body"],
+            }
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+        others = []
+        for name in ("coco1.png", "coco2.png", "coco3.png", "coco4.png", "random.jpg", "pexels-anete-lusina-4793258.jpg"):
+            photo = load_photo(TESTDATA / "photos" / name)
+            t = time.perf_counter()
+            rec = reconstruct(photo, model, det)
+            others.append({
+                "image": name, "seconds": time.perf_counter() - t, "size": [photo.width, photo.height],
+                "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
+                "body_iou_vs_detector": rec.report["mask_iou_vs_detector"]["body"],
+                "dressed_iou_vs_detector": rec.report["mask_iou_vs_detector"]["dressed"],
+                "people_found": rec.report["person"]["people_found"],
+            })
+            print(json.dumps(others[-1]), file=sys.stderr, flush=True)
+        secs = [ryota["seconds"]] + [r["seconds"] for r in rows if r.get("found")]
+        return {
+            "case": "photo-real", "seconds": float(np.median(secs)), "ryota": ryota,
+            "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
+            "coco": rows, "other_photos": others,
+        }
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo, photo_camera
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.metrics import pa_mpjpe
+    from humanfield.observe.photo import observe_photo
+
+    lm = default_landmarks(model)
+    rows = []
+    for seed in range(500, 500 + count):
+        sp = make_photo(model, seed)
+        t = time.perf_counter()
+        try:
+            obs = observe_photo(Photo(sp.rgb), det)
+        except NoPersonError:
+            rows.append({"seed": seed, "found": False})
+            continue
+        cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)
+        fit = fit_photo(model, obs, cam, landmarks=lm)
+        secs = time.perf_counter() - t
+        with torch.no_grad():
+            out = model(fit.params)
+        # Compare in the camera frame (the fit may have moved a tilt into its camera).
+        pj = fit.camera.world_to_camera(out.keypoints["coco17"].float())[0].double()
+        pv = fit.camera.world_to_camera(out.vertices.float())[0].double()
+        tj = sp.camera.world_to_camera(sp.coco17[None].float())[0].double()
+        tv = sp.camera.world_to_camera(sp.vertices[None].float())[0].double()
+        pel_p, pel_t = 0.5 * (pj[11] + pj[12]), 0.5 * (tj[11] + tj[12])
+        h_true = float(sp.vertices[:, 2].max() - sp.vertices[:, 2].min())
+        rows.append({
+            "seed": seed, "found": True, "seconds": secs,
+            "pa_mpjpe_mm": 1000 * float(pa_mpjpe(pj, tj)),
+            "pa_pve_mm": 1000 * float(pa_mpjpe(pv, tv)),
+            "mpjpe_pelvis_mm": 1000 * float(((pj - pel_p) - (tj - pel_t)).norm(dim=-1).mean()),
+            "pve_pelvis_mm": 1000 * float(((pv - pel_p) - (tv - pel_t)).norm(dim=-1).mean()),
+            "height_ratio": float(out.vertices[0, :, 2].max() - out.vertices[0, :, 2].min()) / h_true,
+            "keypoint_error_over_height_max": fit.report["keypoint_error_px"]["max_confident_over_height"],
+            "depth_true_m": float(tj[:, 2].mean()), "depth_fit_m": float(pj[:, 2].mean()),
+        })
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    ok = [r for r in rows if r["found"]]
+
+    def stat(k, f):
+        return float(f([r[k] for r in ok])) if ok else None
+
+    res = {"case": f"photo-synthetic-{count}", "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
+    for k in ("pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"):
+        res[f"mean_{k}"] = stat(k, np.mean)
+        res[f"median_{k}"] = stat(k, np.median)
+        res[f"max_{k}"] = stat(k, np.max)
+    res["fits_over_3pct_keypoint_residual"] = sum(1 for r in ok if (r["keypoint_error_over_height_max"] or 0) > 0.03)
+    res["per_render"] = rows
+    return res
+
+
 def _sub(name: str, *args) -> dict:
     cmd = [sys.executable, __file__, "--case", name, *map(str, args)]
     out = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True).stdout
@@ -313,6 +467,7 @@ def main() -> None:
             "render": lambda n: case_render(int(n)),
             "silhouette": lambda n: case_silhouette(int(n)),
             "fit": lambda k, n: case_fit(k, int(n)),
+            "photo": lambda k, n=20: case_photo(k, int(n)),
         }[name]
         print(json.dumps(fn(*rest)))
         return
@@ -340,6 +495,9 @@ def main() -> None:
             print(rows[-1], flush=True)
         for kind, n in (("naked", 20), ("partial", 5), ("dressed", 3)):
             rows.append(_sub("fit", kind, n))
+            print(rows[-1], flush=True)
+        for kind, n in (("real", 0), ("synthetic", 20)):
+            rows.append(_sub("photo", kind, n))
             print(rows[-1], flush=True)
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     path = pathlib.Path(args.out)

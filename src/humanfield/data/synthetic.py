@@ -197,3 +197,52 @@ def partial_view(
         lo, hi = fld.bounds[0].double()
         pts = torch.cat([pts, lo + (hi - lo) * torch.rand(k, 3, generator=g, dtype=torch.float64)])
     return scan.to_scan.apply(pts), scan.to_scan.apply(o[None])[0]
+
+
+# ---------------------------------------------------------------------------------- photos
+SKIN = [(200, 170, 150), (150, 110, 90), (225, 195, 175), (110, 80, 60)]
+BACKGROUNDS = [(90, 100, 110), (200, 200, 200), (40, 40, 40), (120, 140, 110)]
+
+
+@dataclasses.dataclass
+class SyntheticPhoto:
+    """A render of a random body with its truth (for the photo pipeline's tests and benchmarks).
+
+    Attributes:
+        rgb: (H, W, 3) uint8 shaded render (clay in a skin tone over a flat background).
+        mask: (H, W) bool, the body's pixels.
+        camera: the camera it was rendered with (the photo camera: origin, looking along +Y).
+        params: true body parameters; vertices (V, 3) and keypoints (K, 3) COCO-17 world.
+    """
+
+    rgb: object
+    mask: object
+    camera: object
+    params: BodyParams
+    vertices: torch.Tensor
+    coco17: torch.Tensor
+
+
+def make_photo(model, seed: int, size: int = 512, fov: float = 55.0, yaw_range: float = math.pi / 2, pose_scale: float = 0.6) -> SyntheticPhoto:
+    """Render sampler body ``seed`` (yaw within +-``yaw_range``) 2.5-4 m in front of a
+    ``fov``-degree camera, framed in the image, in one of four skin tones and backgrounds."""
+    from humanfield.body.sampler import SamplerConfig
+    from humanfield.geometry.camera import Camera
+    from humanfield.render import render
+    from humanfield.render.images import shaded_picture
+
+    g = torch.Generator().manual_seed(int(seed) + 7919)
+    params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(pose_scale=pose_scale, yaw_range=yaw_range))
+    cam = Camera.photo(size, size, Camera.focal_from_fov(fov, size))
+    depth = 2.5 + 1.5 * float(torch.rand(1, generator=g))
+    off = (torch.rand(2, generator=g) - 0.5) * 0.1 * depth
+    with torch.no_grad():
+        out = model(params)
+        c = 0.5 * (out.vertices[0].amin(0) + out.vertices[0].amax(0))
+        shift = torch.tensor([float(off[0]), depth, float(off[1])]) - c
+    params = BodyParams(params.global_orient, params.body_pose, params.transl + shift, params.shape, params.model)
+    with torch.no_grad():
+        out = model(params)
+    res = render(MeshField(out.vertices[0], out.faces), cam, with_semantics=False)
+    rgb = shaded_picture(res, colour=SKIN[seed % len(SKIN)], background=BACKGROUNDS[(seed // 4) % len(BACKGROUNDS)])
+    return SyntheticPhoto(rgb, res.hit[0].numpy(), cam, params, out.vertices[0], out.keypoints["coco17"][0])

@@ -27,15 +27,18 @@ class ResidualMLP(nn.Module):
     The network predicts a correction added to s (its last layer starts at zero, so an
     untrained layer is the body itself); s is scaled by 1 / ``s_scale`` and c mapped to
     [-1, 1] on input. Far from the body (|s| > ``reach``) the output blends back to s, so the
-    dressed surface can never appear away from the body.
+    dressed surface can never appear away from the body. ``fourier`` > 0 adds sin / cos of c at
+    ``fourier`` octaves (2^k pi c) to the input, so offsets that change quickly over the body
+    (a sleeve's end) are learnt in a few hundred steps; 0 is the paper's plain (s, c) input.
     """
 
-    def __init__(self, width: int = 256, s_scale: float = 0.05, reach: float = 0.15) -> None:
+    def __init__(self, width: int = 256, s_scale: float = 0.05, reach: float = 0.15, fourier: int = 0) -> None:
         super().__init__()
-        self.s_scale, self.reach = float(s_scale), float(reach)
-        self.l1 = nn.Linear(4, width)
+        self.s_scale, self.reach, self.fourier = float(s_scale), float(reach), int(fourier)
+        d = 4 + 6 * self.fourier
+        self.l1 = nn.Linear(d, width)
         self.l2 = nn.Linear(width, width)
-        self.l3 = nn.Linear(width + 4, width)
+        self.l3 = nn.Linear(width + d, width)
         self.l4 = nn.Linear(width, width)
         self.out = nn.Linear(width, 1)
         nn.init.zeros_(self.out.weight)
@@ -45,6 +48,10 @@ class ResidualMLP(nn.Module):
     def forward(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """s (...,) metres and c (..., 3) in [0, 1] -> s^ (...,) metres. Differentiable."""
         x = torch.cat([(s / self.s_scale)[..., None], 2 * c - 1], dim=-1).to(self.l1.weight.dtype)
+        if self.fourier:
+            freq = math.pi * 2.0 ** torch.arange(self.fourier, dtype=x.dtype, device=x.device)
+            a = (x[..., 1:, None] * freq).flatten(-2)
+            x = torch.cat([x, torch.sin(a), torch.cos(a)], dim=-1)
         h = self.act(self.l1(x))
         h = self.act(self.l2(h))
         h = self.act(self.l3(torch.cat([h, x], dim=-1)))
@@ -59,7 +66,7 @@ class ResidualMLP(nn.Module):
 
         from humanfield.io import atomic_path
 
-        meta = {"format": "humanfield.residual/1", "width": str(self.l2.in_features), "s_scale": str(self.s_scale), "reach": str(self.reach)}
+        meta = {"format": "humanfield.residual/1", "width": str(self.l2.in_features), "s_scale": str(self.s_scale), "reach": str(self.reach), "fourier": str(self.fourier)}
         with atomic_path(path) as tmp:
             save_file({k: v.detach().contiguous() for k, v in self.state_dict().items()}, str(tmp), metadata=meta)
 
@@ -75,7 +82,7 @@ class ResidualMLP(nn.Module):
             if meta.get("format") != "humanfield.residual/1":
                 raise ValueError(f"{path}: not a humanfield residual layer")
             state = {k: f.get_tensor(k) for k in f.keys()}
-        net = cls(int(meta["width"]), float(meta["s_scale"]), float(meta["reach"]))
+        net = cls(int(meta["width"]), float(meta["s_scale"]), float(meta["reach"]), int(meta.get("fourier", 0)))
         net.load_state_dict(state)
         return net
 
@@ -126,6 +133,7 @@ class ResidualTrainConfig:
     clamp: float = 0.05
     seed: int = 0
     width: int = 256
+    fourier: int = 0
 
 
 def fit_residual(
@@ -175,7 +183,7 @@ def train_residual(
     progress = progress or (lambda stage, f: None)
     t0 = time.perf_counter()
     g = torch.Generator().manual_seed(config.seed)
-    mlp = ResidualMLP(width=config.width)
+    mlp = ResidualMLP(width=config.width, fourier=config.fourier)
     opt = torch.optim.Adam(mlp.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr * 0.05)
     tgt = target.float().clamp(-config.clamp, config.clamp)

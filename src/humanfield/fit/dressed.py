@@ -11,9 +11,12 @@ the front, only the outline says how far the dressed surface lies off the body:
    nearest contour vertices *of the same body part*, measured on the rest-pose body (so a
    sleeve's thickness goes around the arm, a hoodie's around the torso: a cylinder assumption,
    the only one a single view allows).
+   Then a visual-hull carve: offsets whose displaced points would project outside the mask
+   are pulled back (spreading puts sleeve thickness on the shoulders' tops, say).
 3. **Residual layer.** The MLP S^(s, c) is trained on samples around the body with targets
-   s - offset(c): the dressed field is ``ResidualField(body, mlp)``, which reposes and reshapes
-   with the body like any residual layer.
+   s - offset(c) (a small network, 4 x 64 with Fourier features of c, 300 steps): the dressed
+   field is ``ResidualField(body, mlp)``, which reposes and reshapes with the body like any
+   residual layer.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class DressedConfig:
         max_out, max_in: clamp of the offsets (metres outward / inward).
         neighbours: contour vertices averaged per vertex.
         mask_threshold: mask probability counted as the person.
+        carve_iters: passes pulling back offsets whose points project outside the mask.
         train: the residual layer's training (a small, fast network by default).
         samples: training samples around the body.
     """
@@ -47,8 +51,9 @@ class DressedConfig:
     max_in: float = 0.01
     neighbours: int = 12
     mask_threshold: float = 0.5
+    carve_iters: int = 4
     samples: int = 60000
-    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=300, batch=4096, width=64, lr=3e-3))
+    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=300, batch=4096, width=64, lr=3e-3, fourier=6))
 
 
 def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
@@ -124,7 +129,22 @@ def outline_offsets(
         wgt = 1.0 / (d + 0.01)
         out[sel] = (wgt * off[src][j]).sum(1) / wgt.sum(1)
     out[contour] = off[contour]
-    return out, contour
+    # Silhouette consistency (a visual-hull carve): no dressed point may project outside the
+    # mask. Spreading puts sleeve thickness on the shoulders' tops, say, where the outline
+    # shows none; pull every such vertex back by its overshoot, a few times (moving along the
+    # normal shifts the projection by less than the offset, so this converges from above).
+    nn_ = n.double().numpy()
+    vv = v.double().numpy()
+    for _ in range(config.carve_iters):
+        moved = torch.from_numpy(vv + out[:, None] * nn_).float()
+        uv2, z2 = cam.project(moved[None])
+        uv2, z2 = uv2[0].numpy(), z2[0].numpy()
+        over = np.maximum(_bilinear(sd, uv2) - 0.5, 0.0) * z2 / f
+        shrink = (over > 0) & (out > 0)
+        if not shrink.any():
+            break
+        out[shrink] = np.maximum(out[shrink] - over[shrink], 0.0)
+    return np.clip(out, -config.max_in, config.max_out), contour
 
 
 def dressed_from_mask(

@@ -38,8 +38,6 @@ from humanfield.observe.photo import Observation2D, Photo
 
 Progress = Callable[[str, float], None]
 
-# World -> camera rotation of the photo camera: x right = +X, y down = -Z, z forward = +Y.
-PHOTO_R = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 DEFAULT_FOV = 55.0  # degrees across the longer image side when the photo does not say
 
 _IDX = {n: i for i, n in enumerate(BLAZEPOSE33_NAMES)}
@@ -77,8 +75,7 @@ def photo_camera(photo: Photo | tuple[int, int], fov: float | None = None, focal
         f, source = exif, "exif"
     else:
         f, source = Camera.focal_from_fov(DEFAULT_FOV, max(w, h)), f"default {DEFAULT_FOV:g} deg"
-    cam = Camera(f, f, (w - 1) / 2, (h - 1) / 2, PHOTO_R.clone(), torch.zeros(3), w, h)
-    return cam, source
+    return Camera.photo(w, h, f), source
 
 
 @dataclasses.dataclass
@@ -96,25 +93,32 @@ class PhotoFitConfig:
         w_world: weight of the metric-landmark term (0 turns it off).
         w_sil: weight of the silhouette term; sil_outside: extra cost of body pixels outside
             the mask (relative to mask pixels the body leaves uncovered).
+        level, max_tilt: move a root tilt of up to ``max_tilt`` degrees into the camera
+            (:func:`level_camera`), so a photo taken from above gives an upright body.
     """
 
     yaws: tuple[float, ...] = (0.0, 180.0, 90.0, -90.0)
-    iters_global: int = 30
-    iters_keypoints: int = 40
-    iters_refine: int = 80
-    iters_silhouette: int = 25
+    iters_global: int = 20
+    iters_keypoints: int = 30
+    iters_refine: int = 60
+    iters_silhouette: int = 20
     silhouette_size: int = 96
     height: float | None = None
     robust_scale: float = 0.05
     min_confidence: float = 0.3
-    w_world: float = 0.5
+    w_world: float = 2.0
+    world_scale: float = 0.3
     w_pose: float = 0.002
     w_shape: float = 0.0005
     w_height: float = 20.0
     w_sil: float = 1.0
     sil_outside: float = 3.0
+    sil_eta: float = 1000.0
     lr: float = 0.03
+    lr_silhouette: float = 0.005
     seed: int = 0
+    level: bool = True
+    max_tilt: float = 35.0
 
 
 @dataclasses.dataclass
@@ -248,15 +252,16 @@ def fit_photo(
                 rel = pc - 0.5 * (pc[:, _IDX["left_hip"] : _IDX["left_hip"] + 1] + pc[:, _IDX["right_hip"] : _IDX["right_hip"] + 1])
                 d3 = (rel - world).norm(dim=-1)
                 ww = landmark_weights() * conf
-                total = total + config.w_world * (ww * robust(d3, 0.1)).sum(-1) / ww.sum() / 0.1
+                total = total + config.w_world * (ww * robust(d3, config.world_scale)).sum(-1) / ww.sum() / config.world_scale
             total = total + config.w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
             if config.height is not None:
                 total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
         return total, out, terms
 
-    def run(stage: str, iters: int, weights: torch.Tensor, extra=None) -> torch.Tensor:
-        opt = torch.optim.Adam(batch.groups(stage, config.lr))
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=0.1 * config.lr)
+    def run(stage: str, iters: int, weights: torch.Tensor, extra=None, lr: float | None = None) -> torch.Tensor:
+        lr = config.lr if lr is None else lr
+        opt = torch.optim.Adam(batch.groups(stage, lr))
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=0.1 * lr)
         per = torch.zeros(batch.size)
         for it in range(iters):
             opt.zero_grad()
@@ -288,19 +293,26 @@ def fit_photo(
         s = config.silhouette_size / max(cam.width, cam.height)
         sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
         small = cam.resized(sw, sh)
-        target = torch.from_numpy(_area_resize(obs.mask, sw, sh))
+        target = torch.from_numpy(_area_resize(obs.mask, sw, sh).copy())
         faces = model.faces
 
         def sil_term(out):
             field = MeshField(out.vertices[0], faces)
-            b = soft_silhouette(field, small)[0]
+            b = soft_silhouette(field, small, eta=config.sil_eta)[0]
             wgt = torch.where(b.detach() > target, config.sil_outside, 1.0)
             return config.w_sil * (wgt * (b - target) ** 2).mean() / 0.05
 
-        run("silhouette", config.iters_silhouette, w, sil_term)
+        # A fine-tuning: fresh Adam moves every parameter by ~lr per step whatever its
+        # gradient, so a full learning rate here would first undo the keypoint fit.
+        run("silhouette", config.iters_silhouette, w, sil_term, lr=config.lr_silhouette)
     seconds["silhouette"] = time.perf_counter() - ta
 
     params = batch.params().detach()
+    camera_fit = camera
+    tilt = 0.0
+    if config.level:
+        params, camera_fit, tilt = level_camera(model, params, camera, config.max_tilt)
+    cam = camera_fit.to(dtype=torch.float32)
     with torch.no_grad():
         out = model(params)
         uv, _ = cam.project(landmarks(out))
@@ -311,6 +323,7 @@ def fit_photo(
         "start_yaw_deg": config.yaws[best],
         "start_losses": start_losses,
         "depth_init_m": round(depth, 3),
+        "camera_tilt_deg": round(tilt, 2),
         "keypoint_error_px": {
             "mean_confident": round(float(r[ok].mean()), 2) if ok.any() else None,
             "max_confident": round(float(r[ok].max()), 2) if ok.any() else None,
@@ -321,7 +334,40 @@ def fit_photo(
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "silhouette_iou": sil_iou,
     }
-    return PhotoFit(params=params, camera=camera, vertices=out.vertices[0], faces=model.faces, report=report)
+    return PhotoFit(params=params, camera=camera_fit, vertices=out.vertices[0], faces=model.faces, report=report)
+
+
+def level_camera(model, params: BodyParams, camera: Camera, max_tilt: float = 35.0) -> tuple[BodyParams, Camera, float]:
+    """Re-express a fit with the body's root upright and the camera tilted instead.
+
+    A photo fixes the body only relative to the camera; fitting with a level camera puts any
+    camera pitch (a photo taken from above) into the body's lean. When the root's up axis is
+    within ``max_tilt`` degrees of vertical, the rotation Q taking +Z to it is moved into the
+    camera: R' = R Q, the body rotated by Q^T (orientation Q^T G, translation chosen so that
+    every vertex maps to Q^T x). Projections are unchanged exactly. Returns the new parameters,
+    camera and the tilt (degrees) that was moved.
+    """
+    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+    from humanfield.geometry.transform import rotation_about
+
+    G = rotvec_to_rotmat(params.global_orient.double())[0]
+    up = G[:, 2]
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, float(up @ z)))))
+    if angle < 1e-3 or angle > max_tilt:
+        return params, camera, 0.0
+    axis = torch.nn.functional.normalize(torch.linalg.cross(z, up), dim=0)
+    Q = rotation_about(axis, math.radians(angle)).double()
+    with torch.no_grad():
+        x = model(params).vertices[0].double()
+        orient = rotmat_to_rotvec((Q.T @ G)[None]).to(params.global_orient)
+        moved = BodyParams(orient, params.body_pose, torch.zeros_like(params.transl), params.shape, params.model)
+        x0 = model(moved).vertices[0].double()
+        transl = ((x @ Q).mean(0) - x0.mean(0)).to(params.transl)[None]
+    new = BodyParams(orient, params.body_pose, transl, params.shape, params.model)
+    R = (camera.R.double() @ Q).to(camera.R)
+    cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, R, camera.t, camera.width, camera.height)
+    return new, cam, angle
 
 
 def _area_resize(mask: np.ndarray, width: int, height: int) -> np.ndarray:

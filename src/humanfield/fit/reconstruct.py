@@ -121,6 +121,7 @@ def reconstruct(
     t = time.perf_counter()
     fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress)
     seconds["fit"] = time.perf_counter() - t
+    camera = fit.camera  # levelled: a camera tilt may have replaced the body's lean
     for k, v in fit.report["seconds"].items():
         if k != "total":
             seconds[f"fit_{k}"] = v

@@ -18,6 +18,10 @@ import torch
 # to the body's Z-up world (x right, z up, facing -y): (x, y, z) -> (x, -z, y).
 ZUP_FROM_YUP = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
+# World -> camera rotation of a level camera at the origin looking along +Y (the way a body at
+# yaw 0 faces): x right = +X, y down = -Z, z forward = +Y. The photo pipeline's camera.
+PHOTO_R = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
 # OpenCV camera axes (y down, z forward) to OpenGL camera axes (y up, z backward) and back.
 _CV_TO_GL = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
 
@@ -252,6 +256,12 @@ class Camera:
         if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
             raise ValueError("camera K and R must be 3x3 and t must have 3 entries")
         return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], R, t, w, h)
+
+    @classmethod
+    def photo(cls, width: int, height: int, focal: float) -> "Camera":
+        """A level camera at the world origin looking along +Y (R = ``PHOTO_R``, t = 0) with
+        focal length ``focal`` pixels and the principal point at the image centre."""
+        return cls(focal, focal, (width - 1) / 2, (height - 1) / 2, PHOTO_R.clone(), torch.zeros(3), width, height)
 
     # ------------------------------------------------------------------ transforms
     def _match(self, x: torch.Tensor) -> int:

@@ -27,6 +27,10 @@ def atomic_path(path: str | os.PathLike):
     os.close(fd)
     try:
         yield pathlib.Path(tmp)
+        # mkstemp makes the file private (0600); give it the usual permissions (umask applied).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
