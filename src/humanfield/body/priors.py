@@ -19,17 +19,22 @@ class PosePrior:
     * A small squared norm on all fitted joints breaks ties towards the rest pose.
 
     ``free`` lists the joint indices a fitter optimises: the ball joints and hinges.
+    ``widen`` > 1 scales the ball boxes about the rest pose and the hinges' flexion range (up to
+    15 %), for real people who go past the sampler's ranges (a crouch flexes the hips ~2 rad,
+    the sampler draws up to 1.4).
     """
 
-    def __init__(self, model, rest_weight: float = 0.01) -> None:
+    def __init__(self, model, rest_weight: float = 0.01, widen: float = 1.0) -> None:
+        if widen < 1.0:
+            raise ValueError("widen must be at least 1")
         idx, lo, hi = pose_limits(model)
         self.ball = torch.tensor(idx)
-        self.lo, self.hi = lo, hi
+        self.lo, self.hi = lo * widen, hi * widen
         hinges = hinge_limits(model)
         self.hinge = torch.tensor([h[0] for h in hinges])
         self.axis = torch.stack([h[1] for h in hinges])
         self.amin = torch.tensor([h[2] for h in hinges])
-        self.amax = torch.tensor([h[3] for h in hinges])
+        self.amax = torch.tensor([h[3] for h in hinges]) * min(widen, 1.15)
         self.free = sorted(set(idx) | set(self.hinge.tolist()))
         mask = torch.ones(model.num_joints, dtype=torch.bool)
         mask[self.free] = False

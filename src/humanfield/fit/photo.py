@@ -84,6 +84,8 @@ class PhotoFitConfig:
 
     Attributes:
         yaws: facing directions tried at the start (degrees; 0 faces the camera).
+        seated_yaws: further starts in a seated pose (hips and knees flexed), seen from these
+            directions: a standing start rarely folds into a seated or crouching person.
         iters_global, iters_keypoints, iters_refine, iters_silhouette: Adam steps per stage
             (keypoints: all starts together; refine: the best start alone).
         silhouette_size: long side (pixels) of the silhouette comparison.
@@ -93,11 +95,17 @@ class PhotoFitConfig:
         w_world: weight of the metric-landmark term (0 turns it off).
         w_sil: weight of the silhouette term; sil_outside: extra cost of body pixels outside
             the mask (relative to mask pixels the body leaves uncovered).
+        prior_widen: how far the pose prior's joint ranges reach past the sampler's
+            (:class:`~humanfield.body.priors.PosePrior`).
+        retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
+            the person's size after the refine stage, refine the next-best start too (up to
+            ``retries`` more) and keep the lower loss.
         level, max_tilt: move a root tilt of up to ``max_tilt`` degrees into the camera
             (:func:`level_camera`), so a photo taken from above gives an upright body.
     """
 
     yaws: tuple[float, ...] = (0.0, 180.0, 90.0, -90.0)
+    seated_yaws: tuple[float, ...] = (90.0, -90.0)
     iters_global: int = 20
     iters_keypoints: int = 30
     iters_refine: int = 60
@@ -116,6 +124,9 @@ class PhotoFitConfig:
     sil_eta: float = 1000.0
     lr: float = 0.03
     lr_silhouette: float = 0.005
+    retry_above: float = 0.03
+    prior_widen: float = 1.6
+    retries: int = 1
     seed: int = 0
     level: bool = True
     max_tilt: float = 35.0
@@ -142,13 +153,17 @@ class PhotoFit:
 class _Batch:
     """B optimised bodies (free joints only; shape through a sigmoid)."""
 
-    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor) -> None:
+    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor, seated: list[bool] | None = None) -> None:
         b = len(yaws)
         self.model = model
         self.free = torch.tensor(prior.free)
         self.orient = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws]).requires_grad_(True)
         self.transl = centre.float().reshape(1, 3).repeat(b, 1).requires_grad_(True)
-        self.pose = torch.zeros(b, len(prior.free), 3, requires_grad=True)
+        pose = torch.zeros(b, len(prior.free), 3)
+        if seated is not None and any(seated):
+            sit = seated_pose(model)[self.free]
+            pose[torch.tensor(seated)] = sit
+        self.pose = pose.requires_grad_(True)
         self.logit = torch.zeros(b, model.num_shape, requires_grad=True)
 
     @property
@@ -167,10 +182,26 @@ class _Batch:
             g += [{"params": [self.pose], "lr": lr}, {"params": [self.logit], "lr": 2 * lr}]
         return g
 
-    def keep(self, i: int) -> None:
-        with torch.no_grad():
-            for name in ("orient", "transl", "pose", "logit"):
-                setattr(self, name, getattr(self, name)[i : i + 1].detach().clone().requires_grad_(True))
+    def state(self) -> list[torch.Tensor]:
+        return [getattr(self, n).detach().clone() for n in ("orient", "transl", "pose", "logit")]
+
+    def load(self, state: list[torch.Tensor], i: int) -> None:
+        """Continue with start ``i`` of a saved state alone (batch 1)."""
+        for name, x in zip(("orient", "transl", "pose", "logit"), state):
+            setattr(self, name, x[i : i + 1].clone().requires_grad_(True))
+
+
+def seated_pose(model) -> torch.Tensor:
+    """(J, 3) pose with both hips flexed 1.4 rad and both knees 1.5 rad (a seated person)."""
+    from humanfield.body.sampler import hinge_limits
+
+    pose = torch.zeros(model.num_joints, 3)
+    for bone in ("upperleg01.L", "upperleg01.R"):
+        pose[model.joint_names.index(bone), 0] = -1.4  # -x swings a hanging leg forward
+    for i, axis, lo, hi in hinge_limits(model):
+        if model.joint_names[i].startswith("lowerleg"):
+            pose[i] = 1.5 * axis
+    return pose
 
 
 def _rest_height(model, shape: torch.Tensor) -> torch.Tensor:
@@ -201,7 +232,7 @@ def fit_photo(
     landmarks = landmarks or (lambda out: out.keypoints["blazepose33"])
     t0 = time.perf_counter()
     seconds: dict[str, float] = {}
-    prior = PosePrior(model)
+    prior = PosePrior(model, widen=config.prior_widen)
     kp = torch.as_tensor(obs.keypoints, dtype=torch.float32)
     conf = torch.as_tensor(obs.confidence, dtype=torch.float32)
     w = landmark_weights() * conf * (conf >= config.min_confidence)
@@ -230,7 +261,9 @@ def fit_photo(
         centre_px = torch.tensor([(u0 + u1) / 2, (v0 + v1) / 2])
     centre = cam.unproject(centre_px.reshape(1, 1, 2), torch.tensor([[depth]]))[0, 0]
 
-    batch = _Batch(model, prior, list(config.yaws), depth, centre)
+    yaws = list(config.yaws) + list(config.seated_yaws)
+    labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
+    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws))
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
         lm0 = landmarks(model(batch.params()))
         mid0 = 0.25 * sum(lm0[:, i] for i in TORSO)
@@ -238,7 +271,7 @@ def fit_photo(
     wt = torch.zeros_like(w)
     wt[TORSO] = w[TORSO]
 
-    def loss_terms(params: BodyParams, weights: torch.Tensor, stage: str):
+    def loss_terms(params: BodyParams, weights: torch.Tensor, stage: str, scale: float = scale):
         out = model(params)
         lm = landmarks(out)
         uv, z = cam.project(lm)
@@ -258,7 +291,10 @@ def fit_photo(
                 total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
         return total, out, terms
 
-    def run(stage: str, iters: int, weights: torch.Tensor, extra=None, lr: float | None = None) -> torch.Tensor:
+    def run(stage: str, iters: int, weights: torch.Tensor, extra=None, lr: float | None = None, scales=(1.0, 1.0)) -> torch.Tensor:
+        """Adam on ``stage``'s parameters; the keypoints' robust scale goes geometrically from
+        scales[0] to scales[1] times its final value (graduated non-convexity: a far-off
+        keypoint still pulls at first, instead of being written off as an outlier)."""
         lr = config.lr if lr is None else lr
         opt = torch.optim.Adam(batch.groups(stage, lr))
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=0.1 * lr)
@@ -266,7 +302,8 @@ def fit_photo(
         for it in range(iters):
             opt.zero_grad()
             params = batch.params()
-            total, out, _ = loss_terms(params, weights, stage)
+            f = it / max(iters - 1, 1)
+            total, out, _ = loss_terms(params, weights, stage, scale * scales[0] * (scales[1] / scales[0]) ** f)
             if extra is not None:
                 total = total + extra(out)
             total.sum().backward()
@@ -277,14 +314,32 @@ def fit_photo(
         return per
 
     ta = time.perf_counter()
-    run("global", config.iters_global, wt)
+    run("global", config.iters_global, wt, scales=(10.0, 4.0))
     seconds["global"] = time.perf_counter() - ta
     ta = time.perf_counter()
-    per = run("keypoints", config.iters_keypoints, w)
-    best = int(per.argmin())
+    per = run("keypoints", config.iters_keypoints, w, scales=(6.0, 2.0))
+    order = [int(i) for i in torch.argsort(per)]
     start_losses = [round(float(x), 5) for x in per]
-    batch.keep(best)
-    per = run("refine", config.iters_refine, w)
+    saved = batch.state()
+    ok = conf >= 0.5
+
+    def worst_residual() -> float:
+        with torch.no_grad():
+            uv, _ = cam.project(landmarks(model(batch.params())))
+        r = (uv[0] - kp).norm(dim=-1)
+        return float(r[ok].max()) / size_px if ok.any() else 0.0
+
+    # The best start; while a confident keypoint stays off by more than ``retry_above`` of the
+    # person's size (a wrong basin), the next starts too, keeping the lowest loss.
+    tried = []
+    for k, i in enumerate(order[: 1 + config.retries]):
+        batch.load(saved, i)
+        loss = float(run("refine", config.iters_refine, w, scales=(2.0, 1.0))[0])
+        tried.append((loss, batch.state(), i, worst_residual()))
+        if tried[-1][3] <= config.retry_above:
+            break
+    loss, state, best, _ = min(tried, key=lambda x: x[0])
+    batch.load(state, 0)
     seconds["keypoints"] = time.perf_counter() - ta
 
     ta = time.perf_counter()
@@ -320,8 +375,9 @@ def fit_photo(
     ok = conf >= 0.5
     seconds["total"] = time.perf_counter() - t0
     report = {
-        "start_yaw_deg": config.yaws[best],
+        "start": labels[best],
         "start_losses": start_losses,
+        "starts_refined": [{"start": labels[i], "loss": round(l, 5), "worst_keypoint_over_size": round(r, 4)} for l, _, i, r in tried],
         "depth_init_m": round(depth, 3),
         "camera_tilt_deg": round(tilt, 2),
         "keypoint_error_px": {

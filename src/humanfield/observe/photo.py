@@ -32,6 +32,12 @@ DETECT_MAX = 1024  # long side used for detection (mediapipe works at 256 intern
 DETECT_MIN = 256
 
 
+# Index of each BlazePose landmark's mirror image (left <-> right).
+_MIRROR = [
+    BLAZEPOSE33_NAMES.index(n.replace("left", "@").replace("right", "left").replace("@", "right")) for n in BLAZEPOSE33_NAMES
+]
+
+
 class NoPersonError(ValueError):
     """The detector found nobody in the photo."""
 
@@ -192,11 +198,12 @@ class MediapipeDetector:
 
     name = "mediapipe-pose-full"
 
-    def __init__(self, model_complexity: int = 1, min_confidence: float = 0.5) -> None:
+    def __init__(self, model_complexity: int = 1, min_confidence: float = 0.5, flip: bool = True) -> None:
         if model_complexity not in (0, 1):
             raise ValueError("model_complexity must be 0 (lite) or 1 (full); the heavy model is not shipped with mediapipe")
         self.model_complexity = model_complexity
         self.min_confidence = min_confidence
+        self.flip = flip
         self._pose = None
 
     def _solution(self):
@@ -220,6 +227,33 @@ class MediapipeDetector:
         return self._pose
 
     def detect(self, rgb: np.ndarray) -> Detection | None:
+        """One person; with ``flip`` (default) the mirrored image is detected too and the two
+        averaged (left and right swapped back), which steadies the metric landmarks."""
+        det = self._detect_once(rgb)
+        if det is None or not self.flip:
+            return det
+        mir = self._detect_once(np.ascontiguousarray(rgb[:, ::-1]))
+        if mir is None:
+            return det
+        h, w = rgb.shape[:2]
+        kp = mir.keypoints[_MIRROR].copy()
+        kp[:, 0] = (w - 1) - kp[:, 0]
+        u0, v0, u1, v1 = det.bbox()
+        if np.median(np.linalg.norm(kp - det.keypoints, axis=1)) > 0.1 * max(u1 - u0, v1 - v0, 1.0):
+            return det  # another person, or a different reading: keep the direct one
+        cm, cd = mir.confidence[_MIRROR], det.confidence
+        wsum = np.maximum(cm + cd, 1e-6)[:, None]
+        det.keypoints = (det.keypoints * cd[:, None] + kp * cm[:, None]) / wsum
+        det.confidence = 0.5 * (cd + cm)
+        if det.world is not None and mir.world is not None:
+            wm = mir.world[_MIRROR].copy()
+            wm[:, 0] = -wm[:, 0]
+            det.world = 0.5 * (det.world + wm)
+        if det.mask is not None and mir.mask is not None:
+            det.mask = 0.5 * (det.mask + mir.mask[:, ::-1])
+        return det
+
+    def _detect_once(self, rgb: np.ndarray) -> Detection | None:
         h, w = rgb.shape[:2]
         res = self._solution().process(np.ascontiguousarray(rgb))
         if res.pose_landmarks is None:
@@ -382,7 +416,7 @@ def observe_photo(
         chosen, chosen_by = int(np.argmax(areas)), "largest"
     det = people[chosen]
     mask = det.mask
-    if mask is not None and len(people) > 1:
+    if mask is not None and (len(people) > 1 or chosen_by == "bbox"):
         # The segmentation may cover everyone: keep the chosen person's connected part.
         mask = _person_mask(mask, det)
     return Observation2D(
