@@ -295,6 +295,24 @@ def test_fit_a_render_of_a_random_body(body_model, detector):
     assert fit.report["keypoint_error_px"]["max_confident_over_height"] < 0.05
 
 
+def test_fit_a_crouching_person(body_model, detector):
+    # A catcher crouching, seen from the side: the fit must fold hips and knees (a seated
+    # start) and keep every confident keypoint near its detection.
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.fit.photo import fit_photo, photo_camera
+    from humanfield.observe.photo import load_photo, observe_photo
+
+    photo = load_photo(DATA / "coco1.png")
+    obs = observe_photo(photo, detector)
+    cam, _ = photo_camera(photo)
+    fit = fit_photo(body_model, obs, cam, landmarks=default_landmarks(body_model))
+    assert fit.report["keypoint_error_px"]["max_confident_over_height"] < 0.045
+    assert fit.report["start"].startswith("seated")
+    # The knees are bent far past the sampler's standing range (> 1.2 rad flexion).
+    knee = body_model.joint_names.index("lowerleg01.L")
+    assert float(fit.params.body_pose[0, knee].norm()) > 1.2
+
+
 def test_reconstruct_a_real_photo(ryota_rec):
     from humanfield.fit.reconstruct import mask_iou
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 
 import numpy as np
 import torch
@@ -132,6 +133,25 @@ def kernels():
     }
 
 
+_LOAD_LOCK = threading.Lock()
+_LOADED: set = set()
+
+
+def _launch(name: str, **kwargs) -> None:
+    """wp.launch of kernel ``name``; its first launch runs under a lock, because warp loads a
+    module lazily on first launch and that is not thread-safe (MeshField runs chunks in a
+    thread pool: two threads loading at once fail with a KeyError inside warp)."""
+    wp = warp()
+    kernel = kernels()[name]
+    key = (name, kwargs.get("device"))
+    if key in _LOADED:
+        wp.launch(kernel, **kwargs)
+        return
+    with _LOAD_LOCK:
+        wp.launch(kernel, **kwargs)
+        _LOADED.add(key)
+
+
 def _wp_vec3(x: torch.Tensor):
     return warp().from_torch(x.detach().to(torch.float32).contiguous(), dtype=warp().vec3)
 
@@ -141,7 +161,7 @@ def unsigned_distances(mesh, points: torch.Tensor, cap: float = 1.0e6) -> torch.
     wp = warp()
     dist = wp.empty(points.shape[0], dtype=wp.float32, device=str(mesh.device))
     inputs = [mesh.id, _wp_vec3(points), float(cap)]
-    wp.launch(kernels()["unsigned"], dim=points.shape[0], inputs=inputs, outputs=[dist], device=str(mesh.device))
+    _launch("unsigned", dim=points.shape[0], inputs=inputs, outputs=[dist], device=str(mesh.device))
     return wp.to_torch(dist)
 
 
@@ -153,7 +173,7 @@ def cast_rays(mesh, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tens
     t = wp.empty(n, dtype=wp.float32, device=dev)
     face = wp.empty(n, dtype=wp.int32, device=dev)
     tm = wp.from_torch(t_max.detach().to(torch.float32).contiguous())
-    wp.launch(kernels()["ray"], dim=n, inputs=[mesh.id, _wp_vec3(origins), _wp_vec3(dirs), tm], outputs=[t, face], device=dev)
+    _launch("ray", dim=n, inputs=[mesh.id, _wp_vec3(origins), _wp_vec3(dirs), tm], outputs=[t, face], device=dev)
     return wp.to_torch(t), wp.to_torch(face).long()
 
 
@@ -182,7 +202,7 @@ def closest_faces(mesh, points: torch.Tensor, sign_mode: str, accuracy: float = 
     inputs = [mesh.id, pts, float(accuracy)]
     if sign_mode == "hybrid":
         inputs += [uncertain, float(near)]
-    wp.launch(kernels()[sign_mode], dim=n, inputs=inputs, outputs=[face, bary, sign], device=device)
+    _launch(sign_mode, dim=n, inputs=inputs, outputs=[face, bary, sign], device=device)
     return wp.to_torch(face).long(), wp.to_torch(bary), wp.to_torch(sign)
 
 
