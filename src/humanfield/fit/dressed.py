@@ -14,7 +14,7 @@ the front, only the outline says how far the dressed surface lies off the body:
    Then a visual-hull carve: offsets whose displaced points would project outside the mask
    are pulled back (spreading puts sleeve thickness on the shoulders' tops, say).
 3. **Residual layer.** The MLP S^(s, c) is trained on samples around the body with targets
-   s - offset(c) (a small network, 4 x 64 with Fourier features of c, 300 steps): the dressed
+   s - offset(c) (a small network, 4 x 64 with Fourier features of c, 200 steps): the dressed
    field is ``ResidualField(body, mlp)``, which reposes and reshapes with the body like any
    residual layer.
 """
@@ -52,8 +52,8 @@ class DressedConfig:
     neighbours: int = 12
     mask_threshold: float = 0.5
     carve_iters: int = 4
-    samples: int = 60000
-    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=300, batch=4096, width=64, lr=3e-3, fourier=6))
+    samples: int = 40000
+    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=200, batch=2048, width=64, lr=5e-3, fourier=6))
 
 
 def _signed_distance_px(mask: np.ndarray) -> np.ndarray:

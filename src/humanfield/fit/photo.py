@@ -109,7 +109,7 @@ class PhotoFitConfig:
     iters_global: int = 20
     iters_keypoints: int = 30
     iters_refine: int = 60
-    iters_silhouette: int = 20
+    iters_silhouette: int = 12
     silhouette_size: int = 96
     height: float | None = None
     robust_scale: float = 0.05
