@@ -295,6 +295,28 @@ def test_fit_a_render_of_a_random_body(body_model, detector):
     assert fit.report["keypoint_error_px"]["max_confident_over_height"] < 0.05
 
 
+def test_known_height_fixes_the_scale(body_model, detector):
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import PhotoFitConfig, _rest_height, fit_photo, photo_camera
+    from humanfield.observe.photo import Photo, observe_photo
+
+    sp = make_photo(body_model, 509)
+    with torch.no_grad():
+        true_h = float(_rest_height(body_model, sp.params.shape)[0])
+    obs = observe_photo(Photo(sp.rgb), detector)
+    cam, _ = photo_camera((512, 512), fov=55.0)
+    cfg = PhotoFitConfig(height=true_h, iters_silhouette=0)
+    fit = fit_photo(body_model, obs, cam, cfg, landmarks=default_landmarks(body_model))
+    with torch.no_grad():
+        h = float(_rest_height(body_model, fit.params.shape)[0])
+        depth = float(fit.camera.world_to_camera(body_model(fit.params).vertices)[0, :, 2].mean())
+    true_depth = float(sp.camera.world_to_camera(sp.vertices[None])[0, :, 2].mean())
+    assert abs(h - true_h) < 0.03
+    # With the scale known, the distance follows (the prototype's 0.84-1.09 height errors).
+    assert abs(depth - true_depth) / true_depth < 0.06
+
+
 def test_fit_a_crouching_person(body_model, detector):
     # A catcher crouching, seen from the side: the fit must fold hips and knees (a seated
     # start) and keep every confident keypoint near its detection.

@@ -343,7 +343,6 @@ def fit_photo(
     seconds["keypoints"] = time.perf_counter() - ta
 
     ta = time.perf_counter()
-    sil_iou = None
     if obs.mask is not None and config.iters_silhouette > 0 and config.w_sil > 0:
         s = config.silhouette_size / max(cam.width, cam.height)
         sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
@@ -388,7 +387,6 @@ def fit_photo(
             "per_landmark": {n: round(float(x), 2) for n, x in zip(BLAZEPOSE33_NAMES, r)},
         },
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
-        "silhouette_iou": sil_iou,
     }
     return PhotoFit(params=params, camera=camera_fit, vertices=out.vertices[0], faces=model.faces, report=report)
 
