@@ -33,6 +33,7 @@ from humanfield.body import BodyParams
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.priors import PosePrior, shape_prior
 from humanfield.fit.objectives import robust
+from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.camera import Camera
 from humanfield.observe.photo import Observation2D, Photo
 
@@ -271,9 +272,19 @@ def fit_photo(
     wt = torch.zeros_like(w)
     wt[TORSO] = w[TORSO]
 
+    # The global stage moves the bodies rigidly (pose and shape fixed), and Anny's root
+    # transform is x = R x0 + t about the origin: landmarks at the identity, once, suffice.
+    with torch.no_grad():
+        p0 = batch.params()
+        rest_lm = landmarks(model(BodyParams(torch.zeros_like(p0.global_orient), p0.body_pose, torch.zeros_like(p0.transl), p0.shape, p0.model)))
+
     def loss_terms(params: BodyParams, weights: torch.Tensor, stage: str, scale: float = scale):
-        out = model(params)
-        lm = landmarks(out)
+        if stage == "global":
+            out = None
+            lm = rest_lm @ rotvec_to_rotmat(params.global_orient).transpose(1, 2) + params.transl[:, None]
+        else:
+            out = model(params)
+            lm = landmarks(out)
         uv, z = cam.project(lm)
         r = (uv - kp).norm(dim=-1)
         e2d = (weights * robust(r, scale)).sum(-1) / weights.sum().clamp_min(1e-6) / scale
