@@ -64,6 +64,7 @@ class Reconstruction:
     dressed_hit: np.ndarray | None
     volume: object
     report: dict
+    body_render: object = None  # RenderResult of the body through the (render-sized) camera
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -131,7 +132,7 @@ def reconstruct(
     body = MeshField.from_body(output)
     rcam = render_camera(camera)
     t = time.perf_counter()
-    res = render(body, rcam, with_semantics=False)
+    res = render(body, rcam)  # kept for the overlay and the semantic map
     body_hit = _upsample_mask(res.hit[0].numpy(), camera.width, camera.height)
     seconds["silhouette"] = time.perf_counter() - t
     det_mask = obs.mask >= 0.5 if obs.mask is not None else None
@@ -171,7 +172,7 @@ def reconstruct(
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "to_body": {"scale": 1.0, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0]},
     }
-    return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report)
+    return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res)
 
 
 def coco17_pixels(rec: Reconstruction) -> dict:
@@ -205,7 +206,7 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
 
     body = MeshField.from_body(rec.output)
     rcam = render_camera(rec.camera)
-    res = render(body, rcam)
+    res = rec.body_render if rec.body_render is not None else render(body, rcam)
     small = _resize_rgb(rec.photo.rgb, rcam.width, rcam.height)
     save_image(overlay(small, shaded_picture(res), res.hit[0].numpy()), out / "overlay.png")
     save_image(semantic_picture(res), out / "semantic_map.png")
@@ -218,7 +219,7 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
     for field, colour in ((body, None), (None if rec.dressed_mesh is None else MeshField(rec.dressed_mesh.vertices.float(), rec.dressed_mesh.faces), (170, 190, 170))):
         if field is None:
             continue
-        cams = view_cameras(body, [0.0, 90.0, 180.0], width=320, height=480, margin=0.08)
+        cams = view_cameras(body, [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
         r = render(field, cams, with_semantics=False)
         row = [shaded_picture(r, i) if colour is None else shaded_picture(r, i, colour=colour) for i in range(3)]
         views.append(strip(row, gap=6))
