@@ -42,6 +42,10 @@ class DressedConfig:
         neighbours: contour vertices averaged per vertex.
         mask_threshold: mask probability counted as the person.
         carve_iters: passes pulling back offsets whose points project outside the mask.
+        depth_falloff: offsets of vertices facing the camera (or away) are scaled down by up
+            to this fraction (from 60 degrees off the view ray to facing it): clothes stand
+            off less in depth than at the sides.
+        smooth_iters: Laplacian smoothing passes over the spread offsets.
         train: the residual layer's training (a small, fast network by default).
         samples: training samples around the body.
     """
@@ -52,8 +56,10 @@ class DressedConfig:
     neighbours: int = 12
     mask_threshold: float = 0.5
     carve_iters: int = 4
+    depth_falloff: float = 0.5
+    smooth_iters: int = 10
     samples: int = 40000
-    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=200, batch=2048, width=64, lr=5e-3, fourier=6))
+    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=200, batch=2048, width=64, lr=5e-3, fourier=4))
 
 
 def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
@@ -75,6 +81,22 @@ def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return (
         img[v0, u0] * (1 - a) * (1 - b) + img[v0, u0 + 1] * a * (1 - b) + img[v0 + 1, u0] * (1 - a) * b + img[v0 + 1, u0 + 1] * a * b
     )
+
+
+def _smooth(values: np.ndarray, faces: np.ndarray, n: int, iters: int) -> np.ndarray:
+    """``iters`` passes of uniform Laplacian smoothing of per-vertex values over the mesh."""
+    import scipy.sparse as sp
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    deg = np.asarray(A.sum(1)).ravel()
+    W = sp.diags(1.0 / np.maximum(deg, 1)) @ A
+    x = values.copy()
+    for _ in range(iters):
+        x = 0.5 * x + 0.5 * (W @ x)
+    return x
 
 
 def outline_offsets(
@@ -129,6 +151,14 @@ def outline_offsets(
         wgt = 1.0 / (d + 0.01)
         out[sel] = (wgt * off[src][j]).sum(1) / wgt.sum(1)
     out[contour] = off[contour]
+    # Facing the camera or away from it, clothes usually stand off the body less than the
+    # outline shows at the sides (a garment hangs wider than deep): scale by the view angle.
+    facing = np.clip((cos - 0.5) / 0.5, 0.0, 1.0)  # 0 up to 60 degrees from the view, 1 facing it
+    out = np.where(contour, out, out * (1.0 - config.depth_falloff * facing))
+    # Smooth across part boundaries (the spreading is per part) so that the residual layer
+    # does not learn ridges there.
+    if config.smooth_iters > 0:
+        out = _smooth(out, faces.cpu().numpy(), v.shape[0], config.smooth_iters)
     # Silhouette consistency (a visual-hull carve): no dressed point may project outside the
     # mask. Spreading puts sleeve thickness on the shoulders' tops, say, where the outline
     # shows none; pull every such vertex back by its overshoot, a few times (moving along the
