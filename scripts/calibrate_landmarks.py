@@ -1,6 +1,6 @@
 """Calibrate the mediapipe landmark regressor (src/humanfield/body/data/mediapipe_blazepose33.safetensors).
 
-Renders random bodies (the sampler; any facing direction; 2.5-4 m away; 512 x 512), runs the
+Renders random bodies (``make_photo``: any facing direction; 2.5-4 m away; 512 x 512), runs the
 real detector on each, learns each landmark as a sparse convex vertex combination (see
 ``humanfield.body.regressor``) on 80 % of them and reports the detector-to-body offset on the
 other 20 %, before (the body model's own BlazePose definition) and after.
@@ -20,18 +20,11 @@ import time
 import numpy as np
 import torch
 
-from humanfield.body import SamplerConfig, load_body_model, sample_bodies
+from humanfield.body import load_body_model
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.regressor import MEDIAPIPE_FILE, LandmarkRegressor, calibrate
-from humanfield.fields import MeshField
-from humanfield.fit.photo import photo_camera
+from humanfield.data.synthetic import make_photo
 from humanfield.observe.photo import MediapipeDetector
-from humanfield.render import render
-from humanfield.render.images import shaded_picture
-
-SKIN = [(200, 170, 150), (150, 110, 90), (225, 195, 175), (110, 80, 60)]
-BACK = [(90, 100, 110), (200, 200, 200), (40, 40, 40), (120, 140, 110)]
-
 
 def radius(name: str) -> float:
     if name in BLAZEPOSE33_NAMES[1:11] or name == "nose":
@@ -42,31 +35,22 @@ def radius(name: str) -> float:
 
 
 def synth(model, count: int, seed: int, size: int = 512):
-    """Renders of random bodies with detections: dict of arrays."""
+    """Renders of random bodies (``make_photo``, any facing direction) with detections."""
     det = MediapipeDetector()
-    g = torch.Generator().manual_seed(seed)
-    params = sample_bodies(model, count, seed=seed, config=SamplerConfig(pose_scale=0.6, yaw_range=math.pi))
-    cam, _ = photo_camera((size, size))
-    P = (cam.K[0] @ torch.cat([cam.R[0], cam.t[0][:, None]], 1)).double().numpy()
     verts, dets, confs, inits, keep = [], [], [], [], []
+    P = None
     t0 = time.perf_counter()
     for i in range(count):
-        p = params[i]
-        depth = 2.5 + 1.5 * float(torch.rand(1, generator=g))
-        off = (torch.rand(2, generator=g) - 0.5) * 0.3 * depth / 3
-        with torch.no_grad():
-            out = model(p)
-            # Centre the body in the image at the drawn depth.
-            c = 0.5 * (out.vertices[0].amin(0) + out.vertices[0].amax(0))
-            shift = torch.tensor([float(off[0]), depth, float(off[1])]) - c
-            v = out.vertices[0] + shift
-            lm = out.keypoints["blazepose33"][0] + shift
-        res = render(MeshField(v, out.faces), cam, with_semantics=False)
-        img = shaded_picture(res, colour=SKIN[i % len(SKIN)], background=BACK[(i // 4) % len(BACK)])
-        d = det.detect(img)
+        sp = make_photo(model, seed + i, size=size, yaw_range=math.pi)
+        d = det.detect(sp.rgb)
         if d is None:
             continue
-        verts.append(v.double().numpy())
+        if P is None:
+            cam = sp.camera
+            P = (cam.K[0] @ torch.cat([cam.R[0], cam.t[0][:, None]], 1)).double().numpy()
+        with torch.no_grad():
+            lm = model(sp.params).keypoints["blazepose33"][0]
+        verts.append(sp.vertices.double().numpy())
         dets.append(d.keypoints)
         confs.append(d.confidence)
         inits.append(lm.double().numpy())

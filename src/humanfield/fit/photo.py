@@ -289,7 +289,6 @@ def fit_photo(
         r = (uv - kp).norm(dim=-1)
         e2d = (weights * robust(r, scale)).sum(-1) / weights.sum().clamp_min(1e-6) / scale
         total = e2d
-        terms = {"keypoints_px": r.detach()}
         if stage != "global":
             if world is not None:
                 pc = cam.world_to_camera(lm)
@@ -300,7 +299,7 @@ def fit_photo(
             total = total + config.w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
             if config.height is not None:
                 total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
-        return total, out, terms
+        return total, out
 
     def run(stage: str, iters: int, weights: torch.Tensor, extra=None, lr: float | None = None, scales=(1.0, 1.0)) -> torch.Tensor:
         """Adam on ``stage``'s parameters; the keypoints' robust scale goes geometrically from
@@ -314,7 +313,7 @@ def fit_photo(
             opt.zero_grad()
             params = batch.params()
             f = it / max(iters - 1, 1)
-            total, out, _ = loss_terms(params, weights, stage, scale * scales[0] * (scales[1] / scales[0]) ** f)
+            total, out = loss_terms(params, weights, stage, scale * scales[0] * (scales[1] / scales[0]) ** f)
             if extra is not None:
                 total = total + extra(out)
             total.sum().backward()
