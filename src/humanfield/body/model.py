@@ -247,6 +247,7 @@ class AnnyBody(BodyModel):
             semantics=self._semantics,
             part=self._part,
             part_names=self.part_names,
+            bone_transforms=out["bone_poses"],
         )
 
 

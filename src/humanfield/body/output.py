@@ -21,6 +21,9 @@ class BodyOutput:
             the vertex on the mean body, normalised per axis; DeepHuman eq. 1).
         part: (V,) long per-vertex body-part label, indexing ``part_names``.
         part_names: names of the parts.
+        bone_transforms: (B, J + 1, 4, 4) world transforms of the bones (root first; rotation
+            columns are the bone's axes, y along the bone; translation its head), or None for
+            models without a skeleton.
     Vertices, joints and keypoints are differentiable with respect to every ``BodyParams`` field.
     """
 
@@ -32,6 +35,7 @@ class BodyOutput:
     semantics: torch.Tensor
     part: torch.Tensor
     part_names: list[str]
+    bone_transforms: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

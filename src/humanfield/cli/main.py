@@ -35,18 +35,34 @@ def _progress():
     return cm()
 
 
-def _build_field(kind: str, params_path: str):
-    from humanfield.body import BodyParams, load_body_model
-    from humanfield.fields import MeshField
+FIELDS = ("exact", "neural")
 
-    if kind != "exact":
-        raise UserError(f"unknown field {kind!r} (available: exact)")
+
+def _body_field(kind: str, model, params, checkpoint: str | None = None):
+    """The field of one body: exact (MeshField of the posed mesh) or neural (imGHUM network)."""
+    import torch
+
+    from humanfield.fields import MeshField, NeuralField
+
+    if kind not in FIELDS:
+        raise UserError(f"unknown field {kind!r} (available: {', '.join(FIELDS)})")
+    with torch.no_grad():
+        if kind == "neural":
+            return NeuralField(params, model, network=checkpoint)
+        if checkpoint:
+            raise UserError("--checkpoint applies to --field neural only")
+        return MeshField.from_body(model(params))
+
+
+def _build_field(kind: str, params_path: str, checkpoint: str | None = None):
+    from humanfield.body import BodyParams, load_body_model
+
     params = BodyParams.load_json(params_path)
     model = load_body_model(params.model)
     model.check_params(params)
     if params.batch_size != 1:
         raise UserError(f"{params_path}: holds {params.batch_size} bodies; mesh takes one")
-    return MeshField.from_body(model(params))
+    return _body_field(kind, model, params, checkpoint)
 
 
 def cmd_sample(args: argparse.Namespace) -> None:
@@ -86,7 +102,7 @@ def cmd_mesh(args: argparse.Namespace) -> None:
     if not 8 <= args.resolution <= 2048:
         raise UserError("--resolution must lie in [8, 2048]")
     t0 = time.perf_counter()
-    field = _build_field(args.field, args.params)
+    field = _build_field(args.field, args.params, args.checkpoint)
     with _progress() as progress:
         res = extract_mesh(field, args.resolution, method="dense" if args.dense else "octree", progress=progress)
     save_mesh(res.mesh, args.out)
@@ -128,11 +144,9 @@ def _render_field(args: argparse.Namespace):
         params = model.neutral_params()
     if not 0 <= args.index < params.batch_size:
         raise UserError(f"--index {args.index} out of range: the file holds {params.batch_size} bodies")
-    import torch
-
-    with torch.no_grad():
-        out = model(params[args.index])
-    return MeshField.from_body(out)
+    if args.mesh is None and args.field != "exact" and args.method == "raycast":
+        raise UserError("--method raycast needs the exact field (a learnt field is sphere traced)")
+    return _body_field(args.field, model, params[args.index], args.checkpoint)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -153,7 +167,7 @@ def cmd_render(args: argparse.Namespace) -> None:
         raise UserError(f"--out must be a .png file, got {args.out}")
     t0 = time.perf_counter()
     field = _render_field(args)
-    if args.kind in ("semantics", "parts") and field.semantics is None:
+    if args.kind in ("semantics", "parts") and args.mesh:
         raise UserError(f"--kind {args.kind} needs a body (--params); a bare mesh has no semantics")
     if args.yaw is not None:
         yaws, names = [args.yaw], [f"yaw {args.yaw:g}"]
@@ -442,9 +456,86 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     )
 
 
+def cmd_train(args: argparse.Namespace) -> None:
+    """humanfield train imghum: train (or resume) the network; data are generated when missing."""
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.train import RunConfig, train
+    from humanfield.paths import cache_dir
+
+    if args.what != "imghum":
+        raise UserError(f"unknown model {args.what!r} (available: imghum)")
+    run = RunConfig.load(args.config) if args.config else RunConfig()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imghum_data"
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    with Progress(*cols, redirect_stdout=False) as bar:
+        data_task = bar.add_task("training data", total=run.data.shards, terms="")
+        stop = min(args.iterations or run.train.iterations, run.train.iterations)
+        train_task = bar.add_task("training", total=stop, terms="")
+
+        def on_data(stage: str, fraction: float) -> None:
+            bar.update(data_task, completed=round(fraction * run.data.shards))
+
+        def on_log(rec: dict) -> None:
+            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("o1", "o2", "e", "l", "s", "d"))
+            bar.update(train_task, completed=rec["step"], terms=terms)
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, device=args.device, iterations=args.iterations,
+            max_seconds=args.max_minutes * 60 if args.max_minutes else None, on_log=on_log, on_data=on_data,
+        )
+    print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    """humanfield eval imghum: the network's meshes against the exact bodies of held-out samples."""
+    from humanfield.io import save_json
+    from humanfield.models.evaluate import evaluate_imghum, summary_lines
+
+    if args.what != "imghum":
+        raise UserError(f"unknown model {args.what!r} (available: imghum)")
+    if args.bodies < 1:
+        raise UserError("--bodies must be at least 1")
+    if not 16 <= args.resolution <= 1024:
+        raise UserError("--resolution must lie in [16, 1024]")
+    with _progress() as progress:
+        report = evaluate_imghum(args.checkpoint, bodies=args.bodies, seed=args.seed, resolution=args.resolution, progress=progress)
+    if args.report:
+        save_json(report, args.report)
+    for line in summary_lines(report):
+        print(line)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network); resumable")
+    p.add_argument("what", choices=["imghum"])
+    p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
+    p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (under torchrun: one GPU per process)")
+    p.add_argument("--iterations", type=int, help="stop after this many steps in total (the schedule keeps the config's length)")
+    p.add_argument("--max-minutes", type=float, help="checkpoint and stop after this much wall time")
+    p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a learned model on held-out random bodies (imghum: IoU, Chamfer, NC, semantics)")
+    p.add_argument("what", choices=["imghum"])
+    p.add_argument("--checkpoint", help="model.safetensors (default: the shipped checkpoint)")
+    p.add_argument("--bodies", type=int, default=100)
+    p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
+    p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
+    p.add_argument("--report", help="write the full report (per body, per part) as JSON")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("reconstruct", help="one photo to a 3D human: body fit, dressed surface, semantic map and volume")
     p.add_argument("photo", help="photo of one person (PNG, JPEG, WebP, TIFF; any size)")
@@ -471,7 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", required=True, help="body parameters JSON (from sample or a fit)")
     p.add_argument("--resolution", type=int, default=256, help="cells per axis of the cube grid")
     p.add_argument("--out", required=True, help="mesh file to write (.ply, .obj or .glb)")
-    p.add_argument("--field", default="exact", help="which field: exact (the posed body's exact SDF)")
+    p.add_argument("--field", default="exact", choices=FIELDS, help="exact: the posed body's exact SDF; neural: the imGHUM network")
+    p.add_argument("--checkpoint", help="imGHUM network for --field neural (default: the shipped checkpoint)")
     p.add_argument("--dense", action="store_true", help="use the dense reference (full grid + scikit-image)")
     p.add_argument("--report", help="JSON file for figures: resolution, seconds, field_queries, vertices, faces, watertight")
     p.set_defaults(func=cmd_mesh)
@@ -481,6 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", help="render this mesh file instead of a body (normal, depth, silhouette)")
     p.add_argument("--up", default="z", choices=["z", "y"], help="up axis of a --mesh file (y: Y-up data facing +z, e.g. glTF)")
     p.add_argument("--index", type=int, default=0, help="which body of a multi-body parameter file")
+    p.add_argument("--field", default="exact", choices=FIELDS, help="exact: the posed body's exact SDF; neural: the imGHUM network")
+    p.add_argument("--checkpoint", help="imGHUM network for --field neural (default: the shipped checkpoint)")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--size", type=int, default=512, help="image width and height in pixels (per view)")
     p.add_argument(

@@ -1,0 +1,162 @@
+"""Training data for imGHUM, synthesised from the body model and cached in shards on disk.
+
+For each body of the seeded sampler (:func:`humanfield.body.sample_bodies`):
+
+* ``surface``: points on the skin (area-uniform) with their unit normals, semantics and part;
+* ``near``: surface points moved by Gaussian noise (half with each of ``near_sigma``), with the
+  exact signed distance and the semantics of the nearest surface point (``MeshField``);
+* ``uniform``: points uniform in the body's box padded by ``pad`` metres, with exact signed
+  distance and semantics;
+* the body's :class:`~humanfield.models.imghum.Skeleton`, so training never runs the body model.
+
+Shard ``i`` holds the bodies ``sample_bodies(model, shard_size, seed=config.seed + i)``; a shard
+is a safetensors file named by the data configuration's hash, so changed settings never mix
+with old files and an interrupted generation resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+from typing import Callable
+
+import torch
+
+from humanfield.models.imghum import PartSpec, Skeleton, build_part_spec, skeleton_from_output
+
+
+@dataclasses.dataclass(frozen=True)
+class ImGHUMDataConfig:
+    """What the training set holds. Defaults follow imGHUM's per-body sampling (512 surface,
+    256 near, 256 uniform points)."""
+
+    bodies: int = 4096
+    shard_size: int = 256
+    seed: int = 100_000
+    surface: int = 512
+    near: int = 256
+    uniform: int = 256
+    near_sigma: tuple[float, float] = (0.005, 0.03)
+    pad: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.bodies < 1 or self.shard_size < 1:
+            raise ValueError("bodies and shard_size must be positive")
+        if min(self.surface, self.near, self.uniform) < 1:
+            raise ValueError("surface, near and uniform point counts must be positive")
+
+    @property
+    def shards(self) -> int:
+        return -(-self.bodies // self.shard_size)
+
+    def key(self) -> str:
+        d = dataclasses.asdict(self)
+        d.pop("bodies")  # more bodies extend the same shards
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ImGHUMDataConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown imGHUM data options: {sorted(unknown)}")
+        d = dict(d)
+        if "near_sigma" in d:
+            d["near_sigma"] = tuple(d["near_sigma"])
+        return cls(**d)
+
+
+def synthesize(model, params, config: ImGHUMDataConfig, seed: int, spec: PartSpec | None = None) -> dict[str, torch.Tensor]:
+    """Samples for a batch of bodies ``params`` (B): a dict of float32 / long tensors, batch first."""
+    from humanfield.fields import MeshField
+    from humanfield.geometry.sampling import sample_surface
+
+    spec = spec or build_part_spec(model)
+    g = torch.Generator().manual_seed(int(seed))
+    with torch.no_grad():
+        out = model(params)
+        skel = skeleton_from_output(model, params, out, spec)
+        field = MeshField.from_body(out)
+        B = params.batch_size
+        surf, normals, sem, part, near, uni = [], [], [], [], [], []
+        for b in range(B):
+            v = out.vertices[b]
+            p, n, fidx, bary = sample_surface(v, out.faces, config.surface + config.near, generator=g)
+            corner = out.faces[fidx]
+            sem.append((bary[..., None] * out.semantics[corner]).sum(1)[: config.surface])
+            part.append(out.part[corner.gather(1, bary.argmax(1, keepdim=True))[:, 0]][: config.surface])
+            surf.append(p[: config.surface])
+            normals.append(n[: config.surface])
+            half = config.near // 2
+            sigma = torch.cat([torch.full((half,), config.near_sigma[0]), torch.full((config.near - half,), config.near_sigma[1])])
+            near.append(p[config.surface :] + sigma[:, None] * torch.randn(config.near, 3, generator=g))
+            lo, hi = v.min(0).values - config.pad, v.max(0).values + config.pad
+            uni.append(lo + (hi - lo) * torch.rand(config.uniform, 3, generator=g))
+        near_t, uni_t = torch.stack(near), torch.stack(uni)
+        q = field(torch.cat([near_t, uni_t], dim=1))
+    data = {
+        "surface_points": torch.stack(surf),
+        "surface_normals": torch.stack(normals),
+        "surface_semantics": torch.stack(sem),
+        "surface_part": torch.stack(part),
+        "near_points": near_t,
+        "near_sdf": q.sdf[:, : config.near],
+        "near_semantics": q.semantics[:, : config.near],
+        "uniform_points": uni_t,
+        "uniform_sdf": q.sdf[:, config.near :],
+    }
+    data = {k: v.float() if v.is_floating_point() else v for k, v in data.items()}
+    data.update({k: v.float() for k, v in skel.as_dict("skeleton.").items()})
+    return data
+
+
+def shard_path(root: pathlib.Path, config: ImGHUMDataConfig, index: int) -> pathlib.Path:
+    return pathlib.Path(root) / f"imghum-{config.key()}" / f"shard-{index:05d}.safetensors"
+
+
+def generate_shards(
+    model, root: str | pathlib.Path, config: ImGHUMDataConfig, progress: Callable[[str, float], None] | None = None,
+    shards: list[int] | None = None,
+) -> list[pathlib.Path]:
+    """Write the missing shards (all, or those in ``shards``) and return every shard's path."""
+    from safetensors.torch import save_file
+
+    from humanfield.body.sampler import sample_bodies
+    from humanfield.io import atomic_path
+
+    root = pathlib.Path(root)
+    spec = build_part_spec(model)
+    todo = list(range(config.shards)) if shards is None else shards
+    paths = []
+    for n, i in enumerate(todo):
+        path = shard_path(root, config, i)
+        paths.append(path)
+        if not path.is_file():
+            size = min(config.shard_size, config.bodies - i * config.shard_size)
+            params = sample_bodies(model, config.shard_size, seed=config.seed + i)[:size]
+            data = synthesize(model, params, config, seed=config.seed + i, spec=spec)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            meta = {"format": "humanfield.imghum_data/1", "config": json.dumps(config.to_dict()), "shard": str(i)}
+            with atomic_path(path) as tmp:
+                save_file({k: v.contiguous() for k, v in data.items()}, str(tmp), metadata=meta)
+        if progress:
+            progress("training data", (n + 1) / len(todo))
+    return paths
+
+
+def load_shards(paths: list[pathlib.Path]) -> dict[str, torch.Tensor]:
+    """Concatenate shards into one dict of tensors (bodies first)."""
+    from safetensors.torch import load_file
+
+    parts = [load_file(str(p)) for p in paths]
+    return {k: torch.cat([d[k] for d in parts]) for k in parts[0]}
+
+
+def skeleton_of(data: dict[str, torch.Tensor], index: torch.Tensor | slice | None = None) -> Skeleton:
+    sk = Skeleton.from_dict(data, "skeleton.")
+    return sk if index is None else sk[index]
