@@ -445,6 +445,22 @@ def case_photo(kind: str, count: int = 20) -> dict:
     return res
 
 
+def case_imghum(bodies: int, resolution: int = 256) -> dict:
+    """The shipped imGHUM checkpoint on held-out bodies (full report: results/imghum_eval.json)."""
+    from humanfield.models.evaluate import evaluate_imghum
+
+    rep = evaluate_imghum(bodies=bodies, seed=7, resolution=resolution)
+    (pathlib.Path(__file__).parent / "results" / "imghum_eval.json").write_text(json.dumps(rep, indent=1))
+    s = rep["summary"]
+    row = {"case": f"imghum-{bodies}-{resolution}", "seconds": s["seconds"]["median"], "parameters": rep["parameters"]}
+    for k in ("iou", "chamfer_x1e3", "nc", "surface_sdf_mm", "semantics_cm", "part_accuracy"):
+        row[f"mean_{k}"] = s[k]["mean"]
+        row[f"median_{k}"] = s[k]["median"]
+    row["max_seconds"] = s["seconds"]["max"]
+    row["worst_part_sdf_mm"] = max(rep["per_part"].items(), key=lambda kv: kv[1]["sdf_mm"])
+    return row
+
+
 def _sub(name: str, *args) -> dict:
     cmd = [sys.executable, __file__, "--case", name, *map(str, args)]
     out = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=True).stdout
@@ -468,6 +484,7 @@ def main() -> None:
             "silhouette": lambda n: case_silhouette(int(n)),
             "fit": lambda k, n: case_fit(k, int(n)),
             "photo": lambda k, n=20: case_photo(k, int(n)),
+            "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
         }[name]
         print(json.dumps(fn(*rest)))
         return
@@ -499,6 +516,8 @@ def main() -> None:
         for kind, n in (("real", 0), ("synthetic", 20)):
             rows.append(_sub("photo", kind, n))
             print(rows[-1], flush=True)
+        rows.append(_sub("imghum", 100, 256))
+        print(rows[-1], flush=True)
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     path = pathlib.Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

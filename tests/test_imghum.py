@@ -261,7 +261,6 @@ def test_neural_field_gradients_match_finite_differences(body_model):
         assert abs(float(num) - float(gx[0, 2, 0])) < 1e-5
 
 
-@pytest.mark.skipif(not default_checkpoint().is_file(), reason="no shipped checkpoint")
 def test_shipped_checkpoint_represents_held_out_bodies(body_model):
     """The shipped network, on held-out bodies, against the exact body field: volumetric IoU,
     surface error and a watertight mesh by octree marching cubes."""
@@ -271,37 +270,89 @@ def test_shipped_checkpoint_represents_held_out_bodies(body_model):
     params = sample_bodies(body_model, 2, seed=7)
     for i in range(2):
         r = evaluate_body(net, body_model, params[i], resolution=96, samples=4000, iou_samples=30_000, seed=i)
-        assert r["iou"] > 0.9, r
-        assert r["surface_sdf_mm"] < 6.0, r
+        assert r["iou"] > 0.93, r
+        assert r["surface_sdf_mm"] < 4.0, r
+        assert r["semantics_cm"] < 2.0 and r["part_accuracy"] > 0.9, r
         assert r["watertight"]
 
 
 def test_cli_mesh_and_render_the_neural_field(body_model, tmp_path):
-    """`humanfield mesh/render --field neural` run unchanged on the network (shipped weights or,
-    without them, a checkpoint given with --checkpoint)."""
+    """`humanfield mesh/render --field neural` run unchanged on the shipped network: the mesh
+    spans the true body's box and the silhouette matches the exact field's."""
     from humanfield.cli.main import main
     from humanfield.io import load_image, load_mesh
 
     params = sample_bodies(body_model, 1, seed=21)
     pfile = tmp_path / "p.json"
     pfile.write_text(json.dumps(params.to_dict(joint_names=body_model.joint_names, shape_names=body_model.shape_names)))
-    ckpt = default_checkpoint()
-    if not ckpt.is_file():
-        ckpt = tmp_path / "n.safetensors"
-        build_imghum(body_model, ImGHUMConfig(width=16, depth=2)).save(ckpt)
-    args = ["--params", str(pfile), "--field", "neural", "--checkpoint", str(ckpt)]
+    args = ["--params", str(pfile), "--field", "neural"]
     assert main(["mesh", *args, "--resolution", "64", "--out", str(tmp_path / "m.ply")]) == 0
     mesh = load_mesh(tmp_path / "m.ply")
     with torch.no_grad():
         v = body_model(params).vertices[0]
     assert mesh.vertices.shape[0] > 1000
-    assert (mesh.vertices.min(0).values - v.min(0).values).abs().max() < 0.05
-    assert (mesh.vertices.max(0).values - v.max(0).values).abs().max() < 0.05
+    assert (mesh.vertices.min(0).values - v.min(0).values).abs().max() < 0.02
+    assert (mesh.vertices.max(0).values - v.max(0).values).abs().max() < 0.02
     assert main(["render", *args, "--size", "48", "--kind", "silhouette", "--out", str(tmp_path / "s.png")]) == 0
     neural = load_image(tmp_path / "s.png")
     assert main(["render", "--params", str(pfile), "--size", "48", "--kind", "silhouette", "--out", str(tmp_path / "e.png")]) == 0
     exact = load_image(tmp_path / "e.png")
     a, b = neural[..., 0] > 127, exact[..., 0] > 127
-    assert (a & b).sum() / (a | b).sum() > 0.75
+    assert (a & b).sum() / (a | b).sum() > 0.9
+    assert main(["render", *args, "--checkpoint", str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "n.png")]) == 2
     with pytest.raises(SystemExit):
         main(["mesh", "--params", str(pfile), "--field", "nope", "--out", str(tmp_path / "x.ply")])
+
+
+def test_fitting_objectives_work_on_the_neural_field(body_model):
+    """The fitting code's data terms take the network unchanged: fitting the shape code of a
+    body to points on a held-out body's skin through the NeuralField recovers its height
+    and weight phenotypes much better than the start."""
+    from humanfield.fields import NeuralField
+    from humanfield.fit.objectives import surface_terms
+    from humanfield.geometry.sampling import sample_surface
+
+    net = ImGHUM.load(default_checkpoint()).requires_grad_(False)
+    true = sample_bodies(body_model, 1, seed=31)
+    true = type(true)(true.global_orient, true.body_pose, true.transl, torch.tensor([[0.5, 0.8, 0.5, 0.75, 0.85, 0.5]]))
+    with torch.no_grad():
+        out = body_model(true)
+        pts, nrm, _, _ = sample_surface(out.vertices[0], out.faces, 1500, generator=torch.Generator().manual_seed(0))
+    shape = torch.full((1, 6), 0.5, requires_grad=True)
+    opt = torch.optim.Adam([shape], lr=0.02)
+    for _ in range(60):
+        p = type(true)(true.global_orient, true.body_pose, true.transl, shape.clamp(0, 1))
+        dist, normal = surface_terms(NeuralField(p, body_model, network=net), pts, nrm, None, 1.0)
+        loss = dist + 0.05 * normal
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    err_start = (torch.tensor([0.75, 0.85]) - 0.5).abs()
+    err = (shape.detach()[0, [3, 4]] - torch.tensor([0.75, 0.85])).abs()
+    assert (err < 0.35 * err_start).all(), shape
+
+
+def test_cli_train_resume_and_eval(body_model, tmp_path):
+    """`humanfield train imghum` (TOML config, resumed by running it again) and
+    `humanfield eval imghum` on its checkpoint; bad configs fail with a one-line error."""
+    from humanfield.cli.main import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        "[model]\nwidth = 16\ndepth = 2\nactivation = \"silu\"\n"
+        f"[data]\nbodies = 4\nshard_size = 2\nseed = {TINY_DATA.seed}\nsurface = 48\nnear = 24\nuniform = 24\n"
+        "[train]\niterations = 4\nbodies_per_batch = 2\ncheckpoint_every = 2\nlog_every = 1\n"
+    )
+    common = ["train", "imghum", "--config", str(cfg), "--out", str(tmp_path / "run"), "--data", str(tmp_path / "data")]
+    assert main([*common, "--iterations", "2"]) == 0
+    assert main(common) == 0
+    steps = [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+    report = tmp_path / "r.json"
+    ckpt = tmp_path / "run" / "model.safetensors"
+    assert main(["eval", "imghum", "--checkpoint", str(ckpt), "--bodies", "1", "--resolution", "32", "--report", str(report)]) == 0
+    r = json.loads(report.read_text())
+    assert r["checkpoint_step"] == "4" and 0 <= r["summary"]["iou"]["mean"] <= 1 and len(r["per_part"]) == 16
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"model": {"widht": 3}}))
+    assert main(["train", "imghum", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2

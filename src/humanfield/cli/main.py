@@ -316,6 +316,7 @@ def cmd_fit(args: argparse.Namespace) -> None:
         iters_pose=int(150 * args.effort),
         iters_full=int(100 * args.effort),
         seed=args.seed,
+        body_field=args.body_field,
     )
     rconf = ResidualTrainConfig(steps=int(1500 * args.effort), seed=args.seed)
     with _progress() as progress:
@@ -490,6 +491,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         path = train(
             load_body_model(), run, args.out, data_dir, device=args.device, iterations=args.iterations,
             max_seconds=args.max_minutes * 60 if args.max_minutes else None, on_log=on_log, on_data=on_data,
+            snapshot_every=args.snapshot_every,
         )
     print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
@@ -526,6 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, help="stop after this many steps in total (the schedule keeps the config's length)")
     p.add_argument("--max-minutes", type=float, help="checkpoint and stop after this much wall time")
     p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.add_argument("--snapshot-every", type=int, help="also keep snapshots/model-STEP.safetensors every N steps (learning curves)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a learned model on held-out random bodies (imghum: IoU, Chamfer, NC, semantics)")
@@ -609,6 +612,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--effort", type=float, default=1.0, help="scale the optimisation steps (0.3 quick, 2 thorough)")
         p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
         p.add_argument("--retries", type=int, default=2, help="further frame hypotheses to try when the fit stays far from the data")
+        p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
             p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"), help="sensor position in the cloud's frame (a depth camera's own frame: 0 0 0); tells front from back")

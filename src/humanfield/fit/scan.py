@@ -54,6 +54,9 @@ class FitConfig:
         clothing: the data may be dressed: the body may lie inside it but not outside, so
             data-to-body distances outside the body and body-to-data distances inside the
             data count only ``clothing_weight``.
+        body_field: the body's field in the full stage's data terms: "exact" (``MeshField``
+            of the posed mesh) or "neural" (the imGHUM network, ``NeuralField``; smooth
+            everywhere, at the network's accuracy).
     """
 
     partial: bool = False
@@ -72,6 +75,7 @@ class FitConfig:
     viewpoint: tuple[float, float, float] | None = None
     retry_above: float = 0.006
     retries: int = 2
+    body_field: str = "exact"
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
@@ -380,10 +384,22 @@ def fit_body(
             progress(label, (it + 1) / iters)
         return last
 
+    if config.body_field not in ("exact", "neural"):
+        raise ValueError(f"body_field must be 'exact' or 'neural', got {config.body_field!r}")
+    network = None
+    if config.body_field == "neural":
+        from humanfield.fields import NeuralField
+        from humanfield.models.imghum import ImGHUM, default_checkpoint
+
+        network = ImGHUM.load(default_checkpoint()).requires_grad_(False)
+
     def full_loss(p: _Params, params: BodyParams, pts, nrm, tree) -> torch.Tensor:
         out = model(params)
         v = out.vertices[0]
-        field = MeshField(v, faces)
+        if network is not None:
+            field = NeuralField(params, model, network=network, output=out)
+        else:
+            field = MeshField(v, faces)
         idx = torch.randint(pts.shape[0], (config.samples,), generator=g)
         sp, sn = pts[idx], None if nrm is None else nrm[idx]
         w_out = config.clothing_weight if config.clothing else 1.0

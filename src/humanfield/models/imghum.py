@@ -82,6 +82,8 @@ class ImGHUMConfig:
         single_width: hidden width of the single MLP (None: chosen to match the part-based
             parameter count within a few per cent).
         k: parts per point (routing); 2 or 3.
+        activation: "softplus" (IGR / imGHUM, with sharpness ``beta``) or "silu" (smooth too,
+            and about 20x cheaper to evaluate on a CPU).
         beta: Softplus sharpness (IGR / imGHUM use 100).
         local_scale: metres per unit of the networks' input coordinates (a limb's thickness,
             so that the default initialisation already resolves features of that size).
@@ -92,6 +94,7 @@ class ImGHUMConfig:
     depth: int = 4
     single_width: int | None = None
     k: int = 2
+    activation: Literal["softplus", "silu"] = "softplus"
     beta: float = 100.0
     local_scale: float = 0.1
 
@@ -100,6 +103,8 @@ class ImGHUMConfig:
             raise ValueError(f"parts must be 'parts' or 'single', got {self.parts!r}")
         if self.width < 4 or self.depth < 1:
             raise ValueError("width must be >= 4 and depth >= 1")
+        if self.activation not in ("softplus", "silu"):
+            raise ValueError(f"activation must be 'softplus' or 'silu', got {self.activation!r}")
         if not 1 <= self.k <= 4:
             raise ValueError("k must lie in [1, 4]")
 
@@ -273,7 +278,7 @@ class _MLP(nn.Module):
     """Softplus MLP with the conditioning added in the first layer (so it is computed once
     per body, not once per point): h1 = W_x x + (W_c c)[body] + b."""
 
-    def __init__(self, cond: int, width: int, depth: int, beta: float) -> None:
+    def __init__(self, cond: int, width: int, depth: int, beta: float, activation: str = "softplus") -> None:
         super().__init__()
         self.inp = nn.Linear(3, width)
         self.cond = nn.Linear(max(cond, 1), width, bias=False)
@@ -282,7 +287,7 @@ class _MLP(nn.Module):
         self.out = nn.Linear(width, 4)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
-        self.act = nn.Softplus(beta=beta)
+        self.act = nn.Softplus(beta=beta) if activation == "softplus" else nn.SiLU()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
         """x (M, 3), cond (B, C), body (M,) long -> (M, 4) (sdf, semantics corrections)."""
@@ -312,12 +317,11 @@ class ImGHUM(nn.Module):
         self.shape_dim = 6
         if config.parts == "parts":
             self.nets = nn.ModuleList(
-                _MLP(3 * len(j) + self.shape_dim, config.width, config.depth, config.beta) for j in spec.part_joints
+                _MLP(3 * len(j) + self.shape_dim, config.width, config.depth, config.beta, config.activation) for j in spec.part_joints
             )
-            self.register_buffer("_cond_index", torch.zeros(0, dtype=torch.long))
         else:
             width = config.single_width or self._matched_width()
-            self.nets = nn.ModuleList([_MLP(3 * len(spec.pose_joints) + self.shape_dim, width, config.depth, config.beta)])
+            self.nets = nn.ModuleList([_MLP(3 * len(spec.pose_joints) + self.shape_dim, width, config.depth, config.beta, config.activation)])
 
     def _matched_width(self) -> int:
         target = sum(
@@ -449,6 +453,7 @@ class ImGHUM(nn.Module):
             if meta.get("format") != FORMAT:
                 raise ValueError(f"{path}: not an imGHUM checkpoint (format {meta.get('format')!r})")
             state = {k: f.get_tensor(k) for k in f.keys()}
+        state.pop("_cond_index", None)  # an empty buffer of early checkpoints
         net = cls(
             PartSpec.from_dict(json.loads(meta["spec"])),
             state["rest_frames"],

@@ -43,7 +43,9 @@ TERMS = ("o1", "o2", "e", "l", "s", "d")
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Optimisation options. Loss weights default to imGHUM's (λo1 1 -> 50, λo2 1, λe 0.1,
-    λl 0.1, λs 0.5) and Adam at 2e-4; ``lambda_d`` (exact distances) is ours."""
+    λl 0.1, λs 0.5) and Adam at 2e-4; ``lambda_d`` (exact distances) is ours. ``grad_clip``
+    clips the global gradient norm (None: off, as in the shipped run, whose log shows a few
+    transient spikes of the eikonal term at its high early learning rate)."""
 
     iterations: int = 20_000
     bodies_per_batch: int = 8
@@ -61,6 +63,7 @@ class TrainConfig:
     log_every: int = 50
     seed: int = 0
     init_seed: int = 0
+    grad_clip: float | None = None
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.bodies_per_batch < 1:
@@ -232,6 +235,7 @@ def train(
     max_seconds: float | None = None,
     on_log: Callable[[dict], None] | None = None,
     on_data: Callable[[str, float], None] | None = None,
+    snapshot_every: int | None = None,
 ) -> pathlib.Path:
     """Train (or resume) an imGHUM network; returns the path of the final ``model.safetensors``.
 
@@ -244,6 +248,8 @@ def train(
         iterations: stop after this many steps in total (default: ``run.train.iterations``;
             the schedule always spans ``run.train.iterations``).
         max_seconds: stop (after checkpointing) once this much wall time has passed.
+        snapshot_every: also keep ``snapshots/model-STEP.safetensors`` every this many steps
+            (for learning curves).
     """
     from humanfield.models.data import generate_shards, load_shards
     from humanfield.models.imghum import build_imghum
@@ -299,6 +305,8 @@ def train(
             loss.backward()
             if world > 1:
                 _average_gradients(net, world)
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
             opt.step()
             step += 1
             for k in TERMS:
@@ -317,6 +325,8 @@ def train(
             if rank == 0 and (step % cfg.checkpoint_every == 0 or done):
                 save_state(last, net, opt, step, run)
                 net.save(out / "model.safetensors", {"step": str(step), "run": json.dumps(run.to_dict())})
+            if rank == 0 and snapshot_every and (step % snapshot_every == 0 or done):
+                net.save(out / "snapshots" / f"model-{step:06d}.safetensors", {"step": str(step), "run": json.dumps(run.to_dict())})
             if done:
                 break
     finally:
