@@ -24,7 +24,7 @@ from typing import Callable
 
 import torch
 
-from humanfield.models.imghum import PartSpec, Skeleton, build_part_spec, skeleton_from_output
+from humanfield.models.imghum import PartSpec, Skeleton, build_part_spec, options_from_dict, skeleton_from_output
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,14 +61,10 @@ class ImGHUMDataConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImGHUMDataConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown imGHUM data options: {sorted(unknown)}")
         d = dict(d)
         if "near_sigma" in d:
-            d["near_sigma"] = tuple(d["near_sigma"])
-        return cls(**d)
+            d["near_sigma"] = tuple(d["near_sigma"])  # JSON and TOML give lists
+        return options_from_dict(cls, d, "data")
 
 
 def synthesize(model, params, config: ImGHUMDataConfig, seed: int, spec: PartSpec | None = None) -> dict[str, torch.Tensor]:

@@ -39,6 +39,14 @@ from humanfield.body.parts import PART_NAMES, bone_to_part
 
 FORMAT = "humanfield.imghum/1"
 
+
+def options_from_dict(cls, d: dict, what: str):
+    """A frozen options dataclass from a config-file section; unknown keys are an error."""
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown imGHUM {what} options: {sorted(unknown)}")
+    return cls(**d)
+
 # Reference bone of each part (its local frame).
 PART_FRAME_BONE: dict[str, str] = {
     "head": "head", "neck": "neck02", "torso": "spine02", "pelvis": "root",
@@ -113,11 +121,7 @@ class ImGHUMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImGHUMConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown imGHUM model options: {sorted(unknown)}")
-        return cls(**d)
+        return options_from_dict(cls, d, "model")
 
 
 @dataclasses.dataclass

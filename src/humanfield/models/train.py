@@ -35,7 +35,7 @@ from typing import Callable
 import torch
 
 from humanfield.models.data import ImGHUMDataConfig
-from humanfield.models.imghum import ImGHUM, ImGHUMConfig, Skeleton
+from humanfield.models.imghum import ImGHUM, ImGHUMConfig, Skeleton, options_from_dict
 
 TERMS = ("o1", "o2", "e", "l", "s", "d")
 
@@ -76,11 +76,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown imGHUM training options: {sorted(unknown)}")
-        return cls(**d)
+        return options_from_dict(cls, d, "training")
 
 
 @dataclasses.dataclass(frozen=True)
