@@ -124,6 +124,7 @@ class AnnyBody(BodyModel):
         self._models: dict[torch.dtype, torch.nn.Module] = {torch.float64: base}
         self._lock = threading.Lock()
         self.bone_labels: list[str] = list(base.bone_labels)
+        self.bone_parents: list[int] = [int(x) for x in base.bone_parents]  # into bone_labels; -1 for the root
         self.joint_names = self.bone_labels[1:]
         self.shape_names = list(base.phenotype_labels)
         self.part_names = list(PART_NAMES)

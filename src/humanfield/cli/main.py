@@ -457,6 +457,63 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     )
 
 
+def _shape_arg(text: str | None, model):
+    """--shape: a JSON object of phenotypes ({"height": 0.8}) or a list of S values; None: mean."""
+    import json
+
+    import torch
+
+    shape = torch.full((model.num_shape,), 0.5)
+    if not text:
+        return shape
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--shape is not JSON ({exc})") from None
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if k not in model.shape_names:
+                raise UserError(f"--shape: unknown phenotype {k!r} (known: {', '.join(model.shape_names)})")
+            shape[model.shape_names.index(k)] = float(v)
+    elif isinstance(value, list) and len(value) == model.num_shape:
+        shape = torch.tensor([float(v) for v in value])
+    else:
+        raise UserError(f"--shape must be an object of phenotypes or a list of {model.num_shape} numbers")
+    if (shape < 0).any() or (shape > 1).any():
+        raise UserError("--shape: phenotypes must lie in [0, 1]")
+    return shape
+
+
+def cmd_mocap(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from humanfield.body import load_body_model
+    from humanfield.data import mocap
+    from humanfield.io import atomic_path, save_image
+
+    if args.action == "import":
+        if not args.out.endswith(".npz"):
+            raise UserError("--out must be an .npz file")
+        clip = mocap.parse_bvh(args.input)
+        if args.fps is not None:
+            if args.fps <= 0:
+                raise UserError("--fps must be positive")
+            step = max(1, int(round(clip.fps / args.fps)))
+            clip = clip.subsample(step)
+        model = load_body_model()
+        motion = mocap.retarget(clip, model, shape=_shape_arg(args.shape, model))
+        with atomic_path(args.out) as tmp:
+            mocap.save_motion(motion, tmp)
+        print(f"wrote {args.out}: {clip.num_frames} frames at {motion.fps:g} fps, {len(motion.driven)} joints driven")
+    else:
+        model = load_body_model()
+        motion = mocap.load_motion(args.input, model)
+        frames = args.frames if args.frames else args.count
+        pic = mocap.preview_strip(model, motion.params, frames, size=args.size)
+        save_image(pic, args.out)
+        print(f"wrote {args.out}: {np.asarray(pic).shape[1]} x {np.asarray(pic).shape[0]} px")
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     """humanfield train imghum: train (or resume) the network; data are generated when missing."""
     import pathlib
@@ -539,6 +596,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
     p.add_argument("--report", help="write the full report (per body, per part) as JSON")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("mocap", help="motion capture: import a BVH clip onto Anny, preview a pose file")
+    msub = p.add_subparsers(dest="action", required=True)
+    q = msub.add_parser("import", help="retarget a BVH clip (CMU/cgspeed or Anny skeleton) to Anny body parameters per frame")
+    q.add_argument("input", help="BVH file")
+    q.add_argument("--out", required=True, help=".npz with global_orient (T,3), body_pose (T,J,3), transl (T,3), shape (T,S), fps, joint_names")
+    q.add_argument("--fps", type=float, help="keep about this many frames per second (default: all frames)")
+    q.add_argument("--shape", help='phenotypes as JSON, e.g. \'{"height": 0.8, "gender": 1}\' (default: the mean body)')
+    q.set_defaults(func=cmd_mocap)
+    q = msub.add_parser("preview", help="a few frames of a pose file side by side")
+    q.add_argument("input", help=".npz from mocap import")
+    q.add_argument("--out", required=True, help="PNG to write")
+    q.add_argument("--count", type=int, default=6, help="frames spread evenly over the clip")
+    q.add_argument("--frames", type=int, nargs="+", help="these frame indices instead")
+    q.add_argument("--size", type=int, default=256, help="panel size in pixels")
+    q.set_defaults(func=cmd_mocap)
 
     p = sub.add_parser("reconstruct", help="one photo to a 3D human: body fit, dressed surface, semantic map and volume")
     p.add_argument("photo", help="photo of one person (PNG, JPEG, WebP, TIFF; any size)")
