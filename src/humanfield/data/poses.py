@@ -1,0 +1,233 @@
+"""The pose set (real motion on Anny) and realistic random people.
+
+The pose set is every frame of the CMU clips shipped in ``data/mocap/cmu`` (10 fps), retargeted
+onto Anny's mean body by :func:`humanfield.data.mocap.retarget` and stored in the package
+(``data/assets/cmu_poses.npz``, rebuilt by ``scripts/build_pose_set.py``). It is split by
+*subject*, so the validation and test subjects are people the learned models never saw:
+
+* train: 01 (playground climbing, hanging, sitting), 03 (walking on uneven terrain), 07 (walks),
+  131 (walk, hop, duck, jump), 135 (martial-arts kata, kicks, punches);
+* val: 05 (modern dance), 55 (lambada);
+* test: 02 (walk, run, jump, punch, bend and scoop, swordplay, washing), 35 (walks and runs).
+
+:func:`sample_people` draws people: shapes from Anny's population model (its WHO-calibrated
+height and weight by age; :func:`population_shapes`) or the project's sampler, poses from the
+pose set (mirrored at random, optionally perturbed), the learned prior, or the uniform sampler.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import pathlib
+
+import numpy as np
+import torch
+
+from humanfield.body.params import BodyParams
+
+SPLITS: dict[str, tuple[str, ...]] = {
+    "train": ("01", "03", "07", "131", "135"),
+    "val": ("05", "55"),
+    "test": ("02", "35"),
+}
+POSE_SET_FORMAT = "humanfield.pose_set/1"
+
+
+def pose_set_path() -> pathlib.Path:
+    return pathlib.Path(__file__).resolve().parent / "assets" / "cmu_poses.npz"
+
+
+def clips_root() -> pathlib.Path | None:
+    """The shipped BVH clips (a source checkout has them under ``data/mocap/cmu/bvh``)."""
+    root = pathlib.Path(__file__).resolve().parents[3] / "data" / "mocap" / "cmu" / "bvh"
+    return root if root.is_dir() else None
+
+
+@dataclasses.dataclass
+class PoseSet:
+    """Frames of real motion on Anny's mean body.
+
+    Attributes:
+        global_orient: (N, 3) root rotation vectors (Z up, the clip's own heading).
+        body_pose: (N, J, 3) rotation vectors of all of Anny's joints (undriven ones at rest).
+        transl: (N, 3) root translation, metres, ground at z = 0 per clip.
+        subject, clip: (N,) CMU subject and clip names; frame: (N,) index within the clip.
+        driven: the joints the clips set (the rest are at rest).
+        joint_names: Anny's joints.
+    """
+
+    global_orient: torch.Tensor
+    body_pose: torch.Tensor
+    transl: torch.Tensor
+    subject: np.ndarray
+    clip: np.ndarray
+    frame: np.ndarray
+    driven: list[str]
+    joint_names: list[str]
+
+    def __len__(self) -> int:
+        return int(self.global_orient.shape[0])
+
+    def select(self, index) -> "PoseSet":
+        index = torch.as_tensor(index)
+        ix = index.numpy()
+        return PoseSet(self.global_orient[index], self.body_pose[index], self.transl[index], self.subject[ix],
+                       self.clip[ix], self.frame[ix], self.driven, self.joint_names)  # fmt: skip
+
+    def split(self, name: str) -> "PoseSet":
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r} (available: {', '.join(SPLITS)})")
+        return self.select(np.nonzero(np.isin(self.subject, SPLITS[name]))[0])
+
+    def driven_index(self) -> torch.Tensor:
+        return torch.tensor([self.joint_names.index(n) for n in self.driven])
+
+    def params(self, shape: torch.Tensor | None = None) -> BodyParams:
+        """All frames as BodyParams (shape (N, S) or the mean body)."""
+        n = len(self)
+        shape = torch.full((n, 6), 0.5) if shape is None else shape
+        return BodyParams(self.global_orient, self.body_pose, self.transl, shape)
+
+
+def build_pose_set(model, root: str | pathlib.Path, progress=None) -> dict[str, np.ndarray]:
+    """Retarget every ``root/<subject>/<clip>.bvh`` onto Anny's mean body (the arrays
+    :func:`load_pose_set` reads; :func:`save_pose_set` writes them)."""
+    from humanfield.data.mocap import parse_bvh, retarget
+
+    files = sorted(pathlib.Path(root).glob("*/*.bvh"))
+    if not files:
+        raise ValueError(f"{root}: no BVH clips under <subject>/<clip>.bvh")
+    cols: dict[str, list] = {k: [] for k in ("global_orient", "driven_pose", "transl", "subject", "clip", "frame")}
+    driven = None
+    for k, f in enumerate(files):
+        motion = retarget(parse_bvh(f), model)
+        if driven is None:
+            driven = motion.driven
+        idx = [model.joint_names.index(n) for n in driven]
+        T = motion.params.batch_size
+        cols["global_orient"].append(motion.params.global_orient.numpy())
+        cols["driven_pose"].append(motion.params.body_pose[:, idx].numpy())
+        cols["transl"].append(motion.params.transl.numpy())
+        cols["subject"] += [f.parent.name] * T
+        cols["clip"] += [f.stem] * T
+        cols["frame"].append(np.arange(T))
+        if progress:
+            progress("retarget", (k + 1) / len(files))
+    return {
+        "format": np.array(POSE_SET_FORMAT),
+        "global_orient": np.concatenate(cols["global_orient"]).astype(np.float32),
+        "driven_pose": np.concatenate(cols["driven_pose"]).astype(np.float32),
+        "transl": np.concatenate(cols["transl"]).astype(np.float32),
+        "subject": np.array(cols["subject"]),
+        "clip": np.array(cols["clip"]),
+        "frame": np.concatenate(cols["frame"]).astype(np.int32),
+        "driven": np.array(driven),
+        "joint_names": np.array(model.joint_names),
+    }
+
+
+def save_pose_set(arrays: dict[str, np.ndarray], path: str | pathlib.Path) -> None:
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
+@functools.lru_cache(maxsize=2)
+def _load_arrays(path: str) -> dict[str, np.ndarray]:
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: the pose set is missing (rebuild it with scripts/build_pose_set.py)")
+    with np.load(p, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def load_pose_set(split: str | None = None, path: str | pathlib.Path | None = None) -> PoseSet:
+    """The shipped pose set (all subjects, or one split: "train", "val", "test")."""
+    a = _load_arrays(str(path or pose_set_path()))
+    names = [str(n) for n in a["joint_names"]]
+    driven = [str(n) for n in a["driven"]]
+    n = a["global_orient"].shape[0]
+    pose = torch.zeros(n, len(names), 3)
+    pose[:, [names.index(d) for d in driven]] = torch.from_numpy(a["driven_pose"])
+    ps = PoseSet(torch.from_numpy(a["global_orient"]), pose, torch.from_numpy(a["transl"]), a["subject"].astype(str),
+                 a["clip"].astype(str), a["frame"], driven, names)  # fmt: skip
+    return ps.split(split) if split else ps
+
+
+# --------------------------------------------------------------------------- people
+def population_shapes(model, count: int, seed: int = 0, min_age: float = 5.0, max_age: float = 90.0) -> torch.Tensor:
+    """(count, S) phenotypes from Anny's own population model (``anny.shape_distribution``:
+    morphological age uniform in [min_age, max_age] years, gender uniform, height, weight,
+    muscle and proportions from its WHO-calibrated Beta distributions given age and gender)."""
+    dist = _shape_distribution(model._model(torch.float64))
+    lo, hi = torch.tensor(float(min_age), dtype=torch.float64), torch.tensor(float(max_age), dtype=torch.float64)
+    dist.morphological_age_distribution = torch.distributions.Uniform(lo, hi)
+    # anny samples from torch's global generator: seed a forked copy so callers' streams stay.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        _, pheno = dist.sample(count)
+    return torch.stack([pheno[n].clamp(0, 1) for n in model.shape_names], dim=1).float()
+
+
+@functools.lru_cache(maxsize=2)
+def _shape_distribution(base):
+    import anny.shape_distribution
+
+    return anny.shape_distribution.SimpleShapeDistribution(base)
+
+
+def mirror(params: BodyParams, joint_names: list[str], flip: torch.Tensor) -> BodyParams:
+    """Mirror the bodies where ``flip`` (B,) is true (left-right reflection)."""
+    from humanfield.data.mocap import mirror_params
+
+    m = mirror_params(params, joint_names)
+    f = flip.to(params.dtype)
+    sel = lambda a, b, w: a * (1 - w) + b * w  # noqa: E731
+    return BodyParams(
+        sel(params.global_orient, m.global_orient, f[:, None]),
+        sel(params.body_pose, m.body_pose, f[:, None, None]),
+        sel(params.transl, m.transl, f[:, None]),
+        params.shape,
+        params.model,
+    )
+
+
+def mocap_poses(
+    model,
+    count: int,
+    seed: int = 0,
+    split: str = "train",
+    mirror_prob: float = 0.5,
+    perturb: float = 0.0,
+    yaw_range: float = np.pi,
+    pose_set: PoseSet | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random frames of the pose set: (global_orient (B,3), body_pose (B,J,3), frame index (B,)).
+
+    The heading is replaced by a uniform yaw in [-yaw_range, yaw_range] about the vertical
+    (the root's tilt is kept: a bending or lying person stays so); ``perturb`` adds Gaussian
+    noise (radians, per rotation-vector component) to the driven joints; half the frames are
+    mirrored (``mirror_prob``).
+    """
+    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    ps = pose_set or load_pose_set(split)
+    g = torch.Generator().manual_seed(int(seed))
+    pick = torch.randint(len(ps), (count,), generator=g)
+    flip = torch.rand(count, generator=g) < mirror_prob
+    yaw = (2 * torch.rand(count, generator=g) - 1) * yaw_range
+    noise = torch.randn(count, len(ps.driven), 3, generator=g) * perturb
+    p = BodyParams(ps.global_orient[pick], ps.body_pose[pick].clone(), torch.zeros(count, 3), torch.full((count, model.num_shape), 0.5))
+    p = mirror(p, ps.joint_names, flip)
+    pose = p.body_pose
+    if perturb > 0:
+        di = ps.driven_index()
+        pose[:, di] = pose[:, di] + noise
+    # Heading: remove the root's own yaw (the heading of its forward axis), apply a random one:
+    # R' = Rz(yaw) Rz(-heading) R keeps any tilt (a bending or lying person stays so).
+    R = rotvec_to_rotmat(p.global_orient)
+    fwd = -R[:, :, 1]  # the body's forward is -Y
+    heading = torch.atan2(fwd[:, 0], -fwd[:, 1])  # 0 when facing -Y
+    z = torch.zeros(count)
+    turn = rotvec_to_rotmat(torch.stack([z, z, yaw - heading], dim=1))
+    return rotmat_to_rotvec(turn @ R), pose, pick
