@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from humanfield.body import sample_bodies
-from humanfield.body.priors import PosePrior
+from humanfield.body.priors import HandSetPosePrior
 from humanfield.body.sampler import SamplerConfig
 from humanfield.fields import MeshField, SphereField
 from humanfield.fields.residual import ResidualField, ResidualMLP, ResidualTrainConfig, fit_residual
@@ -52,7 +52,7 @@ def test_mesh_normals_for_fitting_equal_the_gradient_inside_triangles(posed_outp
 
 
 def test_pose_prior_is_zero_on_sampled_poses_and_grows_outside(body_model):
-    prior = PosePrior(body_model, rest_weight=0.0)
+    prior = HandSetPosePrior(body_model, rest_weight=0.0)
     poses = sample_bodies(body_model, 16, seed=4).body_pose
     assert float(prior(poses).max()) < 1e-8
     bad = poses.clone()

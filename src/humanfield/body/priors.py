@@ -1,13 +1,57 @@
-"""Pose and shape priors for fitting: keep bodies inside the ranges the sampler draws from."""
+"""Pose and shape priors for fitting.
+
+:class:`PosePrior` is the interface every pose prior offers (the fitters take any of them):
+``log_prob`` (a score, higher for more plausible poses), ``penalty`` (what a fitter adds to its
+loss, >= 0, differentiable), ``sample``, and ``encode`` / ``decode`` where the prior has a
+latent space. Two implementations:
+
+* :class:`HandSetPosePrior`: zero inside the sampler's hand-set joint ranges (below);
+* ``humanfield.models.pose_prior.LearnedPosePrior``: a VAE trained on real motion (CMU mocap).
+"""
 
 from __future__ import annotations
+
+import abc
 
 import torch
 
 from humanfield.body.sampler import hinge_limits, pose_limits
 
 
-class PosePrior:
+class PosePrior(abc.ABC):
+    """A prior over body poses (B, J, 3) of rotation vectors (``body_pose`` of ``BodyParams``).
+
+    Attributes:
+        free: joint indices a fitter should optimise (the others stay at rest).
+    """
+
+    free: list[int]
+
+    @abc.abstractmethod
+    def log_prob(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B,) plausibility score of (B, J, 3) poses, up to a constant. Differentiable."""
+
+    @abc.abstractmethod
+    def penalty(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B,) non-negative fitting penalty of (B, J, 3) poses. Differentiable."""
+
+    def __call__(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.penalty(pose)
+
+    @abc.abstractmethod
+    def sample(self, count: int, seed: int = 0) -> torch.Tensor:
+        """(count, J, 3) poses drawn from the prior, reproducibly by seed."""
+
+    def encode(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, L) latent code of (B, J, 3) poses, where the prior has a latent space."""
+        raise NotImplementedError(f"{type(self).__name__} has no latent space")
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3) poses of (B, L) latent codes, where the prior has a latent space."""
+        raise NotImplementedError(f"{type(self).__name__} has no latent space")
+
+
+class HandSetPosePrior(PosePrior):
     """Penalty on a pose (B, J, 3) of rotation vectors that is zero inside plausible ranges.
 
     * Ball joints (hips, shoulders, spine, neck, wrists, ankles, clavicles): squared excess
@@ -40,8 +84,19 @@ class PosePrior:
         mask[self.free] = False
         self.fixed = torch.nonzero(mask).flatten()
         self.rest_weight = rest_weight
+        self._model = model
 
-    def __call__(self, pose: torch.Tensor) -> torch.Tensor:
+    def log_prob(self, pose: torch.Tensor) -> torch.Tensor:
+        """Minus the penalty (an unnormalised log density that is flat inside the ranges)."""
+        return -self.penalty(pose)
+
+    def sample(self, count: int, seed: int = 0) -> torch.Tensor:
+        """The sampler's poses (uniform inside the ranges, ``widen`` not applied)."""
+        from humanfield.body.sampler import sample_bodies
+
+        return sample_bodies(self._model, count, seed=seed).body_pose
+
+    def penalty(self, pose: torch.Tensor) -> torch.Tensor:
         """(B,) penalty of a (B, J, 3) pose. Differentiable."""
         lo, hi = self.lo.to(pose), self.hi.to(pose)
         ball = pose[:, self.ball]

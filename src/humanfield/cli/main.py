@@ -36,6 +36,20 @@ def _progress():
 
 
 FIELDS = ("exact", "neural")
+PRIORS = ("hand", "learned")
+
+
+def _pose_prior(kind: str, model=None):
+    """--pose-prior: None for the hand-set joint ranges (the fitters' default), or the learned
+    prior (a VAE trained on CMU motion, shipped)."""
+    if kind not in PRIORS:
+        raise UserError(f"unknown pose prior {kind!r} (available: {', '.join(PRIORS)})")
+    if kind == "hand":
+        return None
+    from humanfield.body import load_body_model
+    from humanfield.models.pose_prior import load_pose_prior
+
+    return load_pose_prior(model or load_body_model())
 
 
 def _body_field(kind: str, model, params, checkpoint: str | None = None):
@@ -74,8 +88,19 @@ def cmd_sample(args: argparse.Namespace) -> None:
     if args.count < 1:
         raise UserError("--count must be at least 1")
     model = load_body_model()
-    config = SamplerConfig(adult_fraction=args.adult_fraction, pose_scale=args.pose_scale, yaw_range=args.yaw_range)
-    params = sample_bodies(model, args.count, seed=args.seed, config=config)
+    if args.shapes is None:
+        args.shapes = "sampler" if args.poses == "uniform" else "population"
+    if args.poses == "uniform" and args.shapes == "sampler":
+        # The hand-set sampler alone (the distribution of the project's earlier benchmarks).
+        config = SamplerConfig(adult_fraction=args.adult_fraction, pose_scale=args.pose_scale, yaw_range=args.yaw_range)
+        params = sample_bodies(model, args.count, seed=args.seed, config=config)
+    else:
+        from humanfield.data.poses import sample_people
+
+        prior = _pose_prior("learned", model) if args.poses == "prior" else None
+        split = None if args.split == "all" else args.split
+        params = sample_people(model, args.count, seed=args.seed, poses=args.poses, shapes=args.shapes, split=split,
+                               yaw_range=args.yaw_range, prior=prior, pose_scale=args.pose_scale)  # fmt: skip
     with torch.no_grad():
         out = model(params)
     outs = []
@@ -320,7 +345,8 @@ def cmd_fit(args: argparse.Namespace) -> None:
     )
     rconf = ResidualTrainConfig(steps=int(1500 * args.effort), seed=args.seed)
     with _progress() as progress:
-        fit = fit_observation(model, obs, config, residual=not args.no_residual, residual_config=rconf, resolution=args.resolution, progress=progress)
+        fit = fit_observation(model, obs, config, residual=not args.no_residual, residual_config=rconf, resolution=args.resolution,
+                              progress=progress, pose_prior=_pose_prior(args.pose_prior, model))
     to_data = fit.fit.to_body.inverse()
     with torch.no_grad():
         out = model(fit.fit.params)
@@ -440,7 +466,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed)
     try:
         with _progress() as progress:
-            rec = reconstruct(photo, config=config, progress=progress)
+            rec = reconstruct(photo, config=config, progress=progress, pose_prior=_pose_prior(args.pose_prior))
     except NoPersonError as exc:
         raise UserError(f"{args.photo}: {exc}") from None
     with _output_dir(args.out) as tmp:
@@ -524,8 +550,10 @@ def cmd_train(args: argparse.Namespace) -> None:
     from humanfield.models.train import RunConfig, train
     from humanfield.paths import cache_dir
 
+    if args.what == "pose-prior":
+        return _train_pose_prior(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior)")
     run = RunConfig.load(args.config) if args.config else RunConfig()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -553,11 +581,57 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
 
+def _train_pose_prior(args: argparse.Namespace) -> None:
+    """humanfield train pose-prior: the VAE on the pose set's training subjects."""
+    import dataclasses
+    import json
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.pose_prior import PosePriorConfig, train_pose_prior
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = PosePriorConfig()
+    if args.config:
+        try:
+            cfg = dataclasses.replace(cfg, **json.loads(open(args.config).read()))
+        except (OSError, json.JSONDecodeError, TypeError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, iterations=args.iterations)
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    with Progress(*cols, redirect_stdout=False) as bar:
+        task = bar.add_task("pose prior", total=cfg.iterations, terms="")
+        meta = train_pose_prior(
+            load_body_model(), args.out, cfg, max_minutes=args.max_minutes,
+            progress=lambda step, r: bar.update(task, completed=step, terms=f"rec {r['rec']:.3f} kl {r['kl']:.2f} val_rec {r['val_rec']:.3f}"),
+        )
+    print(f"wrote {args.out}/pose_prior.safetensors: {meta['steps']} steps, {meta['seconds']:.0f} s, sigma {meta['sigma']:.4f}")
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
     """humanfield eval imghum: the network's meshes against the exact bodies of held-out samples."""
     from humanfield.io import save_json
     from humanfield.models.evaluate import evaluate_imghum, summary_lines
 
+    if args.what == "pose-prior":
+        from humanfield.body import load_body_model
+        from humanfield.models.pose_prior import evaluate_pose_prior, load_pose_prior
+
+        model = load_body_model()
+        prior = load_pose_prior(model, args.checkpoint)
+        report = {s: evaluate_pose_prior(model, prior, s) for s in ("val", "test")}
+        if args.report:
+            save_json(report, args.report)
+        for s, r in report.items():
+            m = r["mpjpe_mm"]
+            print(f"{s} subjects ({r['poses']} poses): AUC vs uniform sampler {r['auc_vs_uniform_sampler']:.4f}, "
+                  f"encode-decode MPJPE {m['mean']:.1f} mm mean, {m['p95']:.1f} mm p95")
+        return
     if args.what != "imghum":
         raise UserError(f"unknown model {args.what!r} (available: imghum)")
     if args.bodies < 1:
@@ -576,8 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network); resumable")
-    p.add_argument("what", choices=["imghum"])
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses)")
+    p.add_argument("what", choices=["imghum", "pose-prior"])
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
     p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")
@@ -588,9 +662,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshot-every", type=int, help="also keep snapshots/model-STEP.safetensors every N steps (learning curves)")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a learned model on held-out random bodies (imghum: IoU, Chamfer, NC, semantics)")
-    p.add_argument("what", choices=["imghum"])
-    p.add_argument("--checkpoint", help="model.safetensors (default: the shipped checkpoint)")
+    p = sub.add_parser("eval", help="evaluate a learned model (imghum: IoU, Chamfer, NC, semantics on held-out bodies; pose-prior: AUC and MPJPE on held-out subjects)")
+    p.add_argument("what", choices=["imghum", "pose-prior"])
+    p.add_argument("--checkpoint", help="model.safetensors / pose_prior.safetensors (default: the shipped checkpoint)")
     p.add_argument("--bodies", type=int, default=100)
     p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
     p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
@@ -622,6 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=float, help="the person's height in metres (a metric scale cue)")
     p.add_argument("--bbox", type=float, nargs=4, metavar=("U0", "V0", "U1", "V1"), help="box around the person to fit (pixels), when the photo shows several")
     p.add_argument("--no-dressed", action="store_true", help="fit the body only (no dressed surface)")
+    p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("sample", help="draw plausible random bodies and write their meshes")
@@ -629,8 +704,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=1, help="number of bodies (files get _000, _001, ... suffixes)")
     p.add_argument("--out", required=True, help="mesh file to write (.ply, .obj or .glb), semantic vertex colours")
     p.add_argument("--params-out", help="JSON file for the body parameters")
-    p.add_argument("--adult-fraction", type=float, default=0.75, help="probability of an adult body")
-    p.add_argument("--pose-scale", type=float, default=1.0, help="scale of the joint ranges (0 = rest pose)")
+    p.add_argument("--poses", default="mocap", choices=["mocap", "prior", "uniform"],
+                   help="mocap: real poses (CMU clips on Anny); prior: drawn from the learned pose prior; uniform: hand-set joint ranges")
+    p.add_argument("--shapes", default=None, choices=["population", "sampler"],
+                   help="population: Anny's WHO-calibrated population model (default); sampler: the hand-set phenotype sampler "
+                        "(the default with --poses uniform, as before)")
+    p.add_argument("--split", default="all", choices=["all", "train", "val", "test"], help="mocap subjects to draw from (the pose set's split)")
+    p.add_argument("--adult-fraction", type=float, default=0.75, help="probability of an adult body (--shapes sampler)")
+    p.add_argument("--pose-scale", type=float, default=1.0, help="scale of the joint ranges (0 = rest pose; --poses uniform)")
     p.add_argument("--yaw-range", type=float, default=0.0, help="half-range of random yaw, radians")
     p.set_defaults(func=cmd_sample)
 
@@ -685,6 +766,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--effort", type=float, default=1.0, help="scale the optimisation steps (0.3 quick, 2 thorough)")
         p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
         p.add_argument("--retries", type=int, default=2, help="further frame hypotheses to try when the fit stays far from the data")
+        p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")

@@ -196,7 +196,7 @@ def mocap_poses(
     model,
     count: int,
     seed: int = 0,
-    split: str = "train",
+    split: str | None = "train",
     mirror_prob: float = 0.5,
     perturb: float = 0.0,
     yaw_range: float = np.pi,
@@ -231,3 +231,54 @@ def mocap_poses(
     z = torch.zeros(count)
     turn = rotvec_to_rotmat(torch.stack([z, z, yaw - heading], dim=1))
     return rotmat_to_rotvec(turn @ R), pose, pick
+
+
+POSE_SOURCES = ("mocap", "prior", "uniform")
+SHAPE_SOURCES = ("population", "sampler")
+
+
+def sample_people(
+    model,
+    count: int,
+    seed: int = 0,
+    poses: str = "mocap",
+    shapes: str = "population",
+    split: str | None = "train",
+    perturb: float = 0.0,
+    yaw_range: float = np.pi,
+    prior=None,
+    pose_scale: float = 1.0,
+) -> BodyParams:
+    """``count`` random people standing on the ground (lowest skin point at z = 0), centred
+    horizontally at the origin, reproducible by seed.
+
+    Args:
+        poses: "mocap" (frames of the pose set's ``split``, mirrored at random, ``perturb``
+            radians of noise; ``split`` None: every subject), "prior" (drawn from ``prior``, a :class:`PosePrior`; the root
+            upright), or "uniform" (the hand-set sampler, ``pose_scale``).
+        shapes: "population" (:func:`population_shapes`) or "sampler" (the project sampler's
+            phenotype distribution).
+        yaw_range: heading uniform in [-yaw_range, yaw_range] (0 faces -Y).
+    """
+    from humanfield.body.sampler import SamplerConfig, sample_bodies
+
+    if poses not in POSE_SOURCES:
+        raise ValueError(f"unknown pose source {poses!r} (available: {', '.join(POSE_SOURCES)})")
+    if shapes not in SHAPE_SOURCES:
+        raise ValueError(f"unknown shape source {shapes!r} (available: {', '.join(SHAPE_SOURCES)})")
+    base = sample_bodies(model, count, seed=seed, config=SamplerConfig(pose_scale=pose_scale, yaw_range=yaw_range))
+    shape = population_shapes(model, count, seed=seed + 1) if shapes == "population" else base.shape
+    if poses == "mocap":
+        orient, pose, _ = mocap_poses(model, count, seed=seed + 2, split=split, perturb=perturb, yaw_range=yaw_range)
+    elif poses == "prior":
+        if prior is None:
+            raise ValueError("poses='prior' needs a pose prior")
+        orient, pose = base.global_orient, prior.sample(count, seed=seed + 2).to(base.body_pose)
+    else:
+        orient, pose = base.global_orient, base.body_pose
+    params = BodyParams(orient.float(), pose.float(), torch.zeros(count, 3), shape.float(), model.name)
+    with torch.no_grad():
+        v = model(params).vertices
+    lo, hi = v.amin(1), v.amax(1)
+    shift = torch.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], dim=1)
+    return BodyParams(params.global_orient, params.body_pose, shift, params.shape, model.name)

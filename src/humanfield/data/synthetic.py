@@ -223,16 +223,28 @@ class SyntheticPhoto:
     coco17: torch.Tensor
 
 
-def make_photo(model, seed: int, size: int = 512, fov: float = 55.0, yaw_range: float = math.pi / 2, pose_scale: float = 0.6) -> SyntheticPhoto:
-    """Render sampler body ``seed`` (yaw within +-``yaw_range``) 2.5-4 m in front of a
-    ``fov``-degree camera, framed in the image, in one of four skin tones and backgrounds."""
+def make_photo(
+    model, seed: int, size: int = 512, fov: float = 55.0, yaw_range: float = math.pi / 2, pose_scale: float = 0.6,
+    poses: str = "uniform", split: str = "test",
+) -> SyntheticPhoto:
+    """Render body ``seed`` (yaw within +-``yaw_range``) 2.5-4 m in front of a ``fov``-degree
+    camera, framed in the image, in one of four skin tones and backgrounds.
+
+    ``poses``: "uniform" (the hand-set sampler at ``pose_scale``, its phenotypes) or "mocap"
+    (a real pose of the pose set's ``split`` and a person from Anny's population model; see
+    :func:`humanfield.data.poses.sample_people`)."""
     from humanfield.body.sampler import SamplerConfig
     from humanfield.geometry.camera import Camera
     from humanfield.render import render
     from humanfield.render.images import shaded_picture
 
     g = torch.Generator().manual_seed(int(seed) + 7919)
-    params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(pose_scale=pose_scale, yaw_range=yaw_range))
+    if poses == "uniform":
+        params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(pose_scale=pose_scale, yaw_range=yaw_range))
+    else:
+        from humanfield.data.poses import sample_people
+
+        params = sample_people(model, 1, seed=seed, poses=poses, split=split, yaw_range=yaw_range)
     cam = Camera.photo(size, size, Camera.focal_from_fov(fov, size))
     depth = 2.5 + 1.5 * float(torch.rand(1, generator=g))
     off = (torch.rand(2, generator=g) - 0.5) * 0.1 * depth

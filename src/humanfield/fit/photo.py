@@ -31,7 +31,7 @@ import torch
 
 from humanfield.body import BodyParams
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
-from humanfield.body.priors import PosePrior, shape_prior
+from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fit.objectives import robust
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.camera import Camera
@@ -96,8 +96,10 @@ class PhotoFitConfig:
         w_world: weight of the metric-landmark term (0 turns it off).
         w_sil: weight of the silhouette term; sil_outside: extra cost of body pixels outside
             the mask (relative to mask pixels the body leaves uncovered).
-        prior_widen: how far the pose prior's joint ranges reach past the sampler's
-            (:class:`~humanfield.body.priors.PosePrior`).
+        prior_widen: how far the hand-set pose prior's joint ranges reach past the sampler's
+            (:class:`~humanfield.body.priors.HandSetPosePrior`).
+        w_pose, w_pose_learned: weight of the hand-set pose prior's penalty, and of a learned
+            prior's (``pose_prior`` of :func:`fit_photo`) in its place.
         retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
             the person's size after the refine stage, refine the next-best start too (up to
             ``retries`` more) and keep the lower loss.
@@ -118,6 +120,7 @@ class PhotoFitConfig:
     w_world: float = 2.0
     world_scale: float = 0.3
     w_pose: float = 0.002
+    w_pose_learned: float = 0.002
     w_shape: float = 0.0005
     w_height: float = 20.0
     w_sil: float = 1.0
@@ -220,8 +223,12 @@ def fit_photo(
     config: PhotoFitConfig = PhotoFitConfig(),
     landmarks: Callable | None = None,
     progress: Progress | None = None,
+    pose_prior: PosePrior | None = None,
 ) -> PhotoFit:
     """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
+
+    ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one,
+    widened by ``config.prior_widen``); a learned prior is weighted by ``config.w_pose_learned``.
 
     ``landmarks(output) -> (B, 33, 3)`` gives the body's BlazePose landmarks (default: the
     model's ``blazepose33`` keypoints; a detector-calibrated regressor compares like with like).
@@ -233,7 +240,8 @@ def fit_photo(
     landmarks = landmarks or (lambda out: out.keypoints["blazepose33"])
     t0 = time.perf_counter()
     seconds: dict[str, float] = {}
-    prior = PosePrior(model, widen=config.prior_widen)
+    prior = pose_prior or HandSetPosePrior(model, widen=config.prior_widen)
+    w_pose = config.w_pose if isinstance(prior, HandSetPosePrior) else config.w_pose_learned
     kp = torch.as_tensor(obs.keypoints, dtype=torch.float32)
     conf = torch.as_tensor(obs.confidence, dtype=torch.float32)
     w = landmark_weights() * conf * (conf >= config.min_confidence)
@@ -296,7 +304,7 @@ def fit_photo(
                 d3 = (rel - world).norm(dim=-1)
                 ww = landmark_weights() * conf
                 total = total + config.w_world * (ww * robust(d3, config.world_scale)).sum(-1) / ww.sum() / config.world_scale
-            total = total + config.w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
+            total = total + w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
             if config.height is not None:
                 total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
         return total, out

@@ -107,14 +107,16 @@ def fit_observation(
     residual_config: ResidualTrainConfig = ResidualTrainConfig(),
     resolution: int = 256,
     progress: Progress | None = None,
+    pose_prior=None,
 ) -> ScanFit:
     """Fit the body, then (``residual``) the residual layer, extract the dressed surface, and
-    measure both against the data. Metrics are in metres in the body world."""
+    measure both against the data. Metrics are in metres in the body world. ``pose_prior``:
+    see :func:`~humanfield.fit.scan.fit_body`."""
     from humanfield.extract import extract_mesh
 
     progress = progress or (lambda stage, fraction: None)
     t0 = time.perf_counter()
-    fit = fit_body(model, obs, config, progress)
+    fit = fit_body(model, obs, config, progress, pose_prior=pose_prior)
     frame = fit.to_body
     report = {"frame": fit.report["frame"], "to_body": frame.to_dict(), "notes": list(obs.notes), "source": obs.source}
     report["seconds"] = dict(fit.report["seconds"])

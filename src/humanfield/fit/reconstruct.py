@@ -97,9 +97,11 @@ def reconstruct(
     config: ReconstructConfig = ReconstructConfig(),
     landmarks: Callable | None = None,
     progress: Progress | None = None,
+    pose_prior=None,
 ) -> Reconstruction:
     """Photo -> body (and dressed surface) with every derived product. Raises
-    :class:`~humanfield.observe.photo.NoPersonError` when nobody is found."""
+    :class:`~humanfield.observe.photo.NoPersonError` when nobody is found. ``pose_prior``: see
+    :func:`~humanfield.fit.photo.fit_photo`."""
     from humanfield.body import BodyParams, load_body_model
     from humanfield.body.regressor import default_landmarks
     from humanfield.extract import extract_octree
@@ -120,7 +122,7 @@ def reconstruct(
     fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
     landmarks = landmarks or default_landmarks(model)
     t = time.perf_counter()
-    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress)
+    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior)
     seconds["fit"] = time.perf_counter() - t
     camera = fit.camera  # levelled: a camera tilt may have replaced the body's lean
     for k, v in fit.report["seconds"].items():

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from humanfield.body import BodyParams
-from humanfield.body.priors import PosePrior, shape_prior
+from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fields import MeshField
 from humanfield.fit.objectives import robust, sample_gamma, sign_terms, surface_terms
 from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
@@ -79,6 +79,7 @@ class FitConfig:
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
+    w_pose_learned: float = 0.02
     w_shape: float = 0.0005
 
 
@@ -243,12 +244,14 @@ def _visible_term(v: torch.Tensor, faces: torch.Tensor, idx: torch.Tensor, view:
 
 
 def _quick_fits(
-    model, data: list[torch.Tensor], shapes: torch.Tensor, config: FitConfig, g: torch.Generator, iters: int = 30, views: torch.Tensor | None = None
+    model, data: list[torch.Tensor], shapes: torch.Tensor, config: FitConfig, g: torch.Generator, iters: int = 30,
+    views: torch.Tensor | None = None, prior: PosePrior | None = None,
 ) -> tuple[list[float], list]:
     """Score frame hypotheses by a short batched fit each (orientation, translation, pose and
     shape against a robust symmetric Chamfer): rigid scores cannot tell a posed person's
     facing, a little pose freedom can. Returns the final loss of each hypothesis."""
-    prior = PosePrior(model)
+    prior = prior or HandSetPosePrior(model)
+    w_pose = _prior_weight(prior, config)
     b = len(data)
     x = torch.stack(data).float()  # (B, N, 3)
     vidx = torch.randperm(model.faces.max().item() + 1, generator=g)[:800]
@@ -270,7 +273,7 @@ def _quick_fits(
             per = per + robust(d.min(dim=1).values, 0.05).mean(1)
         elif views is not None:
             per = per + _visible_term(vall, model.faces, vidx, views, x, 0.05)
-        loss = per + config.w_pose * prior(full)
+        loss = per + w_pose * prior(full)
         loss.sum().backward()
         opt.step()
     states = [[orient[i : i + 1].detach().clone(), transl[i : i + 1].detach().clone(), pose[i : i + 1].detach().clone(), logit[i : i + 1].detach().clone()] for i in range(b)]
@@ -314,8 +317,12 @@ def fit_body(
     config: FitConfig = FitConfig(),
     progress: Progress | None = None,
     on_stage: Callable[[str, BodyParams, Similarity], None] | None = None,
+    pose_prior: PosePrior | None = None,
 ) -> FitResult:
     """Fit ``model`` to a scan or point cloud ``obs`` (any frame and units). See module doc.
+
+    ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one);
+    a learned prior is weighted by ``config.w_pose_learned``.
 
     ``on_stage(name, params, frame)`` is called after each stage (for inspection)."""
     from scipy.spatial import cKDTree
@@ -327,7 +334,8 @@ def fit_body(
     template = _Template(model)
     cands = frame_candidates(obs, model, config, template)
     seconds["frame"] = time.perf_counter() - t_start
-    prior = PosePrior(model)
+    prior = pose_prior or HandSetPosePrior(model)
+    w_pose = _prior_weight(prior, config)
     faces = model.faces
     report: dict = {"candidates": [{"frame": c[3], "score": c[0]} for c in cands[:8]]}
 
@@ -375,7 +383,7 @@ def fit_body(
             else:
                 loss, _ = chamfer_loss(p, pts, tree)
             if stage != "global":
-                loss = loss + config.w_pose * prior(params.body_pose).sum()
+                loss = loss + w_pose * prior(params.body_pose).sum()
             loss = loss + config.w_shape * shape_prior(params.shape).sum()
             loss.backward()
             opt.step()
@@ -500,6 +508,10 @@ def fit_body(
     seconds["total"] = time.perf_counter() - t_start
     report.update({"frame": label, "to_body": frame.to_dict(), "loss_pose_stage": loss, "loss_full_stage": final, "data_to_body_m": fit_err, "seconds": seconds})
     return FitResult(params, frame, vertices, faces, report)
+
+
+def _prior_weight(prior: PosePrior, config: FitConfig) -> float:
+    return config.w_pose if isinstance(prior, HandSetPosePrior) else config.w_pose_learned
 
 
 def _angle(R1: torch.Tensor, R2: torch.Tensor) -> float:

@@ -1,0 +1,330 @@
+"""A learned pose prior: a VPoser-style VAE over Anny's body pose, trained on real motion.
+
+Input: the 6D rotations (first two columns of the rotation matrix, Zhou et al. 2019) of the 23
+joints the CMU clips drive (legs, feet, spine, clavicles, arms, wrists, neck, head; toes and
+fingers are left out: CMU did not capture fingers and has one toe joint). Encoder and decoder
+are MLPs (2 x 512, leaky ReLU, as VPoser); the decoder's 6D output is made a rotation by
+Gram-Schmidt. Training: squared Frobenius error of the rotation matrices plus beta x KL to
+N(0, I), on the pose set's *training subjects* with random left-right mirroring.
+
+``LearnedPosePrior`` implements :class:`humanfield.body.priors.PosePrior`:
+
+* ``log_prob(pose) = -(|mu|^2 + |R - dec(mu)|^2 / sigma^2) / 2``, a deterministic ELBO-style
+  score up to a constant (mu the encoder mean; sigma the training set's RMS reconstruction
+  error per matrix entry, stored with the weights): low for poses far from the learned
+  manifold or in unlikely parts of it;
+* ``penalty(pose)``: ``-log_prob`` divided by the number of modelled joints, plus the squared
+  rotation of every joint the prior does not model (they stay at rest), for fitters;
+* ``sample``, ``encode`` (the mean), ``decode``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Callable
+
+import torch
+
+from humanfield.body.priors import PosePrior
+
+PRIOR_JOINTS = (
+    "upperleg01.L", "lowerleg01.L", "foot.L", "upperleg01.R", "lowerleg01.R", "foot.R",
+    "spine05", "spine04", "spine03", "spine02", "spine01",
+    "clavicle.L", "upperarm01.L", "lowerarm01.L", "wrist.L",
+    "clavicle.R", "upperarm01.R", "lowerarm01.R", "wrist.R",
+    "neck01", "neck02", "neck03", "head",
+)  # fmt: skip
+
+
+def default_checkpoint() -> pathlib.Path:
+    return pathlib.Path(__file__).resolve().parent / "data" / "pose_prior.safetensors"
+
+
+@dataclasses.dataclass(frozen=True)
+class PosePriorConfig:
+    """Network and training options (the shipped run used these defaults)."""
+
+    latent: int = 32
+    width: int = 512
+    beta: float = 0.005
+    iterations: int = 30_000
+    batch: int = 256
+    lr: float = 1e-3
+    lr_final: float = 0.05
+    weight_decay: float = 1e-5
+    mirror: float = 0.5
+    noise: float = 0.0
+    seed: int = 0
+
+
+def rotvec_to_6d(rv: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 6) first two matrix columns. Differentiable."""
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+
+    R = rotvec_to_rotmat(rv)
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def sixd_to_rotmat(x: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) rotation by Gram-Schmidt. Differentiable."""
+    a, b = x[..., :3], x[..., 3:]
+    e1 = torch.nn.functional.normalize(a, dim=-1)
+    e2 = torch.nn.functional.normalize(b - (e1 * b).sum(-1, keepdim=True) * e1, dim=-1)
+    e3 = torch.linalg.cross(e1, e2, dim=-1)
+    return torch.stack([e1, e2, e3], dim=-1)
+
+
+class PoseVAE(torch.nn.Module):
+    """Encoder (J*6 -> mu, logvar of L) and decoder (L -> J rotations)."""
+
+    def __init__(self, joints: int, latent: int = 32, width: int = 512) -> None:
+        super().__init__()
+        self.joints, self.latent = joints, latent
+        act = lambda: torch.nn.LeakyReLU(0.2)  # noqa: E731
+        self.enc = torch.nn.Sequential(
+            torch.nn.Linear(joints * 6, width), act(), torch.nn.Linear(width, width), act(), torch.nn.Linear(width, 2 * latent)
+        )
+        self.dec = torch.nn.Sequential(
+            torch.nn.Linear(latent, width), act(), torch.nn.Linear(width, width), act(), torch.nn.Linear(width, joints * 6)
+        )
+
+    def encode(self, sixd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, J, 6) -> mu, logvar (B, L)."""
+        h = self.enc(sixd.flatten(1))
+        return h[:, : self.latent], h[:, self.latent :].clamp(-10, 5)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, L) -> (B, J, 3, 3) rotations."""
+        return sixd_to_rotmat(self.dec(z).reshape(z.shape[0], self.joints, 6))
+
+
+class LearnedPosePrior(PosePrior):
+    """The VAE as a :class:`PosePrior` over Anny's full ``body_pose`` (see the module doc)."""
+
+    def __init__(self, model, net: PoseVAE, sigma: float, joint_names: list[str], info: dict | None = None) -> None:
+        self.model_joints = list(model.joint_names)
+        self.joint_names = list(joint_names)
+        self.index = torch.tensor([self.model_joints.index(n) for n in joint_names])
+        self.net = net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.sigma = float(sigma)
+        self.info = info or {}
+        self.free = sorted(self.index.tolist())
+        mask = torch.ones(len(self.model_joints), dtype=torch.bool)
+        mask[self.index] = False
+        self.fixed = torch.nonzero(mask).flatten()
+
+    def _rot(self, pose: torch.Tensor) -> torch.Tensor:
+        from humanfield.geometry.rotations import rotvec_to_rotmat
+
+        return rotvec_to_rotmat(pose[:, self.index])
+
+    def encode(self, pose: torch.Tensor) -> torch.Tensor:
+        R = self._rot(pose.float())
+        mu, _ = self.net.encode(torch.cat([R[..., :, 0], R[..., :, 1]], -1))
+        return mu
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        from humanfield.geometry.rotations import rotmat_to_rotvec
+
+        R = self.net.decode(z.float())
+        pose = torch.zeros(z.shape[0], len(self.model_joints), 3, dtype=z.dtype)
+        return pose.index_copy(1, self.index, rotmat_to_rotvec(R).to(z.dtype))
+
+    def log_prob(self, pose: torch.Tensor) -> torch.Tensor:
+        dtype = pose.dtype
+        R = self._rot(pose.float())
+        mu, _ = self.net.encode(torch.cat([R[..., :, 0], R[..., :, 1]], -1))
+        rec = ((self.net.decode(mu) - R) ** 2).sum((1, 2, 3))
+        return (-0.5 * ((mu**2).sum(-1) + rec / self.sigma**2)).to(dtype)
+
+    def penalty(self, pose: torch.Tensor) -> torch.Tensor:
+        lp = self.log_prob(pose)
+        return -lp / len(self.joint_names) + (pose[:, self.fixed] ** 2).sum((1, 2))
+
+    def sample(self, count: int, seed: int = 0) -> torch.Tensor:
+        g = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            return self.decode(torch.randn(count, self.net.latent, generator=g))
+
+
+def load_pose_prior(model, path: str | pathlib.Path | None = None) -> LearnedPosePrior:
+    """The shipped prior (or a checkpoint written by :func:`train_pose_prior`)."""
+    from safetensors.torch import load_file
+
+    path = pathlib.Path(path) if path else default_checkpoint()
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no pose-prior checkpoint")
+    meta_path = path.with_suffix(".json")
+    if not meta_path.exists():
+        raise FileNotFoundError(f"{meta_path}: the checkpoint's description is missing")
+    meta = json.loads(meta_path.read_text())
+    cfg = meta["config"]
+    net = PoseVAE(len(meta["joint_names"]), cfg["latent"], cfg["width"])
+    net.load_state_dict(load_file(str(path)))
+    return LearnedPosePrior(model, net, meta["sigma"], meta["joint_names"], info=meta)
+
+
+def _batch(pose: torch.Tensor, names: list[str], cfg: PosePriorConfig, g: torch.Generator) -> torch.Tensor:
+    """A training batch of (B, J, 3) prior-joint rotation vectors, randomly mirrored."""
+    from humanfield.data.mocap import _swap_side
+
+    pick = torch.randint(pose.shape[0], (cfg.batch,), generator=g)
+    x = pose[pick]
+    flip = torch.rand(cfg.batch, generator=g) < cfg.mirror
+    perm = [names.index(_swap_side(n)) for n in names]
+    mirrored = x[:, perm] * x.new_tensor([1.0, -1.0, -1.0])
+    x = torch.where(flip[:, None, None], mirrored, x)
+    if cfg.noise > 0:
+        x = x + cfg.noise * torch.randn(x.shape, generator=g)
+    return x
+
+
+def train_pose_prior(
+    model,
+    out: str | pathlib.Path,
+    config: PosePriorConfig = PosePriorConfig(),
+    max_minutes: float | None = None,
+    progress: Callable[[int, dict], None] | None = None,
+) -> dict:
+    """Train the VAE on the pose set's training subjects; write ``out/pose_prior.safetensors``
+    and ``out/pose_prior.json`` (config, sigma, joints, data, validation figures, seconds).
+    Returns that description."""
+    from safetensors.torch import save_file
+
+    from humanfield.data.poses import SPLITS, load_pose_set
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(PRIOR_JOINTS)
+    train = load_pose_set("train")
+    val = load_pose_set("val")
+    idx = torch.tensor([train.joint_names.index(n) for n in names])
+    x_train, x_val = train.body_pose[:, idx], val.body_pose[:, idx]
+    torch.manual_seed(config.seed)
+    net = PoseVAE(len(names), config.latent, config.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    gamma = config.lr_final ** (1.0 / max(config.iterations, 1))
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
+    g = torch.Generator().manual_seed(config.seed)
+    t0 = time.perf_counter()
+    log = []
+    step = 0
+    for step in range(1, config.iterations + 1):
+        x = _batch(x_train, names, config, g)
+        R = rotvec_to_rotmat(x)
+        mu, logvar = net.encode(torch.cat([R[..., :, 0], R[..., :, 1]], -1))
+        z = mu + torch.randn(mu.shape, generator=g) * (0.5 * logvar).exp()
+        rec = ((net.decode(z) - R) ** 2).sum((1, 2, 3)).mean()
+        kl = 0.5 * (mu**2 + logvar.exp() - 1 - logvar).sum(-1).mean()
+        loss = rec + config.beta * kl * len(names)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 500 == 0 or step == config.iterations:
+            with torch.no_grad():
+                Rv = rotvec_to_rotmat(x_val)
+                mv, _ = net.encode(torch.cat([Rv[..., :, 0], Rv[..., :, 1]], -1))
+                val_rec = float(((net.decode(mv) - Rv) ** 2).sum((1, 2, 3)).mean())
+            rec_ = {"step": step, "loss": float(loss.detach()), "rec": float(rec.detach()), "kl": float(kl.detach()), "val_rec": val_rec,
+                    "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+            log.append(rec_)
+            if progress:
+                progress(step, rec_)
+        if max_minutes is not None and time.perf_counter() - t0 > 60 * max_minutes:
+            break
+    net.eval()
+    with torch.no_grad():
+        R = rotvec_to_rotmat(x_train)
+        mu, _ = net.encode(torch.cat([R[..., :, 0], R[..., :, 1]], -1))
+        err = ((net.decode(mu) - R) ** 2).sum((1, 2, 3)).mean()
+    sigma = float((err / (len(names) * 9)).sqrt())
+    meta = {
+        "format": "humanfield.pose_prior/1",
+        "config": dataclasses.asdict(config),
+        "steps": step,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "sigma": sigma,
+        "joint_names": names,
+        "data": {
+            "pose_set": "humanfield/data/assets/cmu_poses.npz (CMU mocap, 10 fps, retargeted onto Anny's mean body)",
+            "train_subjects": list(SPLITS["train"]),
+            "train_frames": int(x_train.shape[0]),
+            "val_subjects": list(SPLITS["val"]),
+            "augmentation": f"left-right mirror with probability {config.mirror}",
+        },
+        "log": log,
+        "acknowledgement": "The data used in this project was obtained from mocap.cs.cmu.edu. "
+        "The database was created with funding from NSF EIA-0196217.",
+    }
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(out / "pose_prior.safetensors"))
+    (out / "pose_prior.json").write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+EVAL_JOINT_ENDS = ("finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R", "eye.L", "eye.R")
+
+
+def evaluate_pose_prior(model, prior: LearnedPosePrior, split: str = "test", uniform_seed: int = 7, count: int | None = None) -> dict:
+    """Held-out figures of a learned prior.
+
+    * ``auc``: ranking AUC of ``log_prob`` between the split's real poses (positives) and as
+      many poses of the uniform sampler (:func:`humanfield.body.sample_bodies`, seed
+      ``uniform_seed``): the probability that a random real pose scores above a random sampler
+      pose (ties count half).
+    * ``mpjpe_mm``: real poses encoded and decoded, joint position error on Anny's mean body
+      (the bone heads of the modelled joints and of the hands, toes and eyes; root fixed), mean
+      and 95th percentile.
+    """
+    from humanfield.body import BodyParams, sample_bodies
+    from humanfield.data.poses import load_pose_set
+
+    ps = load_pose_set(split)
+    real = ps.body_pose if count is None else ps.body_pose[:count]
+    n = real.shape[0]
+    uni = sample_bodies(model, n, seed=uniform_seed).body_pose
+    with torch.no_grad():
+        lp_real = torch.cat([prior.log_prob(real[i : i + 2048]) for i in range(0, n, 2048)])
+        lp_uni = torch.cat([prior.log_prob(uni[i : i + 2048]) for i in range(0, n, 2048)])
+        auc = _auc(lp_real, lp_uni)
+        rec = torch.cat([prior.decode(prior.encode(real[i : i + 2048])) for i in range(0, n, 2048)])
+        # Undriven joints (toes) as in the data: the prior models the others.
+        rec[:, prior.fixed] = real[:, prior.fixed]
+        names = ["root"] + list(model.joint_names)
+        pick = [names.index(j) for j in prior.joint_names + list(EVAL_JOINT_ENDS)]
+        errs = []
+        for i in range(0, n, 256):
+            b = min(256, n - i)
+            zeros = torch.zeros(b, 3)
+            shape = torch.full((b, model.num_shape), 0.5)
+            ja = model(BodyParams(zeros, real[i : i + b], zeros, shape)).joints[:, pick]
+            jb = model(BodyParams(zeros, rec[i : i + b], zeros, shape)).joints[:, pick]
+            errs.append((ja - jb).norm(dim=-1).mean(-1))
+        e = torch.cat(errs) * 1000
+    return {
+        "split": split,
+        "poses": n,
+        "auc_vs_uniform_sampler": round(auc, 4),
+        "log_prob_median": {"real": round(float(lp_real.median()), 2), "uniform_sampler": round(float(lp_uni.median()), 2)},
+        "mpjpe_mm": {"mean": round(float(e.mean()), 2), "p95": round(float(e.quantile(0.95)), 2), "max": round(float(e.max()), 2)},
+    }
+
+
+def _auc(pos: torch.Tensor, neg: torch.Tensor) -> float:
+    """Mann-Whitney AUC: P(pos > neg) + P(pos == neg) / 2."""
+    allv = torch.cat([pos, neg]).double()
+    order = torch.argsort(allv)
+    ranks = torch.empty_like(allv)
+    ranks[order] = torch.arange(1, len(allv) + 1, dtype=torch.float64)
+    # average ranks of ties
+    vals, inv, counts = torch.unique(allv, return_inverse=True, return_counts=True)
+    sums = torch.zeros(len(vals), dtype=torch.float64).index_add_(0, inv, ranks)
+    ranks = (sums / counts)[inv]
+    r = ranks[: len(pos)].sum()
+    return float((r - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
