@@ -314,12 +314,14 @@ def _coco_pck(rec, ann: dict, threshold: float = 0.1) -> tuple[int, int, list[fl
     return ok, n, errs
 
 
-def case_photo(kind: str, count: int = 20) -> dict:
+def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
     """Photo reconstruction. ``real``: ryota.png against its hand-made mask (body and dressed
     IoU), every labelled person of photos_coco (PCK@0.1 of the box, keypoints labelled
     visible, the person picked by its box), seconds per photo. ``synthetic``: ``count``
-    renders of random bodies (yaw within +-90 deg), the real detector, the fit; PA-MPJPE
-    (COCO-17) and PA-PVE against the truth, pelvis-aligned MPJPE and PVE beside them."""
+    renders of random bodies from the hand-set sampler (yaw within +-90 deg), the real
+    detector, the fit; PA-MPJPE (COCO-17) and PA-PVE against the truth, pelvis-aligned MPJPE
+    and PVE beside them. ``mocap``: the same on renders of people in held-out (test-subject)
+    mocap poses with population shapes. ``prior``: the fit's pose prior, "hand" or "learned"."""
     import numpy as np
     from PIL import Image
 
@@ -398,9 +400,14 @@ def case_photo(kind: str, count: int = 20) -> dict:
     from humanfield.observe.photo import observe_photo
 
     lm = default_landmarks(model)
+    pose_prior = None
+    if prior == "learned":
+        from humanfield.models.pose_prior import load_pose_prior
+
+        pose_prior = load_pose_prior(model)
     rows = []
     for seed in range(500, 500 + count):
-        sp = make_photo(model, seed)
+        sp = make_photo(model, seed, poses="mocap" if kind == "mocap" else "uniform", split="test")
         t = time.perf_counter()
         try:
             obs = observe_photo(Photo(sp.rgb), det)
@@ -408,7 +415,7 @@ def case_photo(kind: str, count: int = 20) -> dict:
             rows.append({"seed": seed, "found": False})
             continue
         cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)
-        fit = fit_photo(model, obs, cam, landmarks=lm)
+        fit = fit_photo(model, obs, cam, landmarks=lm, pose_prior=pose_prior)
         secs = time.perf_counter() - t
         with torch.no_grad():
             out = model(fit.params)
@@ -435,7 +442,7 @@ def case_photo(kind: str, count: int = 20) -> dict:
     def stat(k, f):
         return float(f([r[k] for r in ok])) if ok else None
 
-    res = {"case": f"photo-synthetic-{count}", "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
+    res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}"), "prior": prior, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
     for k in ("pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"):
         res[f"mean_{k}"] = stat(k, np.mean)
         res[f"median_{k}"] = stat(k, np.median)
@@ -483,7 +490,7 @@ def main() -> None:
             "render": lambda n: case_render(int(n)),
             "silhouette": lambda n: case_silhouette(int(n)),
             "fit": lambda k, n: case_fit(k, int(n)),
-            "photo": lambda k, n=20: case_photo(k, int(n)),
+            "photo": lambda k, n=20, prior="hand": case_photo(k, int(n), prior),
             "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
         }[name]
         print(json.dumps(fn(*rest)))

@@ -3,9 +3,13 @@
 Input: the 6D rotations (first two columns of the rotation matrix, Zhou et al. 2019) of the 23
 joints the CMU clips drive (legs, feet, spine, clavicles, arms, wrists, neck, head; toes and
 fingers are left out: CMU did not capture fingers and has one toe joint). Encoder and decoder
-are MLPs (2 x 512, leaky ReLU, as VPoser); the decoder's 6D output is made a rotation by
-Gram-Schmidt. Training: squared Frobenius error of the rotation matrices plus beta x KL to
-N(0, I), on the pose set's *training subjects* with random left-right mirroring.
+are MLPs (2 x 512, leaky ReLU, as VPoser; a 64-d latent); the decoder's 6D output is made a
+rotation by Gram-Schmidt. Training: squared Frobenius error of the rotation matrices, plus
+``fk_weight`` x the squared joint-position error on Anny's mean skeleton (:class:`ChainFK`;
+VPoser's vertex loss in spirit: it weighs the proximal joints whose errors move the whole
+limb), plus beta x KL to N(0, I), on the pose set's *training subjects* with random left-right
+mirroring and 0.03 rad of Gaussian noise. (A 300 s ablation on held-out subjects: without the
+joint-position term encode-decode MPJPE is 63-84 mm; with it, 13 mm.)
 
 ``LearnedPosePrior`` implements :class:`humanfield.body.priors.PosePrior`:
 
@@ -47,16 +51,17 @@ def default_checkpoint() -> pathlib.Path:
 class PosePriorConfig:
     """Network and training options (the shipped run used these defaults)."""
 
-    latent: int = 32
+    latent: int = 64
     width: int = 512
-    beta: float = 0.005
+    beta: float = 0.0005
     iterations: int = 30_000
     batch: int = 256
     lr: float = 1e-3
     lr_final: float = 0.05
     weight_decay: float = 1e-5
     mirror: float = 0.5
-    noise: float = 0.0
+    noise: float = 0.03
+    fk_weight: float = 1000.0
     seed: int = 0
 
 
@@ -169,6 +174,47 @@ def load_pose_prior(model, path: str | pathlib.Path | None = None) -> LearnedPos
     return LearnedPosePrior(model, net, meta["sigma"], meta["joint_names"], info=meta)
 
 
+class ChainFK(torch.nn.Module):
+    """Joint positions of Anny's mean body for rotations of a subset of joints (the others at
+    rest): world rotation G_c = G_p D_c (anny's world-aligned local rotations), head
+    p_c = p_p + G_p (h_c - h_p). Only the bones on the way to the given end joints are kept.
+    Differentiable; used as a training loss in metres."""
+
+    def __init__(self, model, joint_names: list[str], ends: list[str]) -> None:
+        super().__init__()
+        names = ["root"] + list(model.joint_names)
+        parent = list(model.bone_parents)
+        heads = model.rest_joints.double()
+        keep: set[int] = set()
+        for n in list(joint_names) + list(ends):
+            j = names.index(n)
+            while j >= 0:
+                keep.add(j)
+                j = parent[j]
+        self.order = sorted(keep)
+        self.parent = [parent[j] for j in self.order]
+        self.slot = {j: k for k, j in enumerate(self.order)}
+        self.rot_of = {names.index(n): i for i, n in enumerate(joint_names)}
+        self.register_buffer("offset", torch.stack([heads[j] - (heads[parent[j]] if parent[j] >= 0 else heads[j]) for j in self.order]).float())
+        self.out = [self.slot[names.index(n)] for n in list(joint_names) + list(ends)]
+
+    def forward(self, R: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 3) rotations of ``joint_names`` -> (B, K, 3) positions of those joints and
+        the ends (root at the origin, no global rotation)."""
+        b = R.shape[0]
+        eye = torch.eye(3, dtype=R.dtype).expand(b, 3, 3)
+        G, P = [], []
+        for k, (j, p) in enumerate(zip(self.order, self.parent)):
+            if p < 0:
+                G.append(eye)
+                P.append(torch.zeros(b, 3, dtype=R.dtype))
+                continue
+            gp, pp = G[self.slot[p]], P[self.slot[p]]
+            P.append(pp + gp @ self.offset[k])
+            G.append(gp @ R[:, self.rot_of[j]] if j in self.rot_of else gp)
+        return torch.stack(P, 1)[:, self.out]
+
+
 def _batch(pose: torch.Tensor, names: list[str], cfg: PosePriorConfig, g: torch.Generator) -> torch.Tensor:
     """A training batch of (B, J, 3) prior-joint rotation vectors, randomly mirrored."""
     from humanfield.data.mocap import _swap_side
@@ -208,6 +254,7 @@ def train_pose_prior(
     x_train, x_val = train.body_pose[:, idx], val.body_pose[:, idx]
     torch.manual_seed(config.seed)
     net = PoseVAE(len(names), config.latent, config.width)
+    fk = ChainFK(model, names, list(EVAL_JOINT_ENDS)) if config.fk_weight > 0 else None
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     gamma = config.lr_final ** (1.0 / max(config.iterations, 1))
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
@@ -220,9 +267,13 @@ def train_pose_prior(
         R = rotvec_to_rotmat(x)
         mu, logvar = net.encode(torch.cat([R[..., :, 0], R[..., :, 1]], -1))
         z = mu + torch.randn(mu.shape, generator=g) * (0.5 * logvar).exp()
-        rec = ((net.decode(z) - R) ** 2).sum((1, 2, 3)).mean()
+        Rh = net.decode(z)
+        rec = ((Rh - R) ** 2).sum((1, 2, 3)).mean()
         kl = 0.5 * (mu**2 + logvar.exp() - 1 - logvar).sum(-1).mean()
         loss = rec + config.beta * kl * len(names)
+        if fk is not None:
+            # joint positions (metres): the error people see, dominated by proximal joints
+            loss = loss + config.fk_weight * ((fk(Rh) - fk(R)) ** 2).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

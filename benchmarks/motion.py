@@ -1,0 +1,132 @@
+"""Real-motion benchmarks (issue 12): BVH forward kinematics against bvhio, retargeting limb
+directions over every shipped clip, the learned pose prior on held-out subjects, and the
+training-data engine's throughput.
+
+    .venv/bin/python benchmarks/motion.py [--only fk retarget prior engine] [--batches 20]
+
+Prints one line per figure and writes benchmarks/results/motion.json (kept for the cases not
+rerun).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+CLIPS = ROOT / "data" / "mocap" / "cmu" / "bvh"
+OUT = ROOT / "benchmarks" / "results" / "motion.json"
+
+
+def case_fk() -> dict:
+    """Every joint of every 10th frame of every clip, our FK against bvhio's, in metres."""
+    import bvhio
+
+    from humanfield.data import mocap
+
+    worst, n = 0.0, 0
+    t0 = time.perf_counter()
+    for path in sorted(CLIPS.glob("*/*.bvh")):
+        clip = mocap.parse_bvh(path)
+        _, p = mocap.forward_kinematics(clip)
+        root = bvhio.readAsHierarchy(str(path))
+        joints = [(j.Name, j) for j, _, _ in root.layout()]
+        for frame in range(0, clip.num_frames, 10):
+            root.loadPose(frame)
+            for name, j in joints:
+                worst = max(worst, float(np.abs(np.array(list(j.PositionWorld)) - p[frame, clip.index(name)]).max()))
+                n += 1
+    return {"case": "fk-vs-bvhio", "joint_positions": n, "max_error_m": worst * mocap.CMU_UNIT_M, "target_m": 1e-6,
+            "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+
+
+def case_retarget(model) -> dict:
+    """Anny's limb bones (upper arm, forearm, thigh, shin, foot; both sides) against the clip's,
+    every frame of every shipped clip, the mean body."""
+    from test_motion import limb_direction_errors
+
+    from humanfield.data import mocap
+
+    errs, per_clip = [], {}
+    t0 = time.perf_counter()
+    for path in sorted(CLIPS.glob("*/*.bvh")):
+        clip = mocap.parse_bvh(path)
+        motion = mocap.retarget(clip, model)
+        e = limb_direction_errors(model, clip, motion)
+        errs.append(e.reshape(-1))
+        per_clip[path.stem] = round(float(e.mean()), 4)
+    e = np.concatenate(errs)
+    return {"case": "retarget-limb-directions", "bones": int(e.size), "mean_deg": float(e.mean()), "p95_deg": float(np.percentile(e, 95)),
+            "max_deg": float(e.max()), "target": "mean <= 3 deg, p95 <= 8 deg", "seconds": round(time.perf_counter() - t0, 1),
+            "per_clip_mean_deg": per_clip}  # fmt: skip
+
+
+def case_prior(model) -> dict:
+    from humanfield.models.pose_prior import evaluate_pose_prior, load_pose_prior
+
+    prior = load_pose_prior(model)
+    rows = {s: evaluate_pose_prior(model, prior, s) for s in ("val", "test")}
+    return {"case": "pose-prior", "checkpoint": prior.info.get("config"), "train_seconds": prior.info.get("seconds"),
+            "val": rows["val"], "test": rows["test"], "target": "AUC >= 0.95, MPJPE <= 25 mm"}  # fmt: skip
+
+
+def _throughput(model, outputs: tuple[str, ...], batches: int, batch_size: int, workers: int) -> dict:
+    from humanfield.data.engine import EngineConfig, EngineDataset, TrainingDataEngine
+
+    cfg = EngineConfig(outputs=outputs, batch_size=batch_size)
+    ds = EngineDataset(lambda: TrainingDataEngine(model, cfg, seed=0), batches=batches + workers)
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=workers, prefetch_factor=2 if workers else None,
+                                         persistent_workers=False)  # fmt: skip
+    it = iter(loader)
+    for _ in range(workers):  # warm-up: each worker's first batch (model load, kernels)
+        next(it)
+    t0 = time.perf_counter()
+    n = 0
+    for b in it:
+        n += b["global_orient"].shape[0]
+    dt = time.perf_counter() - t0
+    return {"outputs": list(outputs), "examples": n, "seconds": round(dt, 2), "examples_per_s": round(n / dt, 1),
+            "workers": workers, "batch_size": batch_size, "image": [cfg.width, cfg.height], "volume": list(cfg.volume_shape)}  # fmt: skip
+
+
+def case_engine(model, batches: int) -> dict:
+    torch.set_num_threads(1)
+    light = _throughput(model, ("mask", "keypoints"), batches, 64, 2)
+    heavy = _throughput(model, ("mask", "keypoints", "semantic_volume", "occupancy"), max(2, batches // 2), 8, 2)
+    maps = _throughput(model, ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image"), max(2, batches // 2), 32, 2)
+    return {"case": "engine-throughput", "mask_keypoints_128": light, "with_volumes_128x192x128": heavy, "all_2d_maps_128": maps,
+            "target": ">= 100 examples/s mask + keypoints at 128^2; >= 5 examples/s with the volumes"}  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", choices=["fk", "retarget", "prior", "engine"])
+    ap.add_argument("--batches", type=int, default=20)
+    args = ap.parse_args()
+    from humanfield.body import load_body_model
+
+    model = load_body_model()
+    todo = args.only or ["fk", "retarget", "prior", "engine"]
+    old = json.loads(OUT.read_text()).get("rows", []) if OUT.exists() else []
+    rows = []
+    for name in todo:
+        r = {"fk": case_fk, "retarget": lambda: case_retarget(model), "prior": lambda: case_prior(model),
+             "engine": lambda: case_engine(model, args.batches)}[name]()  # fmt: skip
+        rows.append(r)
+        print(json.dumps({k: v for k, v in r.items() if k != "per_clip_mean_deg"}), flush=True)
+    fresh = {r["case"] for r in rows}
+    meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
+    OUT.write_text(json.dumps({"meta": meta, "rows": [r for r in old if r["case"] not in fresh] + rows}, indent=1))
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
