@@ -19,27 +19,43 @@ import time
 import torch
 
 
-def _body_field(seed: int = 0):
-    from humanfield.body import load_body_model, sample_bodies
+def _bodies(model, seed: int, poses: str = "uniform", count: int = 1):
+    """Benchmark bodies: "uniform" (the hand-set sampler; the cases as first published) or
+    "mocap" (held-out test-subject mocap poses, population shapes; case names end in -mocap)."""
+    from humanfield.body import sample_bodies
+
+    if poses == "uniform":
+        return sample_bodies(model, count, seed=seed)
+    from humanfield.data.poses import sample_people
+
+    return sample_people(model, count, seed=seed, poses="mocap", split="test", yaw_range=0.0)
+
+
+def _suffix(poses: str) -> str:
+    return "" if poses == "uniform" else f"-{poses}"
+
+
+def _body_field(seed: int = 0, poses: str = "uniform"):
+    from humanfield.body import load_body_model
     from humanfield.fields import MeshField
 
     model = load_body_model()
     with torch.no_grad():
-        out = model(sample_bodies(model, 1, seed=seed))
+        out = model(_bodies(model, seed, poses))
     return MeshField.from_body(out), out
 
 
-def case_extract(method: str, resolution: int) -> dict:
+def case_extract(method: str, resolution: int, poses: str = "uniform") -> dict:
     from humanfield.extract import extract_mesh
 
-    field, _ = _body_field()
+    field, _ = _body_field(0, poses)
     extract_mesh(field, 32, method="octree")  # warm up kernels and tables
     field.query_count = 0
     t = time.perf_counter()
     r = extract_mesh(field, resolution, method=method)
     seconds = time.perf_counter() - t
     return {
-        "case": f"extract-{method}-{resolution}",
+        "case": f"extract-{method}-{resolution}{_suffix(poses)}",
         "seconds": seconds,
         "field_queries": r.stats["field_queries"],
         "vertices": r.stats["vertices"],
@@ -106,7 +122,7 @@ def _median_time(fn, reps: int = 5) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def case_render(size: int) -> dict:
+def case_render(size: int, poses: str = "uniform") -> dict:
     """A normal (shaded) picture of a posed body: ray-cast fast path and general sphere tracing."""
     from humanfield.body import load_body_model, sample_bodies
     from humanfield.fields import MeshField
@@ -115,7 +131,7 @@ def case_render(size: int) -> dict:
     from humanfield.render.views import view_cameras
 
     model = load_body_model()
-    params = sample_bodies(model, 1, seed=3)
+    params = _bodies(model, 3, poses)
     with torch.no_grad():
         out = model(params)
     field = MeshField.from_body(out)
@@ -128,7 +144,7 @@ def case_render(size: int) -> dict:
             f = MeshField.from_body(model(params))
         return shaded_picture(render(f, cam, method=method))
 
-    res = {"case": f"render-normal-{size}", "pixels": size * size}
+    res = {"case": f"render-normal-{size}{_suffix(poses)}", "pixels": size * size}
     r = render(field, cam, method="raycast")
     res["hit_pixels"] = int(r.hit.sum())
     res["raycast_render_s"] = _median_time(lambda: render(field, cam, method="raycast"))
@@ -211,7 +227,7 @@ def case_silhouette(size: int) -> dict:
     return res
 
 
-def case_fit(kind: str, count: int) -> dict:
+def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand") -> dict:
     """Fit synthetic scans with known truth (humanfield.data.synthetic): naked scans, dressed
     scans (body under the clothes + residual surface), single-view partial clouds, repose."""
     from humanfield.body import load_body_model, sample_bodies
@@ -227,21 +243,26 @@ def case_fit(kind: str, count: int) -> dict:
     from humanfield.observe import points_observation, scan_observation
 
     model = load_body_model()
+    pose_prior = None
+    if prior == "learned":
+        from humanfield.models.pose_prior import load_pose_prior
+
+        pose_prior = load_pose_prior(model)
     rows = []
     for seed in range(100, 100 + count):
-        scan = make_scan(model, seed, "dressed" if kind == "dressed" else "naked")
+        scan = make_scan(model, seed, "dressed" if kind == "dressed" else "naked", poses=poses)
         t = time.perf_counter()
         row = {"seed": seed}
         if kind == "naked":
             obs = scan_observation(scan.mesh)
-            fit = fit_body(model, obs, FitConfig())
+            fit = fit_body(model, obs, FitConfig(), pose_prior=pose_prior)
         elif kind == "partial":
             pts, sensor = partial_view(scan, yaw_deg=float((seed * 37) % 360), seed=seed)
             obs = points_observation(pts)
-            fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())))
+            fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())), pose_prior=pose_prior)
         else:
             obs = scan_observation(scan.mesh)
-            full = fit_observation(model, obs, FitConfig(clothing=True))
+            full = fit_observation(model, obs, FitConfig(clothing=True), pose_prior=pose_prior)
             fit = full.fit
             row["outfit"] = scan.outfit
             row["dressed_chamfer_l2_x1e-3"] = full.report["dressed_vs_data"]["chamfer_l2_x1e-3"]
@@ -282,7 +303,7 @@ def case_fit(kind: str, count: int) -> dict:
         return sum(vals) / len(vals) if vals else None
 
     keys = [k for k in rows[0] if isinstance(rows[0][k], float)]
-    res = {"case": f"fit-{kind}-{count}", "scans": count, "seconds": mean("seconds")}
+    res = {"case": f"fit-{kind}-{count}{_suffix(poses)}" + ("" if prior == "hand" else f"-{prior}"), "prior": prior, "scans": count, "seconds": mean("seconds")}
     for k in keys:
         res[f"mean_{k}"] = mean(k)
         res[f"median_{k}"] = med(k)
@@ -484,12 +505,12 @@ def main() -> None:
     if args.case:
         name, *rest = args.case
         fn = {
-            "extract": lambda m, r: case_extract(m, int(r)),
+            "extract": lambda m, r, poses="uniform": case_extract(m, int(r), poses),
             "meshfield": lambda n: case_meshfield(int(n)),
             "body": lambda b: case_body(int(b)),
-            "render": lambda n: case_render(int(n)),
+            "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),
-            "fit": lambda k, n: case_fit(k, int(n)),
+            "fit": lambda k, n, poses="uniform", prior="hand": case_fit(k, int(n), poses, prior),
             "photo": lambda k, n=20, prior="hand": case_photo(k, int(n), prior),
             "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
         }[name]

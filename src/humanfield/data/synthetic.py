@@ -91,6 +91,8 @@ def make_scan(
     frame: Literal["random", "body"] = "random",
     adult_fraction: float = 0.75,
     pose_scale: float = 0.6,
+    poses: str = "uniform",
+    split: str = "test",
 ) -> SyntheticScan:
     """A synthetic scan of a random body (seeded; same seed, same scan).
 
@@ -103,13 +105,22 @@ def make_scan(
             the body world (metres, Z up).
         pose_scale: the sampler's joint ranges are scaled by this (0.6: the poses people
             are scanned in; 1.0: the sampler's full ranges, with crossed and raised legs).
+        poses: "uniform" (the hand-set sampler, as above) or "mocap" (a mocap pose of the pose
+            set's ``split``, by default the held-out test subjects, and a person from Anny's
+            population model).
     """
     from humanfield.body.sampler import SamplerConfig
     from humanfield.extract import extract_mesh
     from humanfield.geometry import vertex_normals
 
     g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
-    params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(adult_fraction=adult_fraction, pose_scale=pose_scale))
+    if poses == "uniform":
+        params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(adult_fraction=adult_fraction, pose_scale=pose_scale))
+    else:
+        from humanfield.data.poses import sample_people
+
+        p = sample_people(model, 1, seed=seed, poses=poses, split=split, yaw_range=0.0)
+        params = BodyParams(p.global_orient, p.body_pose, torch.zeros_like(p.transl), p.shape, p.model)
     with torch.no_grad():
         out = model(params)
     body = MeshField.from_body(out)

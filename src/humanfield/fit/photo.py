@@ -100,6 +100,10 @@ class PhotoFitConfig:
             (:class:`~humanfield.body.priors.HandSetPosePrior`).
         w_pose, w_pose_learned: weight of the hand-set pose prior's penalty, and of a learned
             prior's (``pose_prior`` of :func:`fit_photo`) in its place.
+        latent_pose, w_latent: with a learned prior that has a latent space, optimise its
+            latent code (the pose is the decoder's output, VPoser-style) with ``w_latent`` x
+            |z|^2, instead of adding its penalty (on 8 validation-subject renders: PA-MPJPE 56.8
+            mm against 60.1 mm with the penalty and 63.6 mm with the hand-set prior).
         retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
             the person's size after the refine stage, refine the next-best start too (up to
             ``retries`` more) and keep the lower loss.
@@ -131,6 +135,8 @@ class PhotoFitConfig:
     retry_above: float = 0.03
     prior_widen: float = 1.6
     retries: int = 1
+    latent_pose: bool = True
+    w_latent: float = 0.005
     seed: int = 0
     level: bool = True
     max_tilt: float = 35.0
@@ -157,9 +163,11 @@ class PhotoFit:
 class _Batch:
     """B optimised bodies (free joints only; shape through a sigmoid)."""
 
-    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor, seated: list[bool] | None = None) -> None:
+    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor, seated: list[bool] | None = None,
+                 latent: bool = False) -> None:  # fmt: skip
         b = len(yaws)
         self.model = model
+        self.prior = prior if latent else None
         self.free = torch.tensor(prior.free)
         self.orient = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws]).requires_grad_(True)
         self.transl = centre.float().reshape(1, 3).repeat(b, 1).requires_grad_(True)
@@ -167,6 +175,11 @@ class _Batch:
         if seated is not None and any(seated):
             sit = seated_pose(model)[self.free]
             pose[torch.tensor(seated)] = sit
+        if self.prior is not None:
+            # VPoser-style: optimise the prior's latent code, the pose is its decoding
+            full = torch.zeros(b, model.num_joints, 3).index_copy(1, self.free, pose)
+            with torch.no_grad():
+                pose = self.prior.encode(full)
         self.pose = pose.requires_grad_(True)
         self.logit = torch.zeros(b, model.num_shape, requires_grad=True)
 
@@ -176,8 +189,11 @@ class _Batch:
 
     def params(self) -> BodyParams:
         b = self.size
-        pose = torch.zeros(b, self.model.num_joints, 3)
-        pose = pose.index_copy(1, self.free, self.pose)
+        if self.prior is not None:
+            pose = self.prior.decode(self.pose)
+        else:
+            pose = torch.zeros(b, self.model.num_joints, 3)
+            pose = pose.index_copy(1, self.free, self.pose)
         return BodyParams(self.orient, pose, self.transl, torch.sigmoid(self.logit), model=self.model.name)
 
     def groups(self, stage: str, lr: float) -> list[dict]:
@@ -272,7 +288,8 @@ def fit_photo(
 
     yaws = list(config.yaws) + list(config.seated_yaws)
     labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
-    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws))
+    latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)
+    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws), latent=latent)
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
         lm0 = landmarks(model(batch.params()))
         mid0 = 0.25 * sum(lm0[:, i] for i in TORSO)
@@ -304,7 +321,10 @@ def fit_photo(
                 d3 = (rel - world).norm(dim=-1)
                 ww = landmark_weights() * conf
                 total = total + config.w_world * (ww * robust(d3, config.world_scale)).sum(-1) / ww.sum() / config.world_scale
-            total = total + w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
+            if latent:
+                total = total + config.w_latent * (batch.pose**2).sum(-1) + config.w_shape * shape_prior(params.shape)
+            else:
+                total = total + w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
             if config.height is not None:
                 total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
         return total, out

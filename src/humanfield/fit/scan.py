@@ -54,6 +54,10 @@ class FitConfig:
         clothing: the data may be dressed: the body may lie inside it but not outside, so
             data-to-body distances outside the body and body-to-data distances inside the
             data count only ``clothing_weight``.
+        w_pose, w_pose_learned: weight of the hand-set pose prior's penalty, and of a learned
+            prior's in its place (``pose_prior`` of :func:`fit_body`; 1e-4 chosen on 4
+            validation-subject mocap scans: PVE 69 mm mean against 86 mm hand-set and 92 mm at
+            1e-3, the means dominated by wrong-basin failures).
         body_field: the body's field in the full stage's data terms: "exact" (``MeshField``
             of the posed mesh) or "neural" (the imGHUM network, ``NeuralField``; smooth
             everywhere, at the network's accuracy).
@@ -79,7 +83,7 @@ class FitConfig:
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
-    w_pose_learned: float = 0.02
+    w_pose_learned: float = 1e-4
     w_shape: float = 0.0005
 
 
@@ -276,7 +280,9 @@ def _quick_fits(
         loss = per + w_pose * prior(full)
         loss.sum().backward()
         opt.step()
-    states = [[orient[i : i + 1].detach().clone(), transl[i : i + 1].detach().clone(), pose[i : i + 1].detach().clone(), logit[i : i + 1].detach().clone()] for i in range(b)]
+    # full (1, J, 3) poses: the fit that continues may free another set of joints (its prior's)
+    full = torch.zeros(b, model.num_joints, 3).index_copy(1, free, pose.detach())
+    states = [[orient[i : i + 1].detach().clone(), transl[i : i + 1].detach().clone(), full[i : i + 1].clone(), logit[i : i + 1].detach().clone()] for i in range(b)]
     return [float(v) for v in per.detach()], states
 
 
@@ -306,8 +312,11 @@ class _Params:
         return [x.detach().clone() for x in (self.orient, self.transl, self.pose, self.logit)]
 
     def load(self, state: list[torch.Tensor]) -> None:
+        """Load a saved state; its pose may be the free joints' (1, K, 3) or a full (1, J, 3)."""
         with torch.no_grad():
             for x, v in zip((self.orient, self.transl, self.pose, self.logit), state):
+                if x is self.pose and v.shape[1] != x.shape[1]:
+                    v = v[:, self.free]
                 x.copy_(v)
 
 
