@@ -82,11 +82,14 @@ def _throughput(model, outputs: tuple[str, ...], batches: int, batch_size: int, 
     from humanfield.data.engine import EngineConfig, EngineDataset, TrainingDataEngine
 
     cfg = EngineConfig(outputs=outputs, batch_size=batch_size)
+    # Steady state: the clock starts when every worker has delivered its first batch (model
+    # load, kernel compilation) and counts the batches after those. With prefetch_factor 1 at
+    # most one further batch per worker can be ready by then, so the rate is overstated by at
+    # most workers / batches.
     ds = EngineDataset(lambda: TrainingDataEngine(model, cfg, seed=0), batches=batches + workers)
-    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=workers, prefetch_factor=2 if workers else None,
-                                         persistent_workers=False)  # fmt: skip
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=workers, prefetch_factor=1 if workers else None)
     it = iter(loader)
-    for _ in range(workers):  # warm-up: each worker's first batch (model load, kernels)
+    for _ in range(workers):
         next(it)
     t0 = time.perf_counter()
     n = 0
@@ -100,8 +103,8 @@ def _throughput(model, outputs: tuple[str, ...], batches: int, batch_size: int, 
 def case_engine(model, batches: int) -> dict:
     torch.set_num_threads(1)
     light = _throughput(model, ("mask", "keypoints"), batches, 64, 2)
-    heavy = _throughput(model, ("mask", "keypoints", "semantic_volume", "occupancy"), max(2, batches // 2), 8, 2)
-    maps = _throughput(model, ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image"), max(2, batches // 2), 32, 2)
+    heavy = _throughput(model, ("mask", "keypoints", "semantic_volume", "occupancy"), batches, 8, 2)
+    maps = _throughput(model, ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image"), batches, 32, 2)
     return {"case": "engine-throughput", "mask_keypoints_128": light, "with_volumes_128x192x128": heavy, "all_2d_maps_128": maps,
             "target": ">= 100 examples/s mask + keypoints at 128^2; >= 5 examples/s with the volumes"}  # fmt: skip
 

@@ -405,3 +405,25 @@ def test_cli_sample_mocap_poses(tmp_path):
     assert main(["sample", "--seed", "2", "--count", "2", "--poses", "mocap", "--split", "test", "--out", str(tmp_path / "b.ply"), "--params-out", str(js)]) == 0
     p = BodyParams.load_json(js)
     assert p.batch_size == 2 and p.body_pose.abs().sum() > 0
+
+
+def test_photo_fit_with_the_learned_prior(body_model):
+    """The learned prior in the photo fitter (latent-space pose) on a render of a held-out
+    subject's pose: the fit lands within 45 mm PA-MPJPE (29 mm when this test was written; the
+    hand-set prior's fit of the same render also 29 mm)."""
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import fit_photo, photo_camera
+    from humanfield.metrics import pa_mpjpe
+    from humanfield.models.pose_prior import load_pose_prior
+    from humanfield.observe.photo import MediapipeDetector, Photo, observe_photo
+
+    sp = make_photo(body_model, 502, poses="mocap", split="test")
+    obs = observe_photo(Photo(sp.rgb), MediapipeDetector())
+    cam, _ = photo_camera((512, 512), fov=55.0)
+    fit = fit_photo(body_model, obs, cam, landmarks=default_landmarks(body_model), pose_prior=load_pose_prior(body_model))
+    with torch.no_grad():
+        out = body_model(fit.params)
+    pj = fit.camera.world_to_camera(out.keypoints["coco17"])[0].double()
+    tj = sp.camera.world_to_camera(sp.coco17[None])[0].double()
+    assert 1000 * float(pa_mpjpe(pj, tj)) < 45
