@@ -104,6 +104,9 @@ class PhotoFitConfig:
             latent code (the pose is the decoder's output, VPoser-style) with ``w_latent`` x
             |z|^2, instead of adding its penalty (on 8 validation-subject renders: PA-MPJPE 56.8
             mm against 60.1 mm with the penalty and 63.6 mm with the hand-set prior).
+        w_delta: with a latent pose, also optimise a free per-joint correction of the decoded
+            pose with this weight on its square (None: off; on the same 8 renders 56.1 mm at
+            0.5, 58.2 mm at 0.05).
         retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
             the person's size after the refine stage, refine the next-best start too (up to
             ``retries`` more) and keep the lower loss.
@@ -137,6 +140,7 @@ class PhotoFitConfig:
     retries: int = 1
     latent_pose: bool = True
     w_latent: float = 0.005
+    w_delta: float | None = None
     seed: int = 0
     level: bool = True
     max_tilt: float = 35.0
@@ -164,8 +168,9 @@ class _Batch:
     """B optimised bodies (free joints only; shape through a sigmoid)."""
 
     def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor, seated: list[bool] | None = None,
-                 latent: bool = False) -> None:  # fmt: skip
+                 latent: bool = False, free_delta: bool = False) -> None:  # fmt: skip
         b = len(yaws)
+        self.free_delta = free_delta
         self.model = model
         self.prior = prior if latent else None
         self.free = torch.tensor(prior.free)
@@ -181,7 +186,11 @@ class _Batch:
             with torch.no_grad():
                 pose = self.prior.encode(full)
         self.pose = pose.requires_grad_(True)
+        # with a latent pose: a free correction of the decoded joints, penalised by the fitter
+        self.delta = torch.zeros(b, len(prior.free), 3, requires_grad=True)
         self.logit = torch.zeros(b, model.num_shape, requires_grad=True)
+
+    NAMES = ("orient", "transl", "pose", "delta", "logit")
 
     @property
     def size(self) -> int:
@@ -190,7 +199,7 @@ class _Batch:
     def params(self) -> BodyParams:
         b = self.size
         if self.prior is not None:
-            pose = self.prior.decode(self.pose)
+            pose = self.prior.decode(self.pose).index_add(1, self.free, self.delta)
         else:
             pose = torch.zeros(b, self.model.num_joints, 3)
             pose = pose.index_copy(1, self.free, self.pose)
@@ -200,14 +209,16 @@ class _Batch:
         g = [{"params": [self.orient], "lr": lr}, {"params": [self.transl], "lr": lr}]
         if stage != "global":
             g += [{"params": [self.pose], "lr": lr}, {"params": [self.logit], "lr": 2 * lr}]
+            if self.prior is not None and self.free_delta:
+                g.append({"params": [self.delta], "lr": lr})
         return g
 
     def state(self) -> list[torch.Tensor]:
-        return [getattr(self, n).detach().clone() for n in ("orient", "transl", "pose", "logit")]
+        return [getattr(self, n).detach().clone() for n in self.NAMES]
 
     def load(self, state: list[torch.Tensor], i: int) -> None:
         """Continue with start ``i`` of a saved state alone (batch 1)."""
-        for name, x in zip(("orient", "transl", "pose", "logit"), state):
+        for name, x in zip(self.NAMES, state):
             setattr(self, name, x[i : i + 1].clone().requires_grad_(True))
 
 
@@ -289,7 +300,8 @@ def fit_photo(
     yaws = list(config.yaws) + list(config.seated_yaws)
     labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
     latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)
-    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws), latent=latent)
+    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws), latent=latent,
+                   free_delta=config.w_delta is not None)  # fmt: skip
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
         lm0 = landmarks(model(batch.params()))
         mid0 = 0.25 * sum(lm0[:, i] for i in TORSO)
@@ -322,7 +334,10 @@ def fit_photo(
                 ww = landmark_weights() * conf
                 total = total + config.w_world * (ww * robust(d3, config.world_scale)).sum(-1) / ww.sum() / config.world_scale
             if latent:
-                total = total + config.w_latent * (batch.pose**2).sum(-1) + config.w_shape * shape_prior(params.shape)
+                total = total + config.w_latent * (batch.pose**2).sum(-1)
+                if config.w_delta is not None:
+                    total = total + config.w_delta * (batch.delta**2).sum((1, 2))
+                total = total + config.w_shape * shape_prior(params.shape)
             else:
                 total = total + w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
             if config.height is not None:
