@@ -12,7 +12,6 @@ import pathlib
 import sys
 
 import numpy as np
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "images"

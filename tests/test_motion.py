@@ -3,7 +3,6 @@ library), retargeting (a clip made from Anny recovers its pose; CMU limb directi
 the shipped pose set (a rebuild matches), the learned pose prior, realistic random people, the
 rasteriser and the training-data engine (reproducible, agrees with independent renders)."""
 
-import json
 import math
 import pathlib
 

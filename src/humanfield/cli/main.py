@@ -287,7 +287,6 @@ def _preview(fit, data_field, points=None, size: int = 384):
     """Front views side by side: the data (scan, or the cloud's points as dots), the fitted
     body, and the dressed surface when there is one."""
     import numpy as np
-    import torch
 
     from humanfield.fields import MeshField
     from humanfield.render import render

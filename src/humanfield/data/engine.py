@@ -28,10 +28,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import pathlib
 
-import numpy as np
 import torch
 
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES

@@ -38,12 +38,6 @@ def pose_set_path() -> pathlib.Path:
     return pathlib.Path(__file__).resolve().parent / "assets" / "cmu_poses.npz"
 
 
-def clips_root() -> pathlib.Path | None:
-    """The shipped BVH clips (a source checkout has them under ``data/mocap/cmu/bvh``)."""
-    root = pathlib.Path(__file__).resolve().parents[3] / "data" / "mocap" / "cmu" / "bvh"
-    return root if root.is_dir() else None
-
-
 @dataclasses.dataclass
 class PoseSet:
     """Frames of real motion on Anny's mean body.

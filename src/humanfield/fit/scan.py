@@ -18,14 +18,13 @@ import math
 import time
 from typing import Callable
 
-import numpy as np
 import torch
 
 from humanfield.body import BodyParams
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fields import MeshField
 from humanfield.fit.objectives import robust, sample_gamma, sign_terms, surface_terms
-from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.transform import Similarity, rotation_about
 from humanfield.observe.scan import Observation3D
 

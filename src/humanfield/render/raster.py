@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import numpy as np
 import torch
 
 from humanfield.fields._warp import warp
