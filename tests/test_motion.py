@@ -426,3 +426,16 @@ def test_photo_fit_with_the_learned_prior(body_model):
     pj = fit.camera.world_to_camera(out.keypoints["coco17"])[0].double()
     tj = sp.camera.world_to_camera(sp.coco17[None])[0].double()
     assert 1000 * float(pa_mpjpe(pj, tj)) < 45
+
+
+def test_hand_set_prior_offers_the_interface_but_no_latent_space(body_model):
+    from humanfield.body.priors import HandSetPosePrior
+
+    prior = HandSetPosePrior(body_model)
+    s = prior.sample(4, seed=1)
+    assert s.shape == (4, body_model.num_joints, 3)
+    assert torch.allclose(prior.log_prob(s), -prior.penalty(s))
+    with pytest.raises(NotImplementedError, match="no latent space"):
+        prior.encode(s)
+    with pytest.raises(NotImplementedError, match="no latent space"):
+        prior.decode(torch.zeros(4, 8))

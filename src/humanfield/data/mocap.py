@@ -570,7 +570,6 @@ def retarget(
             if s_name is not None and s_name != END_SITE and s_name not in clip.names:
                 raise BvhError(f"the clip lacks the joint {s_name!r} that drives {m.bones[0]}")
         owner[idx[m.bones[0]]] = k
-    in_chain = {idx[b]: k for k, m in enumerate(skeleton.bones) for b in m.bones}
     Q: dict[int, np.ndarray] = {0: np.eye(3)}  # per Anny bone: its rest alignment
     for j in range(1, len(names)):
         q_parent = Q[parent[j]]
@@ -592,7 +591,6 @@ def retarget(
             Q[j] = q_parent
 
     # Top-down: world rotation G per bone; local (world-aligned, anny "local-ref") D = G_p^T G.
-    eye = np.broadcast_to(np.eye(3), (T, 3, 3))
     G = {0: A[:, clip.index(skeleton.root)]}
     D = np.broadcast_to(np.eye(3), (T, len(names), 3, 3)).copy()
     for j in range(1, len(names)):
@@ -613,9 +611,8 @@ def retarget(
                 G[j] = Gp @ L
                 for b in m.bones[1:]:
                     G[idx[b]] = G[j]
-        elif j not in G:
-            G[j] = Gp if j not in in_chain else G[j]
-            D[:, j] = eye
+        elif j not in G:  # undriven (and not inside a chain, whose bones were set above): at rest
+            G[j] = Gp
 
     if scale is None:
         hip, ankle = (clip.index(n) for n in skeleton.leg)

@@ -3,8 +3,8 @@ maps, and ray-parity voxelisation: the training-data engine's renderer.
 
 Sphere tracing (:mod:`humanfield.render.trace`) renders any field; meshes are faster to
 rasterise: one kernel thread per triangle visits the pixel centres inside its projected box,
-keeps the nearest depth per pixel (``atomic_min``), and a second pass records which triangle
-won. Attributes are then interpolated with perspective-correct barycentrics in torch. Pixel
+keeps the nearest depth per pixel (``atomic_min``), and a second pass of the same kernel records
+which triangle won. Attributes are then interpolated with perspective-correct barycentrics in torch. Pixel
 centres sit at integer coordinates (the project's camera convention), a pixel is covered when its centre lies inside the
 projected triangle (top-left ties are not resolved: a centre exactly on a shared edge may be
 written by both triangles, which is harmless for the depth test).
@@ -32,43 +32,12 @@ def _kernels():
         return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
 
     @wp.kernel
-    def depth_pass(
+    def raster_pass(
         uvz: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), nf: int, nv: int, width: int, height: int, near: float,
-        zbuf: wp.array3d(dtype=wp.float32),
+        ids: int, zbuf: wp.array3d(dtype=wp.float32), fid: wp.array3d(dtype=wp.int32),
     ):
-        tid = wp.tid()
-        img = tid / nf
-        tri = faces[tid - img * nf]
-        o = img * nv
-        a = uvz[o + tri[0]]
-        b = uvz[o + tri[1]]
-        c = uvz[o + tri[2]]
-        if a[2] < near or b[2] < near or c[2] < near:
-            return
-        area = edge(a[0], a[1], b[0], b[1], c[0], c[1])
-        if wp.abs(area) < 1.0e-12:
-            return
-        x0 = wp.max(int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0])))), 0)
-        x1 = wp.min(int(wp.floor(wp.max(a[0], wp.max(b[0], c[0])))), width - 1)
-        y0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])))), 0)
-        y1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])))), height - 1)
-        for y in range(y0, y1 + 1):
-            for x in range(x0, x1 + 1):
-                px = float(x)
-                py = float(y)
-                w0 = edge(b[0], b[1], c[0], c[1], px, py) / area
-                w1 = edge(c[0], c[1], a[0], a[1], px, py) / area
-                w2 = 1.0 - w0 - w1
-                if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
-                    # perspective-correct depth: 1/z is affine in screen space
-                    z = 1.0 / (w0 / a[2] + w1 / b[2] + w2 / c[2])
-                    wp.atomic_min(zbuf, img, y, x, z)
-
-    @wp.kernel
-    def id_pass(
-        uvz: wp.array(dtype=wp.vec3), faces: wp.array(dtype=wp.vec3i), nf: int, nv: int, width: int, height: int, near: float,
-        zbuf: wp.array3d(dtype=wp.float32), fid: wp.array3d(dtype=wp.int32),
-    ):
+        # ids 0: keep the nearest depth per pixel; ids 1 (after a depth pass): record the
+        # triangle that reaches that depth.
         tid = wp.tid()
         img = tid / nf
         f = tid - img * nf
@@ -94,8 +63,11 @@ def _kernels():
                 w1 = edge(c[0], c[1], a[0], a[1], px, py) / area
                 w2 = 1.0 - w0 - w1
                 if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                    # perspective-correct depth: 1/z is affine in screen space
                     z = 1.0 / (w0 / a[2] + w1 / b[2] + w2 / c[2])
-                    if z <= zbuf[img, y, x]:
+                    if ids == 0:
+                        wp.atomic_min(zbuf, img, y, x, z)
+                    elif z <= zbuf[img, y, x]:
                         fid[img, y, x] = f
 
     @wp.kernel
@@ -138,7 +110,7 @@ def _kernels():
                     if k < nz:
                         wp.atomic_add(delta, x, y, k, s)
 
-    return depth_pass, id_pass, parity_pass
+    return raster_pass, parity_pass
 
 
 @dataclasses.dataclass
@@ -192,16 +164,15 @@ def rasterize(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera, near:
     W, H = int(cam.width), int(cam.height)
     f32 = faces.to(torch.int32).contiguous()
     F = f32.shape[0]
-    depth_pass, id_pass, _ = _kernels()
+    raster_pass, _ = _kernels()
     zbuf = torch.full((B, H, W), float("inf"))
-    a_uvz = wp.from_torch(uvz, dtype=wp.vec3)
-    a_f = wp.from_torch(f32, dtype=wp.vec3i)
-    a_z = wp.from_torch(zbuf)
-    wp.launch(depth_pass, dim=B * F, inputs=[a_uvz, a_f, F, V, W, H, float(near), a_z], device="cpu")
+    fid = torch.full((B, H, W) if attributes else (1, 1, 1), -1, dtype=torch.int32)
+    args = [wp.from_torch(uvz, dtype=wp.vec3), wp.from_torch(f32, dtype=wp.vec3i), F, V, W, H, float(near)]
+    out = [wp.from_torch(zbuf), wp.from_torch(fid)]
+    wp.launch(raster_pass, dim=B * F, inputs=args + [0] + out, device="cpu")
     if not attributes:
         return Raster(face=None, depth=zbuf, bary=None)
-    fid = torch.full((B, H, W), -1, dtype=torch.int32)
-    wp.launch(id_pass, dim=B * F, inputs=[a_uvz, a_f, F, V, W, H, float(near), a_z, wp.from_torch(fid)], device="cpu")
+    wp.launch(raster_pass, dim=B * F, inputs=args + [1] + out, device="cpu")
     face = fid.long()
     # Perspective-correct barycentrics of each pixel centre in its triangle (torch, vectorised).
     hit = face >= 0
@@ -231,7 +202,7 @@ def parity_occupancy(vertices_grid: torch.Tensor, faces: torch.Tensor, shape: tu
     shells, e.g. an arm pressed into the torso, stay filled). Exact for watertight meshes up to
     columns that graze an edge or vertex exactly."""
     wp = warp()
-    _, _, parity_pass = _kernels()
+    _, parity_pass = _kernels()
     nx, ny, nz = (int(s) for s in shape)
     delta = torch.zeros(nx, ny, nz, dtype=torch.int32)
     xyz = vertices_grid.detach().float().contiguous()
