@@ -316,11 +316,14 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
             full = fit_observation(model, obs, FitConfig(clothing=kind == "dressed"), pose_prior=pose_prior)
             fit = full.fit
             row["outfit"] = scan.outfit
-            row["dressed_p2s_mm"] = 1000 * full.report["dressed_vs_data"]["p2s_m"]
             row["body_p2s_mm_residual_case"] = 1000 * full.report["body_vs_data"]["p2s_m"]
-            row["dressed_worse_than_body"] = bool(row["dressed_p2s_mm"] > row["body_p2s_mm_residual_case"])
-            row["residual_kept"] = full.report.get("residual_kept", True)
-            if kind == "dressed":
+            if "dressed_vs_data" in full.report:  # the residual layer was trained
+                row["dressed_p2s_mm"] = 1000 * full.report["dressed_vs_data"]["p2s_m"]
+                row["raw_residual_worse_than_body"] = bool(row["dressed_p2s_mm"] > row["body_p2s_mm_residual_case"])
+            row["residual_kept"] = full.dressed is not None
+            # what a user gets: dressed.ply when written (it is dropped when worse), else nothing
+            row["dressed_worse_than_body"] = bool(full.dressed is not None and row["dressed_p2s_mm"] > row["body_p2s_mm_residual_case"])
+            if kind == "dressed" and "dressed_vs_data" in full.report:
                 row["dressed_chamfer_l2_x1e-3"] = full.report["dressed_vs_data"]["chamfer_l2_x1e-3"]
                 row["body_chamfer_l2_x1e-3"] = full.report["body_vs_data"]["chamfer_l2_x1e-3"]
                 # Repose: the garment stays within its thickness of the reposed body.
@@ -386,6 +389,8 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
     res["gross_failures_over_30mm"] = sum(1 for r in rows if r["pve_mm"] > 30)
     if "dressed_worse_than_body" in rows[0]:
         res["dressed_worse_than_body"] = sum(1 for r in rows if r["dressed_worse_than_body"])
+        res["raw_residual_worse_than_body"] = sum(1 for r in rows if r.get("raw_residual_worse_than_body"))
+        res["residual_dropped_or_skipped"] = sum(1 for r in rows if not r["residual_kept"])
     if poses == "hard":
         for k in HARD_POSES:
             sel = [r["pve_mm"] for r in rows if r["poses"] == f"hard:{k}"]

@@ -99,7 +99,7 @@ class FitConfig:
     clothing: bool = False
     clothing_weight: float = 0.2
     viewpoint: tuple[float, float, float] | None = None
-    rival_ratio: float = 1.3
+    rival_ratio: float = 1.15
     retries: int = 1
     fail_distance: float = 0.03
     fail_fraction: float = 0.03
@@ -507,13 +507,11 @@ def fit_body(
     priors = {"pose_prior": w_pose, "shape_prior": config.w_shape}
     lrs = {"transl": 0.5, "shape": 2.0, "pose": 2.0}
     t1 = time.perf_counter()
-    # Graduated non-convexity: a wide robust scale first, so a far-off limb still pulls.
-    s_end = config.robust_scale or 0.05
     hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.03,
-                      lr_scale={"transl": 0.5, "pose": 2.0}, keep=min(config.starts, hyp.size), options={"scale": (4 * s_end, s_end)}, rank_by=("chamfer",)), hyp)  # fmt: skip
+                      lr_scale={"transl": 0.5}, keep=min(config.starts, hyp.size), rank_by=("chamfer",)), hyp)  # fmt: skip
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
     hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose, lr=0.01,
-                      lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size, options={"scale": (2 * s_end, s_end)}, rank_by=("chamfer",)), hyp)  # fmt: skip
+                      lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size, rank_by=("chamfer",)), hyp)  # fmt: skip
     seconds["global_and_pose"] = time.perf_counter() - t1
     report["starts"] = [{"frame": l, "loss": x} for l, x in zip(stages_report[-1]["kept"], stages_report[-1]["losses"])]
 
