@@ -221,17 +221,7 @@ def _up_candidates(pts: torch.Tensor, config: FitConfig) -> list[tuple[torch.Ten
         if ext[k] >= 0.45 * ext.max():  # a sitting or crouching person is nearly as wide as tall
             for sign in (1.0, -1.0):
                 ups.append((sign * torch.tensor(_AXES[name], dtype=torch.float64), ("+" if sign > 0 else "-") + name))
-    # A leaning or bending person's trunk is not along an axis: the axis-aligned ups tilted by
-    # 40 degrees towards each perpendicular axis as well.
-    tilted = []
-    for u, label in ups:
-        k = "xyz".index(label[1])
-        for j in (j for j in range(3) if j != k):
-            for sign in (1.0, -1.0):
-                e = torch.zeros(3, dtype=torch.float64)
-                e[j] = sign
-                tilted.append((math.cos(math.radians(40)) * u + math.sin(math.radians(40)) * e, f"{label} tilted {'+' if sign > 0 else '-'}{'xyz'[j]}"))
-    return ups + tilted
+    return ups
 
 
 def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(), template: _Template | None = None) -> list[dict]:
@@ -508,16 +498,16 @@ def fit_body(
     lrs = {"transl": 0.5, "shape": 2.0, "pose": 2.0}
     t1 = time.perf_counter()
     hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.03,
-                      lr_scale={"transl": 0.5}, keep=min(config.starts, hyp.size), rank_by=("chamfer",)), hyp)  # fmt: skip
+                      lr_scale={"transl": 0.5}, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
     hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose, lr=0.01,
-                      lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size, rank_by=("chamfer",)), hyp)  # fmt: skip
+                      lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size), hyp)  # fmt: skip
     seconds["global_and_pose"] = time.perf_counter() - t1
     report["starts"] = [{"frame": l, "loss": x} for l, x in zip(stages_report[-1]["kept"], stages_report[-1]["losses"])]
 
     # The best, and rivals the evidence cannot rule out: a loss within rival_ratio and a body
     # that differs (another basin, not the same fit twice).
-    losses = stages_report[-1]["terms"]["chamfer"]
+    losses = stages_report[-1]["losses"]
     keep = [0]
     with torch.no_grad():
         vb = model(hyp.params()).vertices
