@@ -227,11 +227,49 @@ def case_silhouette(size: int) -> dict:
     return res
 
 
+RESULTS = pathlib.Path(__file__).parent / "results"
+
+
+def _failure_picture(path: pathlib.Path, truth_v, fit_v, faces, data_pts=None, size: int = 256) -> None:
+    """Front and side views of the truth (grey), the data (dots, single views) and the fit
+    (blue), for looking at a gross failure."""
+    import numpy as np
+
+    from humanfield.fields import MeshField
+    from humanfield.io import save_image
+    from humanfield.render import render
+    from humanfield.render.images import shaded_picture, strip
+    from humanfield.render.views import view_cameras
+
+    truth = MeshField(truth_v.float(), faces)
+    fit = MeshField(fit_v.float(), faces)
+    panels = []
+    for yaw in (0.0, 90.0):
+        cam = view_cameras(truth, yaw, width=size, margin=0.2)
+        panels.append(shaded_picture(render(truth, cam, with_semantics=False), colour=(199, 180, 160)))
+        if data_pts is not None:
+            img = np.full((size, size, 3), 255, np.uint8)
+            uv, z = cam.project(data_pts[None].float())
+            px = uv[0].round().long()
+            ok = (z[0] > 0) & (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
+            img[px[ok, 1].numpy(), px[ok, 0].numpy()] = (150, 90, 60)
+            panels.append(img)
+        panels.append(shaded_picture(render(fit, cam, with_semantics=False)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_image(strip(panels, gap=6), path)
+
+
 def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand") -> dict:
-    """Fit synthetic scans with known truth (humanfield.data.synthetic): naked scans, dressed
-    scans (body under the clothes + residual surface), single-view partial clouds, repose."""
+    """Fit synthetic scans with known truth (humanfield.data.synthetic): ``kind`` naked scans,
+    dressed scans (body under the clothes + residual surface), limb-difference scans (a
+    forearm or lower leg cut off; PVE on the present parts), single-view partial clouds (view
+    direction from the seed), repose. ``poses``: uniform (the hand-set sampler), mocap
+    (held-out test subjects), hard (``count`` each of arms_up, knee_raised, crouch, sitting,
+    lying from held-out subjects) or hard:KIND. Rows go to results/rows/<case>.jsonl; a
+    gross failure (PVE > 30 mm) also writes results/failures/<case>-<seed>.png."""
     from humanfield.body import load_body_model, sample_bodies
     from humanfield.body.sampler import SamplerConfig
+    from humanfield.data.poses import HARD_POSES
     from humanfield.data.synthetic import make_scan, partial_view
     from humanfield.extract import extract_mesh
     from humanfield.fields import MeshField
@@ -248,52 +286,89 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         from humanfield.models.pose_prior import load_pose_prior
 
         pose_prior = load_pose_prior(model)
+    name = f"fit-{kind}-{count}{_suffix(poses.replace(':', '-'))}" + ("" if prior == "hand" else f"-{prior}")
+    if poses == "hard":
+        jobs = [(seed, f"hard:{k}") for k in HARD_POSES for seed in range(100, 100 + count)]
+    else:
+        jobs = [(seed, poses) for seed in range(100, 100 + count)]
+    rows_path = RESULTS / "rows" / f"{name}.jsonl"
+    rows_path.parent.mkdir(parents=True, exist_ok=True)
+    rows_file = rows_path.open("w")
     rows = []
-    for seed in range(100, 100 + count):
-        scan = make_scan(model, seed, "dressed" if kind == "dressed" else "naked", poses=poses)
+    for seed, pose_kind in jobs:
+        scan_kind = {"dressed": "dressed", "limb": "limb"}.get(kind, "naked")
+        scan = make_scan(model, seed, scan_kind, poses=pose_kind)
         t = time.perf_counter()
-        row = {"seed": seed}
+        row = {"seed": seed, "poses": pose_kind}
+        data_pts = None
         if kind == "naked":
             obs = scan_observation(scan.mesh)
             fit = fit_body(model, obs, FitConfig(), pose_prior=pose_prior)
         elif kind == "partial":
-            pts, sensor = partial_view(scan, yaw_deg=float((seed * 37) % 360), seed=seed)
+            yaw = float((seed * 37) % 360)
+            pts, sensor = partial_view(scan, yaw_deg=yaw, seed=seed)
+            row["view_yaw"] = yaw
             obs = points_observation(pts)
             fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())), pose_prior=pose_prior)
+            data_pts = scan.to_scan.inverse().apply(obs.points.double())
         else:
             obs = scan_observation(scan.mesh)
-            full = fit_observation(model, obs, FitConfig(clothing=True), pose_prior=pose_prior)
+            full = fit_observation(model, obs, FitConfig(clothing=kind == "dressed"), pose_prior=pose_prior)
             fit = full.fit
             row["outfit"] = scan.outfit
-            row["dressed_chamfer_l2_x1e-3"] = full.report["dressed_vs_data"]["chamfer_l2_x1e-3"]
-            row["dressed_normal_consistency"] = full.report["dressed_vs_data"]["normal_consistency"]
-            row["body_chamfer_l2_x1e-3"] = full.report["body_vs_data"]["chamfer_l2_x1e-3"]
-            row["body_normal_consistency"] = full.report["body_vs_data"]["normal_consistency"]
-            # Repose: the garment stays within its thickness of the reposed body.
-            new = sample_bodies(model, 1, seed=seed + 1000, config=SamplerConfig(pose_scale=0.6))
-            new = type(new)(new.global_orient, new.body_pose, new.transl, fit.params.shape)
-            with torch.no_grad():
-                nb = MeshField.from_body(model(new))
-            moved = extract_mesh(ResidualField(nb, full.mlp), 128).mesh
-            sd = nb(moved.vertices[None].float(), with_semantics=False).sdf[0]
-            row["repose_within_garment"] = float(((sd > -0.005) & (sd < scan.max_offset + 0.01)).double().mean())
-            # Ceiling: the scan's own agreement with the smooth surface it was made from.
-            from humanfield.fit.pipeline import surface_metrics
-
-            truth = extract_mesh(scan.field, 256, with_semantics=False).mesh
-            row["scan_vs_true_surface_normal_consistency"] = surface_metrics(Mesh(scan.to_scan.inverse().apply(scan.mesh.vertices), scan.mesh.faces), truth)["normal_consistency"]
+            row["body_p2s_mm_residual_case"] = 1000 * full.report["body_vs_data"]["p2s_m"]
+            if "dressed_vs_data" in full.report:  # the residual layer was trained
+                row["dressed_p2s_mm"] = 1000 * full.report["dressed_vs_data"]["p2s_m"]
+                row["raw_residual_worse_than_body"] = bool(row["dressed_p2s_mm"] > row["body_p2s_mm_residual_case"])
+            row["residual_kept"] = full.dressed is not None
+            # what a user gets: dressed.ply when written (it is dropped when worse), else nothing
+            row["dressed_worse_than_body"] = bool(full.dressed is not None and row["dressed_p2s_mm"] > row["body_p2s_mm_residual_case"])
+            if kind == "dressed" and "dressed_vs_data" in full.report:
+                row["dressed_chamfer_l2_x1e-3"] = full.report["dressed_vs_data"]["chamfer_l2_x1e-3"]
+                row["body_chamfer_l2_x1e-3"] = full.report["body_vs_data"]["chamfer_l2_x1e-3"]
+                # Repose: the garment stays within its thickness of the reposed body.
+                new = sample_bodies(model, 1, seed=seed + 1000, config=SamplerConfig(pose_scale=0.6))
+                new = type(new)(new.global_orient, new.body_pose, new.transl, fit.params.shape)
+                with torch.no_grad():
+                    nb = MeshField.from_body(model(new))
+                if full.mlp is not None:
+                    moved = extract_mesh(ResidualField(nb, full.mlp), 128).mesh
+                    sd = nb(moved.vertices[None].float(), with_semantics=False).sdf[0]
+                    row["repose_within_garment"] = float(((sd > -0.005) & (sd < scan.max_offset + 0.01)).double().mean())
         row["seconds"] = time.perf_counter() - t
         back = scan.to_scan.inverse().compose(fit.to_body.inverse())
         v = back.apply(fit.vertices.double())
         with torch.no_grad():
             j = back.apply(model(fit.params).joints[0].double())
-        row["pve_mm"] = 1000 * float((v - scan.vertices).norm(dim=-1).mean())
+        err = (v - scan.vertices).norm(dim=-1)
+        if kind == "limb":
+            # present parts: true body vertices on the scan's surface (within 1 cm)
+            from humanfield.metrics import _nn
+            from humanfield.geometry import sample_surface
+
+            sv = scan.to_scan.inverse().apply(scan.mesh.vertices.double())
+            dense, _, _, _ = sample_surface(sv, scan.mesh.faces, 200000, generator=torch.Generator().manual_seed(0))
+            dv, _ = _nn(scan.vertices.float(), dense.float())
+            present = dv < 0.01
+            row["present_fraction"] = float(present.double().mean())
+            row["pve_present_mm"] = 1000 * float(err[present].mean())
+        row["pve_mm"] = 1000 * float(err.mean())
         row["mpjpe_mm"] = 1000 * float((j - scan.joints).norm(dim=-1).mean())
         data = scan.to_scan.inverse().apply(obs.points.double()).float()
         row["p2s_mm"] = 1000 * float(point_to_surface(data, v.float(), fit.faces))
         row["frame"] = fit.report["frame"]
+        row["converged"] = fit.report["converged"]
+        row["fit_seconds"] = fit.report["seconds"]
+        if row["pve_mm"] > 30:
+            pic = RESULTS / "failures" / f"{name}-{pose_kind.replace(':', '_')}-{seed}.png"
+            _failure_picture(pic, scan.vertices, v, fit.faces, data_pts)
+            row["picture"] = str(pic.relative_to(RESULTS.parent.parent))
         rows.append(row)
+        rows_file.write(json.dumps(row) + "\n")
+        rows_file.flush()
         print(json.dumps(row), file=sys.stderr, flush=True)
+    rows_file.close()
+
     def med(k):
         vals = sorted(r[k] for r in rows if k in r)
         return vals[len(vals) // 2] if vals else None
@@ -302,13 +377,26 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         vals = [r[k] for r in rows if k in r]
         return sum(vals) / len(vals) if vals else None
 
-    keys = [k for k in rows[0] if isinstance(rows[0][k], float)]
-    res = {"case": f"fit-{kind}-{count}{_suffix(poses)}" + ("" if prior == "hand" else f"-{prior}"), "prior": prior, "scans": count, "seconds": mean("seconds")}
+    keys = [k for k in rows[0] if isinstance(rows[0][k], float) and k != "view_yaw"]
+    res = {"case": name, "prior": prior, "scans": len(rows), "seconds": mean("seconds")}
     for k in keys:
         res[f"mean_{k}"] = mean(k)
         res[f"median_{k}"] = med(k)
     res["max_pve_mm"] = max(r["pve_mm"] for r in rows)
-    res["per_scan"] = rows
+    if kind == "limb":
+        res["max_pve_present_mm"] = max(r["pve_present_mm"] for r in rows)
+    res["not_converged"] = sum(1 for r in rows if not r["converged"])
+    res["gross_failures_over_30mm"] = sum(1 for r in rows if r["pve_mm"] > 30)
+    if "dressed_worse_than_body" in rows[0]:
+        res["dressed_worse_than_body"] = sum(1 for r in rows if r["dressed_worse_than_body"])
+        res["raw_residual_worse_than_body"] = sum(1 for r in rows if r.get("raw_residual_worse_than_body"))
+        res["residual_dropped_or_skipped"] = sum(1 for r in rows if not r["residual_kept"])
+    if poses == "hard":
+        for k in HARD_POSES:
+            sel = [r["pve_mm"] for r in rows if r["poses"] == f"hard:{k}"]
+            res[f"mean_pve_mm_{k}"] = sum(sel) / len(sel)
+            res[f"max_pve_mm_{k}"] = max(sel)
+    res["rows"] = str(rows_path.relative_to(RESULTS.parent.parent))
     return res
 
 

@@ -370,6 +370,8 @@ def cmd_fit(args: argparse.Namespace) -> None:
     m = fit.report["body_vs_data"]
     extra = f", dressed P2S {1000 * fit.report['dressed_vs_data']['p2s_m']:.1f} mm" if fit.dressed is not None else ""
     print(f"wrote {args.out}/: body P2S {1000 * m['p2s_m']:.1f} mm{extra}; frame {fit.report['frame']}; {s:.0f} s")
+    if not fit.report["converged"]:
+        print(f"warning: the fit did not converge: {fit.report['failure']} (report.json says converged: false)")
 
 
 def cmd_repose(args: argparse.Namespace) -> None:

@@ -276,3 +276,141 @@ def sample_people(
     lo, hi = v.amin(1), v.amax(1)
     shift = torch.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], dim=1)
     return BodyParams(params.global_orient, params.body_pose, shift, params.shape, model.name)
+
+
+def pose_starts_path() -> pathlib.Path:
+    return pathlib.Path(__file__).resolve().parent / "assets" / "pose_starts.npz"
+
+
+def build_pose_starts(model, count: int = 12, split: str = "train", stride: int = 4, neighbours: int = 15) -> dict[str, np.ndarray]:
+    """Starting poses for fitting that cover the pose set's extremes (arms raised, sitting,
+    crouching, kicks...): farthest-point sampling of the ``split``'s frames (every ``stride``-th,
+    and their mirror images) in the space of root-relative joint positions of the mean body,
+    from the rest pose; each pick is then replaced by the medoid of its ``neighbours`` nearest
+    frames (so a single glitchy frame is never a start). Returns {"body_pose": (count, J, 3),
+    "subject", "clip", "frame": (count,)} (the rest pose is not among them)."""
+    ps = load_pose_set(split)
+    idx = np.arange(0, len(ps), stride)
+    sub = ps.select(idx)
+    n = len(sub)
+    p = BodyParams(torch.zeros(n, 3), sub.body_pose.float(), torch.zeros(n, 3), torch.full((n, model.num_shape), 0.5))
+    flip = torch.ones(n, dtype=torch.bool)
+    both = mirror(p, ps.joint_names, flip)
+    pose = torch.cat([p.body_pose, both.body_pose])
+    src = np.concatenate([idx, idx])
+    feats = []
+    with torch.no_grad():
+        for s in range(0, pose.shape[0], 256):
+            q = pose[s : s + 256]
+            b = q.shape[0]
+            out = model(BodyParams(torch.zeros(b, 3), q, torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5)))
+            j = out.joints
+            feats.append((j - j[:, :1]).reshape(b, -1))
+        rest = model(model.neutral_params(1)).joints
+    x = torch.cat(feats).double()
+    r = (rest - rest[:, :1]).reshape(1, -1).double()
+    dmin = (x - r).norm(dim=1)
+    picks = []
+    for _ in range(count):
+        k = int(dmin.argmax())
+        picks.append(k)
+        dmin = torch.minimum(dmin, (x - x[k]).norm(dim=1))
+    chosen = []
+    for k in picks:
+        near = torch.topk((x - x[k]).norm(dim=1), neighbours, largest=False).indices
+        dd = torch.cdist(x[near], x[near]).sum(1)
+        chosen.append(int(near[dd.argmin()]))
+    ci = np.asarray(chosen)
+    return {
+        "body_pose": pose[ci].numpy().astype(np.float32),
+        "subject": ps.subject[src[ci]],
+        "clip": ps.clip[src[ci]],
+        "frame": ps.frame[src[ci]],
+        "mirrored": (ci >= n),
+    }
+
+
+@functools.lru_cache(maxsize=1)
+def load_pose_starts() -> dict[str, np.ndarray]:
+    """The shipped starting poses (``scripts/build_pose_starts.py``; :func:`build_pose_starts`)."""
+    with np.load(pose_starts_path(), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+HARD_POSES = ("arms_up", "knee_raised", "crouch", "sitting", "lying")
+
+
+@functools.lru_cache(maxsize=4)
+def _held_out_joints(model_name: str, splits: tuple[str, ...]):
+    from humanfield.body import load_body_model
+
+    model = load_body_model(model_name)
+    ps = load_pose_set()
+    ps = ps.select(np.nonzero(np.isin(ps.subject, sum((SPLITS[s] for s in splits), ())))[0])
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(ps), 256):
+            b = min(256, len(ps) - s)
+            p = BodyParams(ps.global_orient[s : s + b].float(), ps.body_pose[s : s + b].float(), torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5))
+            out.append(model(p).joints)
+    return ps, torch.cat(out)
+
+
+def hard_pose_frames(model, kind: str, splits: tuple[str, ...] = ("val", "test")) -> PoseSet:
+    """Frames of the held-out subjects (never seen by the prior or the starts) in a hard
+    pose: "arms_up" (both wrists above the head), "knee_raised" (a knee within 15 cm of its
+    hip's height), "crouch" (the head lower than 72 % of the median frame's). "sitting" and
+    "lying" have no such frames; :func:`hard_people` makes them from any held-out frame."""
+    ps, j = _held_out_joints(model.name, tuple(splits))
+    names = ["root"] + list(model.joint_names)
+    z = j[..., 2]
+    col = lambda n: z[:, names.index(n)]  # noqa: E731
+    head = col("head")
+    if kind == "arms_up":
+        sel = (col("wrist.L") > head) & (col("wrist.R") > head)
+    elif kind == "knee_raised":
+        sel = torch.maximum(col("lowerleg01.L") - col("upperleg01.L"), col("lowerleg01.R") - col("upperleg01.R")) > -0.15
+    elif kind == "crouch":
+        h = head - z.amin(1)
+        sel = h < 0.72 * h.median()
+    elif kind in ("sitting", "lying"):
+        sel = torch.ones(len(ps), dtype=torch.bool)
+    else:
+        raise ValueError(f"unknown hard pose {kind!r} (available: {', '.join(HARD_POSES)})")
+    return ps.select(torch.nonzero(sel)[:, 0])
+
+
+def hard_people(model, kind: str, count: int, seed: int = 0) -> BodyParams:
+    """``count`` people (population shapes) in held-out hard poses of ``kind`` (see
+    :func:`hard_pose_frames`), reproducible by seed. "sitting": the frame's upper body on
+    hips flexed 1.3-1.6 rad and knees 1.4-1.8 rad (the pose of a person on a chair); "lying":
+    the frame's pose with the root turned 80-100 degrees about a horizontal axis (on the back,
+    front or side). Half of them are mirrored; heading uniform."""
+    from humanfield.body.sampler import hinge_limits
+    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    ps = hard_pose_frames(model, kind)
+    g = torch.Generator().manual_seed(int(seed) + 31)
+    orient, pose, _ = mocap_poses(model, count, seed=seed, pose_set=ps, yaw_range=np.pi)
+    if kind == "sitting":
+        for b in range(count):
+            hip, knee = 1.3 + 0.3 * float(torch.rand(1, generator=g)), 1.4 + 0.4 * float(torch.rand(1, generator=g))
+            for bone in ("upperleg01.L", "upperleg01.R"):
+                pose[b, model.joint_names.index(bone)] = torch.tensor([-hip, 0.0, 0.0])
+            for i, axis, lo, hi in hinge_limits(model):
+                if model.joint_names[i].startswith("lowerleg"):
+                    pose[b, i] = knee * axis
+            for bone in ("foot.L", "foot.R"):
+                pose[b, model.joint_names.index(bone)] = 0.0
+    if kind == "lying":
+        ang = torch.deg2rad(80 + 20 * torch.rand(count, generator=g))
+        az = 2 * np.pi * torch.rand(count, generator=g)
+        axis = torch.stack([torch.cos(az), torch.sin(az), torch.zeros(count)], 1)
+        orient = rotmat_to_rotvec(rotvec_to_rotmat(axis * ang[:, None]) @ rotvec_to_rotmat(orient))
+    shape = population_shapes(model, count, seed=seed + 1)
+    params = BodyParams(orient.float(), pose.float(), torch.zeros(count, 3), shape.float(), model.name)
+    with torch.no_grad():
+        v = model(params).vertices
+    lo, hi = v.amin(1), v.amax(1)
+    shift = torch.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], dim=1)
+    return BodyParams(params.global_orient, params.body_pose, shift, params.shape, model.name)

@@ -107,7 +107,8 @@ def make_scan(
             are scanned in; 1.0: the sampler's full ranges, with crossed and raised legs).
         poses: "uniform" (the hand-set sampler, as above) or "mocap" (a mocap pose of the pose
             set's ``split``, by default the held-out test subjects, and a person from Anny's
-            population model).
+            population model), or "hard:KIND" (a held-out frame in a hard pose, KIND one of
+            ``humanfield.data.poses.HARD_POSES``: arms_up, knee_raised, crouch, sitting, lying).
     """
     from humanfield.body.sampler import SamplerConfig
     from humanfield.extract import extract_mesh
@@ -116,6 +117,11 @@ def make_scan(
     g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
     if poses == "uniform":
         params = sample_bodies(model, 1, seed=seed, config=SamplerConfig(adult_fraction=adult_fraction, pose_scale=pose_scale))
+    elif poses.startswith("hard:"):
+        from humanfield.data.poses import hard_people
+
+        p = hard_people(model, poses.split(":", 1)[1], 1, seed=seed)
+        params = BodyParams(p.global_orient, p.body_pose, torch.zeros_like(p.transl), p.shape, p.model)
     else:
         from humanfield.data.poses import sample_people
 

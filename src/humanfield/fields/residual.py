@@ -97,10 +97,11 @@ class ResidualField(Field):
     is_exact = False
     bounds_are_tight = False
 
-    def __init__(self, body: Field, mlp: ResidualMLP, max_offset: float = 0.15) -> None:
+    def __init__(self, body: Field, mlp: ResidualMLP, max_offset: float = 0.1, max_inside: float = 0.03) -> None:
         self.body = body
         self.mlp = mlp
         self.max_offset = float(max_offset)
+        self.max_inside = float(max_inside)
 
     @property
     def batch_size(self) -> int:
@@ -116,7 +117,10 @@ class ResidualField(Field):
         s = self.body(points, with_semantics=True)
         if s.semantics is None:
             raise ValueError("the residual layer needs a body field with semantics")
-        sdf = self.mlp(s.sdf, s.semantics)
+        # The offset s - mlp is capped: the dressed surface lies at most max_offset outside the
+        # body and max_inside within it, so a limb the body fit missed cannot become a blob.
+        raw = self.mlp(s.sdf, s.semantics)
+        sdf = s.sdf - torch.clamp(s.sdf - raw, -self.max_inside, self.max_offset)
         return FieldSample(sdf, s.semantics if with_semantics else None, s.part if with_semantics else None)
 
 

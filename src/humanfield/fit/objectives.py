@@ -93,3 +93,21 @@ def surface_landmark_term(vertices: torch.Tensor, semantics: torch.Tensor, codes
     at the landmark. vertices (V, 3), semantics (V, 3), codes (K, 3), landmarks (K, 3)."""
     idx = semantic_vertices(semantics, codes)
     return ((vertices[idx] - landmarks.to(vertices)) ** 2).sum(-1).mean()
+
+
+def free_space_term(
+    field: Field, sensor: torch.Tensor, points: torch.Tensor, margin: float = 0.02, depth: float = 0.3, per_ray: int = 2,
+    generator: torch.Generator | None = None, scale: float = 0.03,
+) -> torch.Tensor:
+    """Visibility: the sensor at ``sensor`` (3,) saw the points (N, 3), so the space it looked
+    through just before each of them is empty. Samples q = x - u (x - sensor)/|x - sensor|,
+    u uniform in [margin, margin + depth] metres (``per_ray`` per point), must be outside the
+    body: the mean robust depth rho(max(0, -S(q))) (Geman-McClure, ``scale``). Zero when no
+    body part lies between the sensor and what it saw; differentiable w.r.t. the field."""
+    p = points.detach()
+    d = torch.nn.functional.normalize(p - sensor.to(p), dim=-1)
+    n = p.shape[0]
+    u = margin + depth * torch.rand(n, per_ray, generator=generator, dtype=p.dtype)
+    q = (p[:, None] - u[..., None] * d[:, None]).reshape(-1, 3)
+    s = field(q[None], with_semantics=False).sdf[0]
+    return robust(torch.relu(-s), scale).mean()

@@ -111,7 +111,11 @@ def fit_observation(
 ) -> ScanFit:
     """Fit the body, then (``residual``) the residual layer, extract the dressed surface, and
     measure both against the data. Metrics are in metres in the body world. ``pose_prior``:
-    see :func:`~humanfield.fit.scan.fit_body`."""
+    see :func:`~humanfield.fit.scan.fit_body`.
+
+    The report says ``converged`` (and ``failure`` when not): a body fit that leaves part of
+    the data unexplained gets no residual layer. A residual surface farther from the data
+    than the body (scan-to-surface) is dropped (``residual_kept`` False, with a note)."""
     from humanfield.extract import extract_mesh
 
     progress = progress or (lambda stage, fraction: None)
@@ -131,6 +135,13 @@ def fit_observation(
         nrm = frame.apply_vectors(obs.normals.double()) if obs.normals is not None else None
         data = (pts, nrm)
     mlp = dressed = None
+    report["converged"] = fit.report["converged"]
+    if not fit.report["converged"]:
+        report["failure"] = fit.report["failure"]
+        if residual:
+            # A residual layer over a body that misses part of the data would grow a blob there.
+            report.setdefault("notes", []).append("residual layer skipped: the body fit did not converge")
+            residual = False
     if residual:
         t1 = time.perf_counter()
         body_field = MeshField.from_body(out)
@@ -145,6 +156,15 @@ def fit_observation(
     report["body_vs_data"] = surface_metrics(data, body_mesh)
     if dressed is not None:
         report["dressed_vs_data"] = surface_metrics(data, dressed)
+        # Never hand out a dressed surface farther from the data than the body itself.
+        worse = report["dressed_vs_data"]["p2s_m"] > report["body_vs_data"]["p2s_m"]
+        report["residual_kept"] = not worse
+        if worse:
+            report["notes"].append(
+                f"residual layer dropped: its surface is farther from the data (P2S {1000 * report['dressed_vs_data']['p2s_m']:.1f} mm) "
+                f"than the body's ({1000 * report['body_vs_data']['p2s_m']:.1f} mm)"
+            )
+            mlp = dressed = None
     report["seconds"]["total"] = time.perf_counter() - t0
     return ScanFit(fit, mlp, dressed, report)
 

@@ -1,14 +1,25 @@
-"""Fit the body to a scan or a point cloud in any frame: initialisation, then staged fitting.
+"""Fit the body to a scan or a point cloud in any frame: hypotheses, then staged fitting.
 
-Stages (each an Adam loop over BodyParams):
+Every stage runs on :mod:`humanfield.fit.solver` (batched hypotheses, stages as data):
 
-0. **Frame**: units from the extent, candidate up axes and facing directions, each scored by
-   a quick rigid Chamfer alignment of a height-matched template; the best ``starts`` go on.
-1. **Global**: orientation, translation and shape against a symmetric Chamfer (k-d trees).
-2. **Pose and shape**: the same plus the pose, with pose and shape priors; the best start wins.
+0. **Hypotheses**: units from the extent; up axes and facing directions (8 yaws) crossed with
+   starting poses that cover the real pose set's extremes (rest, arms raised, sitting,
+   crouching, kicks...: :func:`humanfield.data.poses.load_pose_starts`), each a template body
+   of matching height, scored by a rigid Chamfer alignment; the best ``hypotheses`` go on.
+1. **Score** (batched): a short fit of orientation, translation, pose and shape of every
+   hypothesis against a robust symmetric Chamfer whose matches must agree in normal direction
+   (so an arm's side cannot stand in for the torso's front); the best ``starts`` continue.
+2. **Pose** (batched, early stopping): the same with more points, until the loss stops
+   improving; the best goes on, and so does the runner-up when the evidence cannot tell them
+   apart (its loss within ``rival_ratio`` of the best, and a different body).
 3. **All** (imGHUM eqs. 2-5): |S(v_i)| + ||grad S(v_i) - n_i|| over data samples through the
-   body's exact field, the sign terms, a point-to-plane body-to-data term (full scans only), and
-   the priors. Partial clouds never penalise body parts the sensor did not see.
+   body's exact field, the sign terms, a point-to-plane body-to-data term (full scans only),
+   the free-space term (single views: what the sensor looked through is outside the body),
+   and the priors. The fit with the lowest data-to-body distance wins.
+
+A fit whose data are far from the body (``fail_fraction`` of the points more than
+``fail_distance`` off it: a missed limb, a wrong basin) is reported ``converged: False`` with
+the reason; it is never retried blindly.
 """
 
 from __future__ import annotations
@@ -23,9 +34,11 @@ import torch
 from humanfield.body import BodyParams
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fields import MeshField
-from humanfield.fit.objectives import robust, sample_gamma, sign_terms, surface_terms
+from humanfield.fit.objectives import free_space_term, robust, sample_gamma, sign_terms, surface_terms
+from humanfield.fit.solver import Context, Hypotheses, Stage, rotation_angle, solve
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.transform import Similarity, rotation_about
+from humanfield.geometry.triangles import vertex_normals
 from humanfield.observe.scan import Observation3D
 
 Progress = Callable[[str, float], None]
@@ -37,38 +50,48 @@ class FitConfig:
 
     Attributes:
         partial: the data shows one side only (a depth view): no body-to-data terms.
-        starts: frame hypotheses carried into the pose stage (the best one is kept).
-        iters_global, iters_pose, iters_full: Adam steps per stage.
+        hypotheses: (frame, pose) hypotheses kept after the rigid scoring.
+        starts: hypotheses carried from the score stage into the pose stage.
+        pose_starts: use the starting poses from real motion (else the rest pose only).
+        iters_score, iters_pose, iters_full: the most Adam steps per stage (the pose and full
+            stages stop early once the loss stops improving: ``patience`` steps, ``tol``).
         samples: data points per step in the full stage; chamfer_points in the others.
+        normal_match: metres a fully opposite normal adds to a Chamfer match (0: positions only).
         robust_scale: Geman-McClure scale (m) for data distances; None = plain L1 (scans).
         units: force the data's units ("m", "cm", "mm") instead of guessing.
         up: force the data's up axis ("x", "y", "z", "-x", "-y", "-z").
         seed: for the data subsets and the sign-term offsets.
         viewpoint: the sensor position in the data frame (single-view clouds; a depth
-            camera's own frame has it at the origin): normals are turned towards it, and body
-            parts facing it must be near the data (the ones facing away are never penalised).
-        retry_above, retries: when the mean data-to-body distance after the full stage
-            exceeds ``retry_above`` metres (a wrong basin), the next frame hypotheses are tried
-            (up to ``retries`` more) and the closest fit is kept.
+            camera's own frame has it at the origin): normals are turned towards it, body parts
+            facing it must be near the data, and the space it looked through must be free.
+        rival_ratio, retries: the runner-up of the pose stage also gets the full stage (at
+            most ``retries`` of them) when its loss is within ``rival_ratio`` of the best and
+            its body differs by more than 3 cm on average (another basin).
+        fail_distance, fail_fraction: the fit is reported not converged when more than
+            ``fail_fraction`` of the data lie farther than ``fail_distance`` metres from the body
+            (times 2 with ``clothing``).
         clothing: the data may be dressed: the body may lie inside it but not outside, so
             data-to-body distances outside the body and body-to-data distances inside the
             data count only ``clothing_weight``.
         w_pose, w_pose_learned: weight of the hand-set pose prior's penalty, and of a learned
-            prior's in its place (``pose_prior`` of :func:`fit_body`; 1e-4 chosen on 4
-            validation-subject mocap scans: PVE 69 mm mean against 86 mm hand-set and 92 mm at
-            1e-3, the means dominated by wrong-basin failures).
+            prior's in its place (``pose_prior`` of :func:`fit_body`).
+        w_free: weight of the free-space term (single views with a viewpoint).
         body_field: the body's field in the full stage's data terms: "exact" (``MeshField``
-            of the posed mesh) or "neural" (the imGHUM network, ``NeuralField``; smooth
-            everywhere, at the network's accuracy).
+            of the posed mesh) or "neural" (the imGHUM network, ``NeuralField``).
     """
 
     partial: bool = False
-    starts: int = 2
-    iters_global: int = 20
+    hypotheses: int = 16
+    starts: int = 4
+    pose_starts: bool = True
+    iters_score: int = 30
     iters_pose: int = 150
     iters_full: int = 100
+    patience: int = 20
+    tol: float = 2e-3
     samples: int = 3000
-    chamfer_points: int = 3000
+    chamfer_points: int = 1500
+    normal_match: float = 0.1
     robust_scale: float | None = None
     units: str | None = None
     up: str | None = None
@@ -76,14 +99,17 @@ class FitConfig:
     clothing: bool = False
     clothing_weight: float = 0.2
     viewpoint: tuple[float, float, float] | None = None
-    retry_above: float = 0.006
-    retries: int = 2
+    rival_ratio: float = 1.15
+    retries: int = 1
+    fail_distance: float = 0.03
+    fail_fraction: float = 0.03
     body_field: str = "exact"
     w_normal: float = 0.05
     w_sign: float = 0.05
     w_pose: float = 0.02
     w_pose_learned: float = 1e-4
     w_shape: float = 0.0005
+    w_free: float = 1.0
 
 
 @dataclasses.dataclass
@@ -157,17 +183,52 @@ def _subsample(x: torch.Tensor, n: int, g: torch.Generator) -> torch.Tensor:
     return x[torch.randperm(x.shape[0], generator=g)[:n]]
 
 
-def _chamfer(a: torch.Tensor, b: torch.Tensor, one_sided: bool = False, scale: float | None = None) -> torch.Tensor:
-    """Mean robust nearest-neighbour distance a->b (+ b->a unless one_sided), via cdist."""
-    d = torch.cdist(a, b)
-    ab = robust(d.min(dim=1).values, scale).mean()
-    if one_sided:
-        return ab
-    return ab + robust(d.min(dim=0).values, scale).mean()
+
+def start_poses(model, use_starts: bool = True) -> tuple[torch.Tensor, list[str]]:
+    """(P, J, 3) starting poses and their names: the rest pose, then (``use_starts``) the
+    shipped starts from real motion (training subjects; :func:`load_pose_starts`)."""
+    poses, names = [torch.zeros(1, model.num_joints, 3)], ["rest"]
+    if use_starts:
+        from humanfield.data.poses import load_pose_starts
+
+        st = load_pose_starts()
+        poses.append(torch.from_numpy(st["body_pose"]).float())
+        names += [f"{c}:{f}{'m' if m else ''}" for c, f, m in zip(st["clip"], st["frame"], st["mirrored"])]
+    return torch.cat(poses), names
 
 
-def frame_candidates(obs: Observation3D, model, config: FitConfig, template: _Template) -> list[tuple[float, Similarity, int, str]]:
-    """Scored data->body frame hypotheses, best first: (score, frame, template index, label)."""
+def _template_bodies(model, poses: torch.Tensor, template: _Template) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vertices (T, P, V, 3) and heights (T, P) of the template shapes in every start pose."""
+    t, p = template.shapes.shape[0], poses.shape[0]
+    shape = template.shapes.float()[:, None].expand(t, p, -1).reshape(t * p, -1)
+    pose = poses[None].expand(t, p, -1, -1).reshape(t * p, model.num_joints, 3)
+    with torch.no_grad():
+        v = model(BodyParams(torch.zeros(t * p, 3), pose, torch.zeros(t * p, 3), shape)).vertices.double()
+    v = v.reshape(t, p, -1, 3)
+    return v, v[..., 2].amax(-1) - v[..., 2].amin(-1)
+
+
+def _up_candidates(pts: torch.Tensor, config: FitConfig) -> list[tuple[torch.Tensor, str]]:
+    if config.up:
+        name = config.up.lower().lstrip("+-")
+        if name not in _AXES:
+            raise ValueError(f"up must be x, y or z (optionally signed), got {config.up!r}")
+        sign = -1.0 if config.up.startswith("-") else 1.0
+        return [(sign * torch.tensor(_AXES[name], dtype=torch.float64), config.up)]
+    ext = pts.amax(0) - pts.amin(0)
+    ups = []
+    for k, name in enumerate("xyz"):
+        if ext[k] >= 0.45 * ext.max():  # a sitting or crouching person is nearly as wide as tall
+            for sign in (1.0, -1.0):
+                ups.append((sign * torch.tensor(_AXES[name], dtype=torch.float64), ("+" if sign > 0 else "-") + name))
+    return ups
+
+
+def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(), template: _Template | None = None) -> list[dict]:
+    """(frame, pose) hypotheses, best first: dicts with ``frame`` (data -> body Similarity,
+    rigidly aligned to its template), ``pose`` ((J, 3) starting pose), ``shape`` ((S,)),
+    ``score`` (robust rigid Chamfer, m) and ``label``. At most ``config.hypotheses``."""
+    template = template or _Template(model)
     g = torch.Generator().manual_seed(config.seed)
     pts = obs.points.double()
     ext = pts.amax(0) - pts.amin(0)
@@ -175,51 +236,49 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig, template: _Te
     if units not in _UNITS:
         raise ValueError(f"units must be one of {', '.join(_UNITS)}, got {units!r}")
     scale = _UNITS[units]
-    if config.up:
-        name = config.up.lower().lstrip("+-")
-        if name not in _AXES:
-            raise ValueError(f"up must be x, y or z (optionally signed), got {config.up!r}")
-        sign = -1.0 if config.up.startswith("-") else 1.0
-        ups = [(sign * torch.tensor(_AXES[name], dtype=torch.float64), config.up)]
-    else:
-        ups = []
-        for k, name in enumerate("xyz"):
-            if ext[k] >= 0.7 * ext.max():
-                for sign in (1.0, -1.0):
-                    ups.append((sign * torch.tensor(_AXES[name], dtype=torch.float64), ("+" if sign > 0 else "-") + name))
-    sub = _subsample(pts * scale, 600, g)
-    frames, shapes, labels = [], [], []
-    for up, label in ups:
+    poses, pose_names = start_poses(model, config.pose_starts)
+    tv, th = _template_bodies(model, poses, template)
+    sub = _subsample(pts * scale, 300, g)
+    vsel = torch.randperm(tv.shape[2], generator=g)[:300]
+    cands = []
+    for up, ulabel in _up_candidates(pts, config):
         R_up = _rotation_to_z(up)
         q = sub @ R_up.T
         height = float(q[:, 2].max() - q[:, 2].min())
-        ti = template.nearest(height)
+        ti = (th - height).abs().argmin(0)  # (P,) shape per pose matching the data's height
         for yaw in [45.0 * k for k in range(8)]:
             R = rotation_about((0, 0, 1), math.radians(yaw)) @ R_up
             qq = sub @ R.T
-            tv = template.vertices[ti]
-            t = (tv.amax(0) + tv.amin(0)) / 2 - (qq.amax(0) + qq.amin(0)) / 2
-            frames.append(Similarity(scale, R, t))
-            shapes.append(template.shapes[ti])
-            labels.append(f"units {units}, up {label}, yaw {yaw:.0f}")
-    data = [f.apply(sub / scale) for f in frames]
-    # Phase 1, rigid (cheap, all hypotheses); phase 2, a short pose-aware fit of the best 8.
-    rigid = _rigid_scores(data, torch.stack([template.vertices[template.nearest_shape(sh)] for sh in shapes]), g)
-    keep = sorted(range(len(frames)), key=lambda i: rigid[i])[:8]
-    views = None
-    if config.viewpoint is not None:
-        vp = torch.tensor(config.viewpoint, dtype=torch.float64)
-        views = torch.stack([frames[i].apply(vp) for i in keep]).float()
-    scores, states = _quick_fits(model, [data[i] for i in keep], torch.stack([shapes[i] for i in keep]), config, g, views=views)
-    out = sorted(zip(scores, keep, states), key=lambda x: x[0])
-    return [(sc, frames[i], st, labels[i]) for sc, i, st in out]
+            for pi in range(poses.shape[0]):
+                v = tv[ti[pi], pi]
+                t = (v.amax(0) + v.amin(0)) / 2 - (qq.amax(0) + qq.amin(0)) / 2
+                cands.append({"frame": Similarity(scale, R, t), "pose": poses[pi], "shape": template.shapes[ti[pi]].float(),
+                              "verts": v[vsel], "label": f"units {units}, up {ulabel}, yaw {yaw:.0f}, start {pose_names[pi]}"})  # fmt: skip
+    data = torch.stack([c["frame"].apply(sub / scale) for c in cands]).float()
+    temps = torch.stack([c["verts"] for c in cands]).float()
+    # Unrefined scores of every pair (cheap), then a batched rigid refinement of the best 64.
+    with torch.no_grad():
+        raw = []
+        for s in range(0, len(cands), 128):
+            d = torch.cdist(data[s : s + 128], temps[s : s + 128])
+            raw.append(robust(d.min(2).values, 0.1).mean(1) + robust(d.min(1).values, 0.1).mean(1))
+        raw = torch.cat(raw)
+    top = torch.argsort(raw)[: min(64, len(cands))]
+    w, t, score = _rigid_refine(data[top], temps[top])
+    order = torch.argsort(score)[: config.hypotheses]
+    out = []
+    for k in order:
+        c = cands[int(top[k])]
+        Rw = rotvec_to_rotmat(w[k : k + 1].double())[0]
+        f = c["frame"]
+        frame = Similarity(f.scale, Rw @ f.R.double(), Rw @ f.t.double() + t[k].double())
+        out.append({"frame": frame, "pose": c["pose"], "shape": c["shape"], "score": float(score[k]), "label": c["label"]})
+    return out
 
 
-def _rigid_scores(data: list[torch.Tensor], templates: torch.Tensor, g: torch.Generator, steps: int = 25) -> list[float]:
-    """Robust Chamfer after a batched rigid refinement of each hypothesis (B, N, 3) against
-    its template (B, V, 3)."""
-    x = torch.stack(data).float()
-    tv = templates.float()[:, torch.randperm(templates.shape[1], generator=g)[:600]]
+def _rigid_refine(x: torch.Tensor, tv: torch.Tensor, steps: int = 20) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batched rigid alignment y = R(w) x + t of data (B, N, 3) to templates (B, V, 3) under a
+    robust symmetric Chamfer: (w (B, 3), t (B, 3), final score (B,))."""
     b = x.shape[0]
     w = torch.zeros(b, 3, requires_grad=True)
     t = torch.zeros(b, 1, 3, requires_grad=True)
@@ -231,92 +290,143 @@ def _rigid_scores(data: list[torch.Tensor], templates: torch.Tensor, g: torch.Ge
         per = robust(d.min(dim=2).values, 0.1).mean(1) + robust(d.min(dim=1).values, 0.1).mean(1)
         per.sum().backward()
         opt.step()
-    return [float(v) for v in per.detach()]
+    return w.detach(), t.detach()[:, 0], per.detach()
+
+
+# ------------------------------------------------------------------------------------- terms
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, 3), idx (B, M) -> (B, M, 3)."""
+    return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def _match(a: torch.Tensor, na: torch.Tensor | None, b: torch.Tensor, nb: torch.Tensor | None, lam: float, oriented: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest neighbours both ways between (B, N, 3) and (B, M, 3) under
+    d^2 = |a - b|^2 + 2 lam^2 (1 - cos(na, nb)) (k-d trees on [x, lam n]); with unoriented
+    normals the better of the two signs counts. Returns indices a->b (B, N) and b->a (B, M)
+    (not differentiable)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    def feats(x, n, sign=1.0):
+        x = x.detach()
+        if lam <= 0 or n is None:
+            return x.numpy()
+        return torch.cat([x, sign * lam * n.detach()], -1).numpy()
+
+    ia, ib = [], []
+    for k in range(a.shape[0]):
+        fa = feats(a[k], None if na is None else na[k])
+        fb = feats(b[k], None if nb is None else nb[k])
+        tb, ta = cKDTree(fb), cKDTree(fa)
+        da, i1 = tb.query(fa, workers=-1)
+        db, i2 = ta.query(fb, workers=-1)
+        if not oriented and lam > 0 and na is not None and nb is not None:
+            fa2 = feats(a[k], na[k], -1.0)
+            da2, j1 = tb.query(fa2, workers=-1)
+            i1 = np.where(da2 < da, j1, i1)
+            db2, j2 = cKDTree(fa2).query(fb, workers=-1)
+            i2 = np.where(db2 < db, j2, i2)
+        ia.append(torch.from_numpy(i1))
+        ib.append(torch.from_numpy(i2))
+    return torch.stack(ia), torch.stack(ib)
+
+
+def chamfer_term(ctx: Context) -> torch.Tensor:
+    """(B,) robust Chamfer between each hypothesis's data (ctx.data["pts"][frame]) and its body
+    (a vertex subset), matched with normals; single views: data->body plus the visible term."""
+    d, hyp = ctx.data, ctx.hyp
+    f = hyp.tags["frame"]
+    g = d["gen"]
+    n = d["chamfer_points"]
+    scale = ctx.option("scale", d["scale"])
+    idx = torch.randint(d["pts"].shape[1], (n,), generator=g)
+    x = d["pts"][f][:, idx]
+    nx = None if d["nrm"] is None else d["nrm"][f][:, idx]
+    v_all = ctx.output.vertices
+    vi = torch.randint(v_all.shape[1], (d["body_points"],), generator=g)
+    v = v_all[:, vi]
+    nv = vertex_normals(v_all, d["faces"])[:, vi] if nx is not None else None
+    i, j = _match(x, nx, v, nv, d["normal_match"], d["oriented"])
+    loss = robust((x - _gather(v, i)).norm(dim=-1), scale).mean(1)
+    if not d["partial"]:
+        loss = loss + robust((v - _gather(x, j)).norm(dim=-1), scale).mean(1)
+    elif d["views"] is not None:
+        loss = loss + _visible_term(v_all, d["faces"], vi, d["views"][f], x, scale)
+    return loss
 
 
 def _visible_term(v: torch.Tensor, faces: torch.Tensor, idx: torch.Tensor, view: torch.Tensor, x: torch.Tensor, scale: float) -> torch.Tensor:
     """(B,) mean robust distance from the body vertices ``idx`` that face the sensor ``view``
     (B, 3) to the data x (B, N, 3): what the sensor should have seen must be in the data."""
-    from humanfield.geometry import vertex_normals
-
     n = vertex_normals(v, faces)[:, idx]
     vs = v[:, idx]
     facing = ((n * (view[:, None] - vs)).sum(-1) > 0).to(vs.dtype).detach()
-    d = torch.cdist(vs, x).min(dim=2).values
-    return (facing * robust(d, scale)).sum(1) / facing.sum(1).clamp_min(1)
+    dd = torch.cdist(vs, x).min(dim=2).values
+    return (facing * robust(dd, scale)).sum(1) / facing.sum(1).clamp_min(1)
 
 
-def _quick_fits(
-    model, data: list[torch.Tensor], shapes: torch.Tensor, config: FitConfig, g: torch.Generator, iters: int = 30,
-    views: torch.Tensor | None = None, prior: PosePrior | None = None,
-) -> tuple[list[float], list]:
-    """Score frame hypotheses by a short batched fit each (orientation, translation, pose and
-    shape against a robust symmetric Chamfer): rigid scores cannot tell a posed person's
-    facing, a little pose freedom can. Returns the final loss of each hypothesis."""
-    prior = prior or HandSetPosePrior(model)
-    w_pose = _prior_weight(prior, config)
-    b = len(data)
-    x = torch.stack(data).float()  # (B, N, 3)
-    vidx = torch.randperm(model.faces.max().item() + 1, generator=g)[:800]
-    orient = torch.zeros(b, 3, requires_grad=True)
-    transl = torch.zeros(b, 3, requires_grad=True)
-    pose = torch.zeros(b, len(prior.free), 3, requires_grad=True)
-    s0 = shapes.float().clamp(0.02, 0.98)
-    logit = torch.log(s0 / (1 - s0)).clone().requires_grad_(True)
-    free = torch.tensor(prior.free)
-    opt = torch.optim.Adam([{"params": [orient, logit, pose], "lr": 0.03}, {"params": [transl], "lr": 0.015}])
-    for _ in range(iters):
-        opt.zero_grad()
-        full = torch.zeros(b, model.num_joints, 3).index_copy(1, free, pose)
-        vall = model(BodyParams(orient, full, transl, torch.sigmoid(logit))).vertices
-        v = vall[:, vidx]
-        d = torch.cdist(x, v)
-        per = robust(d.min(dim=2).values, 0.05).mean(1)
-        if not config.partial:
-            per = per + robust(d.min(dim=1).values, 0.05).mean(1)
-        elif views is not None:
-            per = per + _visible_term(vall, model.faces, vidx, views, x, 0.05)
-        loss = per + w_pose * prior(full)
-        loss.sum().backward()
-        opt.step()
-    # full (1, J, 3) poses: the fit that continues may free another set of joints (its prior's)
-    full = torch.zeros(b, model.num_joints, 3).index_copy(1, free, pose.detach())
-    states = [[orient[i : i + 1].detach().clone(), transl[i : i + 1].detach().clone(), full[i : i + 1].clone(), logit[i : i + 1].detach().clone()] for i in range(b)]
-    return [float(v) for v in per.detach()], states
+def pose_prior_term(ctx: Context) -> torch.Tensor:
+    return ctx.data["prior"](ctx.params.body_pose)
 
 
-class _Params:
-    """Optimised leaves -> BodyParams (free joints only; shape through a sigmoid)."""
+def shape_prior_term(ctx: Context) -> torch.Tensor:
+    return shape_prior(ctx.params.shape)
 
-    def __init__(self, model, prior: PosePrior, shape: torch.Tensor, frame_rot: torch.Tensor | None = None) -> None:
-        self.model = model
-        self.free = torch.tensor(prior.free)
-        self.orient = torch.zeros(1, 3, requires_grad=True)
-        self.transl = torch.zeros(1, 3, requires_grad=True)
-        self.pose = torch.zeros(1, len(prior.free), 3, requires_grad=True)
-        s = shape.float().clamp(0.02, 0.98)
-        self.logit = torch.log(s / (1 - s)).reshape(1, -1).clone().requires_grad_(True)
 
-    def params(self) -> BodyParams:
-        pose = torch.zeros(1, self.model.num_joints, 3).index_put((torch.zeros_like(self.free), self.free), self.pose[0])
-        return BodyParams(self.orient, pose, self.transl, torch.sigmoid(self.logit))
+def full_term(ctx: Context) -> torch.Tensor:
+    """(B,) imGHUM eqs. 2-5 through each body's exact (or neural) field, the point-to-plane
+    body-to-data term (full scans), the visible and free-space terms (single views)."""
+    d, hyp = ctx.data, ctx.hyp
+    cfg: FitConfig = d["config"]
+    out = ctx.output
+    faces = d["faces"]
+    g = d["gen"]
+    losses = []
+    for b in range(hyp.size):
+        fi = int(hyp.tags["frame"][b])
+        pts, nrm = d["pts"][fi], None if d["nrm"] is None else d["nrm"][fi]
+        v = out.vertices[b]
+        if d["network"] is not None:
+            from humanfield.fields import NeuralField
 
-    def groups(self, stage: str, lr: float = 0.01) -> list[dict]:
-        g = [{"params": [self.orient], "lr": lr}, {"params": [self.transl], "lr": 0.5 * lr}, {"params": [self.logit], "lr": 2 * lr}]
-        if stage != "global":
-            g.append({"params": [self.pose], "lr": 2 * lr})
-        return g
+            field = NeuralField(ctx.params[b], hyp.model, network=d["network"])
+        else:
+            field = MeshField(v, faces)
+        idx = torch.randint(pts.shape[0], (cfg.samples,), generator=g)
+        sp, sn = pts[idx], None if nrm is None else nrm[idx]
+        w_out = cfg.clothing_weight if cfg.clothing else 1.0
+        dist, normal = surface_terms(field, sp, sn, cfg.robust_scale, w_out)
+        loss = dist + cfg.w_normal * normal
+        if sn is not None and cfg.w_sign > 0:
+            m = max(1, cfg.samples // 3)  # winding-number signs: the costly queries
+            gamma = sample_gamma(m, g, dtype=sp.dtype)
+            plus, minus = sign_terms(field, sp[:m], sn[:m], gamma)
+            loss = loss + cfg.w_sign * (plus + minus)
+        vi = torch.randint(v.shape[0], (d["body_points"],), generator=g)
+        if cfg.partial and d["views"] is not None:
+            view = d["views"][fi : fi + 1]
+            loss = loss + _visible_term(out.vertices[b : b + 1], faces, vi, view, sp[None], cfg.robust_scale or 0.05)[0]
+            if cfg.w_free > 0:
+                loss = loss + cfg.w_free * free_space_term(field, view[0], sp[: cfg.samples // 3], generator=g)
+        if not cfg.partial:
+            vs = v[vi]
+            _, j = d["trees"][fi].query(vs.detach().numpy())
+            j = torch.from_numpy(j)
+            dv = vs - pts[j]
+            dv = (dv * nrm[j]).sum(-1) if nrm is not None else dv.norm(dim=-1)  # point-to-plane
+            r = robust(dv, cfg.robust_scale)
+            if cfg.clothing and nrm is not None:
+                r = torch.where(dv.detach() < 0, cfg.clothing_weight * r, r)  # body inside the data
+            loss = loss + r.mean()
+        losses.append(loss)
+    return torch.stack(losses)
 
-    def state(self) -> list[torch.Tensor]:
-        return [x.detach().clone() for x in (self.orient, self.transl, self.pose, self.logit)]
 
-    def load(self, state: list[torch.Tensor]) -> None:
-        """Load a saved state; its pose may be the free joints' (1, K, 3) or a full (1, J, 3)."""
-        with torch.no_grad():
-            for x, v in zip((self.orient, self.transl, self.pose, self.logit), state):
-                if x is self.pose and v.shape[1] != x.shape[1]:
-                    v = v[:, self.free]
-                x.copy_(v)
+SCAN_TERMS = {"chamfer": chamfer_term, "full": full_term, "pose_prior": pose_prior_term, "shape_prior": shape_prior_term}
+
+
+def _prior_weight(prior: PosePrior, config: FitConfig) -> float:
+    return config.w_pose if isinstance(prior, HandSetPosePrior) else config.w_pose_learned
 
 
 def fit_body(
@@ -332,9 +442,13 @@ def fit_body(
     ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one);
     a learned prior is weighted by ``config.w_pose_learned``.
 
-    ``on_stage(name, params, frame)`` is called after each stage (for inspection)."""
+    ``on_stage(name, params, frame)`` is called after each stage with the best hypothesis.
+    The report holds seconds per stage, each stage's losses and kept hypotheses, the chosen
+    frame, ``converged`` and (when not) ``failure``."""
     from scipy.spatial import cKDTree
 
+    if config.body_field not in ("exact", "neural"):
+        raise ValueError(f"body_field must be 'exact' or 'neural', got {config.body_field!r}")
     progress = progress or (lambda stage, f: None)
     t_start = time.perf_counter()
     seconds: dict[str, float] = {}
@@ -344,188 +458,115 @@ def fit_body(
     seconds["frame"] = time.perf_counter() - t_start
     prior = pose_prior or HandSetPosePrior(model)
     w_pose = _prior_weight(prior, config)
-    faces = model.faces
-    report: dict = {"candidates": [{"frame": c[3], "score": c[0]} for c in cands[:8]]}
+    report: dict = {"candidates": [{"frame": c["label"], "score": round(c["score"], 5)} for c in cands[:8]]}
+    frames = [c["frame"] for c in cands]
 
-    def data_in(frame: Similarity):
-        pts = frame.apply(obs.points.double()).float()
-        nrm = frame.apply_vectors(obs.normals.double()).float() if obs.normals is not None else None
-        if nrm is not None and config.viewpoint is not None and obs.mesh is None:
-            vp = frame.apply(torch.tensor(config.viewpoint, dtype=torch.float64)).float()
-            nrm = torch.where(((nrm * (vp - pts)).sum(-1) < 0)[:, None], -nrm, nrm)
-        return pts, nrm
-
-    def view_in(frame: Similarity):
-        if config.viewpoint is None:
-            return None
-        return frame.apply(torch.tensor(config.viewpoint, dtype=torch.float64)).float()[None]
-
-    vert_idx = torch.randperm(faces.max().item() + 1, generator=g)[: config.chamfer_points]
-
-    view = None
-
-    def chamfer_loss(p: _Params, pts: torch.Tensor, tree) -> tuple[torch.Tensor, object]:
-        out = model(p.params())
-        v = out.vertices[0]
-        sub_d = pts[torch.randint(pts.shape[0], (config.chamfer_points,), generator=g)]
-        # data -> body: nearest body vertex (indices from a k-d tree, distances in torch).
-        _, i = cKDTree(v.detach().numpy()).query(sub_d.numpy())
-        loss = robust((sub_d - v[torch.from_numpy(i)]).norm(dim=-1), config.robust_scale or 0.05).mean()
-        if not config.partial:
-            vs = v[vert_idx]
-            _, j = tree.query(vs.detach().numpy())
-            loss = loss + robust((vs - pts[torch.from_numpy(j)]).norm(dim=-1), config.robust_scale or 0.05).mean()
-        elif view is not None:
-            loss = loss + _visible_term(out.vertices, faces, vert_idx, view, sub_d[None], config.robust_scale or 0.05)[0]
-        return loss, out
-
-    def run(p: _Params, stage: str, iters: int, pts, nrm, tree, label: str) -> float:
-        opt = torch.optim.Adam(p.groups(stage))
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=0.1 * 0.01)
-        last = float("nan")
-        for it in range(iters):
-            opt.zero_grad()
-            params = p.params()
-            if stage == "full":
-                loss = full_loss(p, params, pts, nrm, tree)
-            else:
-                loss, _ = chamfer_loss(p, pts, tree)
-            if stage != "global":
-                loss = loss + w_pose * prior(params.body_pose).sum()
-            loss = loss + config.w_shape * shape_prior(params.shape).sum()
-            loss.backward()
-            opt.step()
-            sched.step()
-            last = float(loss.detach())
-            progress(label, (it + 1) / iters)
-        return last
-
-    if config.body_field not in ("exact", "neural"):
-        raise ValueError(f"body_field must be 'exact' or 'neural', got {config.body_field!r}")
+    pts = torch.stack([f.apply(obs.points.double()).float() for f in frames])
+    nrm = None
+    if obs.normals is not None:
+        nrm = torch.stack([f.apply_vectors(obs.normals.double()).float() for f in frames])
+    views = None
+    if config.viewpoint is not None:
+        views = torch.stack([f.apply(torch.tensor(config.viewpoint, dtype=torch.float64)).float() for f in frames])
+        if nrm is not None and obs.mesh is None:  # normals towards the sensor
+            nrm = torch.where(((nrm * (views[:, None] - pts)).sum(-1, keepdim=True) < 0), -nrm, nrm)
     network = None
     if config.body_field == "neural":
-        from humanfield.fields import NeuralField
         from humanfield.models.imghum import ImGHUM, default_checkpoint
 
         network = ImGHUM.load(default_checkpoint()).requires_grad_(False)
+    data = {
+        "config": config, "gen": g, "pts": pts, "nrm": nrm, "views": views, "faces": model.faces, "prior": prior,
+        "partial": config.partial, "scale": config.robust_scale or 0.05, "normal_match": config.normal_match,
+        "oriented": obs.mesh is not None or config.viewpoint is not None, "network": network,
+        "chamfer_points": 600, "body_points": 800,
+    }  # fmt: skip
+    hyp = Hypotheses(model, torch.zeros(len(cands), 3), torch.zeros(len(cands), 3), torch.stack([c["pose"] for c in cands]),
+                     torch.stack([c["shape"] for c in cands]), free=prior.free, labels=[c["label"] for c in cands])  # fmt: skip
+    hyp.tags["frame"] = torch.arange(len(cands))
+    stages_report = []
 
-    def full_loss(p: _Params, params: BodyParams, pts, nrm, tree) -> torch.Tensor:
-        out = model(params)
-        v = out.vertices[0]
-        if network is not None:
-            field = NeuralField(params, model, network=network, output=out)
-        else:
-            field = MeshField(v, faces)
-        idx = torch.randint(pts.shape[0], (config.samples,), generator=g)
-        sp, sn = pts[idx], None if nrm is None else nrm[idx]
-        w_out = config.clothing_weight if config.clothing else 1.0
-        dist, normal = surface_terms(field, sp, sn, config.robust_scale, w_out)
-        loss = dist / 0.01 * 0.01 + config.w_normal * normal  # metres, plus a dimensionless term
-        if sn is not None and config.w_sign > 0:
-            m = max(1, config.samples // 3)  # winding-number signs: the costly queries
-            gamma = sample_gamma(m, g, dtype=sp.dtype)
-            plus, minus = sign_terms(field, sp[:m], sn[:m], gamma)
-            loss = loss + config.w_sign * (plus + minus)
-        if config.partial and view is not None:
-            vis = _visible_term(out.vertices, faces, vert_idx, view, sp[None], config.robust_scale or 0.05)[0]
-            loss = loss + vis
-        if not config.partial:
-            vs = v[vert_idx]
-            _, j = tree.query(vs.detach().numpy())
-            j = torch.from_numpy(j)
-            d = vs - pts[j]
-            if nrm is not None:
-                d = (d * nrm[j]).sum(-1)  # point-to-plane: unbiased for dense samples
-            else:
-                d = d.norm(dim=-1)
-            r = robust(d, config.robust_scale)
-            if config.clothing and nrm is not None:
-                r = torch.where(d.detach() < 0, config.clothing_weight * r, r)  # body inside the data
-            loss = loss + r.mean()
-        return loss
+    def stage(st: Stage, hyp: Hypotheses) -> Hypotheses:
+        hyp, rep = solve(hyp, st, SCAN_TERMS, data, progress)
+        stages_report.append(rep.to_dict())
+        if on_stage:
+            f = frames[int(hyp.tags["frame"][0])]
+            on_stage(st.name, hyp.select([0]).params().detach(), f)
+        return hyp
 
-    # Stages 1-2 from the best frame hypotheses; the full stage from the best of them, and
-    # from the next ones while the data stay far from the body (a wrong basin).
+    priors = {"pose_prior": w_pose, "shape_prior": config.w_shape}
+    lrs = {"transl": 0.5, "shape": 2.0, "pose": 2.0}
     t1 = time.perf_counter()
-    # The best hypothesis, and the best ones whose orientation differs by more than 60 degrees
-    # (another basin: typically the same person seen from behind).
-    distinct = [cands[0]]
-    for c in cands[1:]:
-        if all(_angle(c[1].R, o[1].R) > math.radians(60) for o in distinct):
-            distinct.append(c)
-    posed = []
-
-    def pose_start(k: int) -> None:
-        nonlocal view
-        score, frame, state0, label = distinct[k]
-        pts, nrm = data_in(frame)
-        view = view_in(frame)
-        tree = cKDTree(pts.numpy())
-        p = _Params(model, prior, torch.full((model.num_shape,), 0.5))
-        p.load(state0)
-        run(p, "global", config.iters_global, pts, nrm, tree, f"global {k + 1}")
-        if on_stage:
-            on_stage(f"global {k + 1}", p.params().detach(), frame)
-        loss = run(p, "pose", config.iters_pose, pts, nrm, tree, f"pose {k + 1}")
-        if on_stage:
-            on_stage(f"pose {k + 1}", p.params().detach(), frame)
-        report.setdefault("starts", []).append({"frame": label, "loss": loss})
-        posed.append((loss, p.state(), frame, label))
-
-    for k in range(min(max(1, config.starts), len(distinct))):
-        pose_start(k)
+    hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.03,
+                      lr_scale={"transl": 0.5}, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
+    data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
+    hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose, lr=0.01,
+                      lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size), hyp)  # fmt: skip
     seconds["global_and_pose"] = time.perf_counter() - t1
+    report["starts"] = [{"frame": l, "loss": x} for l, x in zip(stages_report[-1]["kept"], stages_report[-1]["losses"])]
+
+    # The best, and rivals the evidence cannot rule out: a loss within rival_ratio and a body
+    # that differs (another basin, not the same fit twice).
+    losses = stages_report[-1]["losses"]
+    keep = [0]
+    with torch.no_grad():
+        vb = model(hyp.params()).vertices
+        back = [frames[int(f)].inverse().apply(vb[i].double()) for i, f in enumerate(hyp.tags["frame"])]  # data frame
+    for i in range(1, hyp.size):
+        if len(keep) > config.retries or losses[i] > config.rival_ratio * losses[0]:
+            break
+        if all(float((back[i] - back[k]).norm(dim=-1).mean()) * frames[0].scale > 0.03 for k in keep):
+            keep.append(i)
+    hyp = hyp.select(keep)
     t2 = time.perf_counter()
-    tried, results = set(), []
-    while True:
-        k = min((i for i in range(len(posed)) if i not in tried), key=lambda i: posed[i][0], default=None)
-        if k is None:
-            if len(posed) < len(distinct) and len(posed) < config.starts + config.retries:
-                pose_start(len(posed))
-                continue
-            break
-        tried.add(k)
-        loss, state, frame, label = posed[k]
-        p = _Params(model, prior, torch.full((model.num_shape,), 0.5))
-        p.load(state)
-        pts, nrm = data_in(frame)
-        view = view_in(frame)
-        tree = cKDTree(pts.numpy())
-        if nrm is not None and obs.mesh is None and config.viewpoint is None:
-            # Point-cloud normals may have any sign: orient them by the body found so far.
-            with torch.no_grad():
-                field = MeshField(model(p.params()).vertices[0], faces)
-            grad = _field_gradients(field, pts)
-            nrm = torch.where(((nrm * grad).sum(-1) < 0)[:, None], -nrm, nrm)
-        final = run(p, "full", config.iters_full, pts, nrm, tree, "full")
-        if on_stage:
-            on_stage("full", p.params().detach(), frame)
-        params = p.params().detach()
+    data["trees"] = {int(f): cKDTree(pts[int(f)].numpy()) for f in hyp.tags["frame"]}
+    data["body_points"] = config.chamfer_points * 2
+    if nrm is not None and obs.mesh is None and config.viewpoint is None:
+        # Point-cloud normals may have any sign: orient them by the bodies found so far.
         with torch.no_grad():
-            vertices = model(params).vertices[0]
-            sub = pts[torch.randperm(pts.shape[0], generator=g)[:5000]]
-            d = MeshField(vertices, faces).query_outside(sub[None], with_semantics=False).sdf[0]
-            fit_err = float(robust(d, config.robust_scale).mean()) if config.robust_scale else float(d.mean())
-        results.append((fit_err, params, frame, label, loss, final, vertices))
-        report.setdefault("attempts", []).append({"frame": label, "data_to_body_m": fit_err})
-        # Clothes keep dressed data ~1-2 cm off the body: a wrong basin is farther still.
-        if fit_err <= config.retry_above * (3.0 if config.clothing else 1.0):
-            break
-    fit_err, params, frame, label, loss, final, vertices = min(results, key=lambda r: r[0])
+            vb = model(hyp.params()).vertices
+        nrm = nrm.clone()
+        for b, f in enumerate(hyp.tags["frame"]):
+            grad = _field_gradients(MeshField(vb[b], model.faces), pts[int(f)])
+            nrm[int(f)] = torch.where(((nrm[int(f)] * grad).sum(-1) < 0)[:, None], -nrm[int(f)], nrm[int(f)])
+        data["nrm"] = nrm
+    hyp = stage(Stage("full", ("orient", "transl", "pose", "shape"), {"full": 1.0, **priors}, config.iters_full, lr=0.01,
+                      lr_scale=lrs, eta_min=0.1, patience=config.patience, tol=config.tol, rank_by=("full",)), hyp)  # fmt: skip
+    # The fit that explains the data best (robust mean data-to-body distance).
+    results = []
+    with torch.no_grad():
+        vb = model(hyp.params()).vertices
+        sub_i = torch.randperm(pts.shape[1], generator=g)[:5000]
+        for b, f in enumerate(hyp.tags["frame"]):
+            dd = MeshField(vb[b], model.faces).query_outside(pts[int(f)][sub_i][None], with_semantics=False).sdf[0]
+            err = float(robust(dd, config.robust_scale).mean()) if config.robust_scale else float(dd.mean())
+            results.append((err, b, dd))
+    results.sort(key=lambda r: r[0])
+    fit_err, b, dd = results[0]
+    report["attempts"] = [{"frame": hyp.labels[i], "data_to_body_m": e} for e, i, _ in results]
+    best = hyp.select([b])
+    fi = int(best.tags["frame"][0])
+    params = best.params().detach()
+    with torch.no_grad():
+        vertices = model(params).vertices[0]
     seconds["full"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t_start
-    report.update({"frame": label, "to_body": frame.to_dict(), "loss_pose_stage": loss, "loss_full_stage": final, "data_to_body_m": fit_err, "seconds": seconds})
-    return FitResult(params, frame, vertices, faces, report)
-
-
-def _prior_weight(prior: PosePrior, config: FitConfig) -> float:
-    return config.w_pose if isinstance(prior, HandSetPosePrior) else config.w_pose_learned
+    limit = config.fail_distance * (2.0 if config.clothing else 1.0)
+    far = float((dd > limit).double().mean())
+    converged = far <= config.fail_fraction
+    report.update({
+        "frame": best.labels[0], "to_body": frames[fi].to_dict(), "loss_pose_stage": losses[0], "loss_full_stage": stages_report[-1]["losses"][0],
+        "data_to_body_m": fit_err, "data_far_fraction": far, "converged": converged, "stages": stages_report, "seconds": seconds,
+    })  # fmt: skip
+    if not converged:
+        report["failure"] = (f"{100 * far:.1f}% of the data lie more than {100 * limit:.0f} cm from the fitted body "
+                             f"(allowed {100 * config.fail_fraction:.0f}%): a limb or pose was probably missed")  # fmt: skip
+    return FitResult(params, frames[fi], vertices, model.faces, report)
 
 
 def _angle(R1: torch.Tensor, R2: torch.Tensor) -> float:
     """Angle (radians) of the rotation between two rotation matrices."""
-    c = (float(torch.trace(R1.double() @ R2.double().T)) - 1) / 2
-    return math.acos(max(-1.0, min(1.0, c)))
+    return rotation_angle(R1, R2)
 
 
 def _field_gradients(field, points: torch.Tensor, chunk: int = 50000) -> torch.Tensor:

@@ -1,0 +1,175 @@
+"""The shared fitting solver, the free-space term, frame hypotheses and fit failure reports."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from humanfield.body import BodyParams
+from humanfield.fields import SphereField
+from humanfield.fit.objectives import free_space_term, robust
+from humanfield.fit.solver import Hypotheses, Stage, solve
+
+
+def _joint_term(target):
+    def term(ctx):
+        return ((ctx.output.joints - target) ** 2).sum(-1).mean(-1)
+
+    return term
+
+
+def test_solver_recovers_known_translations_and_ranks_hypotheses(body_model):
+    # Truth: two bodies, the same pose, moved by known translations; starts at the origin.
+    b = 3
+    pose = torch.zeros(b, body_model.num_joints, 3)
+    shape = torch.full((b, body_model.num_shape), 0.5)
+    truth = torch.tensor([[0.1, -0.2, 0.05], [-0.3, 0.1, 0.0], [0.0, 0.0, 0.4]])
+    with torch.no_grad():
+        target = body_model(BodyParams(torch.zeros(b, 3), pose, truth, shape)).joints
+    hyp = Hypotheses(body_model, torch.zeros(b, 3), torch.zeros(b, 3), pose, shape, labels=["a", "b", "c"])
+    hyp.tags["id"] = torch.arange(b)
+    terms = {"joints": _joint_term(target)}
+    st = Stage("t", ("transl",), {"joints": 1.0}, iters=300, lr=0.02, eta_min=0.01)
+    out, rep = solve(hyp, st, terms, {})
+    assert torch.allclose(out.transl.detach(), truth, atol=2e-3)
+    assert rep.steps == 300 and len(rep.losses) == 3
+
+    # keep: the lowest losses first, tags and labels follow.
+    hyp2 = Hypotheses(body_model, torch.zeros(b, 3), truth * torch.tensor([[0.0], [1.0], [0.5]]), pose, shape, labels=["far", "exact", "half"])
+    hyp2.tags["id"] = torch.arange(b)
+    out2, rep2 = solve(hyp2, Stage("rank", ("transl",), {"joints": 1.0}, iters=0, keep=2), terms, {})
+    assert rep2.kept == ["exact", "half"] and out2.labels == ["exact", "half"] and out2.tags["id"].tolist() == [1, 2]
+    assert rep2.losses[0] < 1e-10 < rep2.losses[1]
+
+
+def test_solver_stops_early_once_the_loss_stops_falling(body_model):
+    pose = torch.zeros(1, body_model.num_joints, 3)
+    shape = torch.full((1, body_model.num_shape), 0.5)
+    with torch.no_grad():
+        target = body_model(BodyParams(torch.zeros(1, 3), pose, torch.zeros(1, 3), shape)).joints
+    hyp = Hypotheses(body_model, torch.zeros(1, 3), torch.full((1, 3), 0.05), pose, shape)
+    _, rep = solve(hyp, Stage("t", ("transl",), {"joints": 1.0}, iters=2000, lr=0.01, patience=10, tol=1e-3), {"joints": _joint_term(target)}, {})
+    assert 20 <= rep.steps < 2000 and rep.losses[0] < 1e-5
+
+
+def test_latent_hypotheses_decode_through_the_prior(body_model):
+    from humanfield.models.pose_prior import load_pose_prior
+
+    prior = load_pose_prior(body_model)
+    pose = prior.sample(2, seed=3)
+    hyp = Hypotheses(body_model, torch.zeros(2, 3), torch.zeros(2, 3), pose, torch.full((2, body_model.num_shape), 0.5), free=prior.free, prior=prior)
+    with torch.no_grad():
+        assert torch.allclose(hyp.body_pose(), prior.decode(prior.encode(pose)), atol=1e-6)
+    assert set(hyp.leaves(("pose", "delta"))) == {"pose", "delta"}
+    with pytest.raises(ValueError):
+        hyp.leaves(("elbow",))
+
+
+def _central_free_space(shift: float, radius: float, sensor_y: float, margin: float, depth: float, scale: float) -> float:
+    """Mean robust depth inside the body sphere (centre 0, ``radius``) of points on the ray
+    along +y that stop margin..margin+depth before the data's front point (a sphere of the
+    same radius centred at y = shift), by quadrature of the closed form."""
+    front = shift - radius  # y of the observed point
+    u = np.linspace(margin, margin + depth, 200001)
+    y = front - u  # samples between the sensor (y = sensor_y < front) and the point
+    inside = np.clip(radius - np.abs(y), 0, None)
+    rho = scale * inside**2 / (inside**2 + scale**2)
+    return float(rho.mean())
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.1, 0.2, -0.1])
+def test_free_space_term_on_an_analytic_sphere(shift):
+    r, sensor = 0.3, torch.tensor([0.0, -2.0, 0.0], dtype=torch.float64)
+    body = SphereField(torch.zeros(3, dtype=torch.float64), torch.tensor(r, dtype=torch.float64))
+    point = torch.tensor([[0.0, shift - r, 0.0]], dtype=torch.float64).repeat(4000, 1)  # the front of the seen sphere
+    g = torch.Generator().manual_seed(0)
+    got = float(free_space_term(body, sensor, point, per_ray=50, generator=g))
+    want = _central_free_space(shift, r, -2.0, 0.02, 0.3, 0.03)
+    assert abs(got - want) < 0.02 * want + 1e-7, (got, want)
+    if shift <= 0:  # the body lies behind what was seen or on it: nothing was looked through
+        assert got < 1e-9
+    else:
+        assert got > 1e-4
+
+
+def test_free_space_term_pushes_the_body_away_from_the_sensor():
+    r = 0.3
+    centre = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    body = SphereField(centre, torch.tensor(r, dtype=torch.float64))
+    g = torch.Generator().manual_seed(1)
+    dirs = torch.nn.functional.normalize(torch.randn(500, 3, generator=g, dtype=torch.float64), dim=-1)
+    dirs = dirs[dirs[:, 1] < -0.3]  # the cap facing the sensor
+    seen = torch.tensor([0.0, 0.15, 0.0], dtype=torch.float64) + r * dirs  # the true sphere lies 15 cm farther
+    loss = free_space_term(body, torch.tensor([0.0, -2.0, 0.0], dtype=torch.float64), seen, generator=g)
+    (grad,) = torch.autograd.grad(loss, centre)
+    assert float(grad[1]) < 0  # descending moves the centre to +y, away from the sensor
+    assert abs(float(grad[0])) < 0.2 * abs(float(grad[1]))
+
+
+def test_robust_matches_its_closed_form():
+    x = torch.tensor([0.0, 0.01, 0.1, 10.0])
+    assert torch.allclose(robust(x, 0.05), 0.05 * x**2 / (x**2 + 0.05**2))
+
+
+def test_pose_starts_rebuild_matches_the_shipped_file(body_model):
+    from humanfield.data.poses import build_pose_starts, load_pose_starts
+
+    shipped = load_pose_starts()
+    again = build_pose_starts(body_model, count=len(shipped["subject"]))
+    assert np.array_equal(again["clip"], shipped["clip"]) and np.array_equal(again["frame"], shipped["frame"])
+    assert np.allclose(again["body_pose"], shipped["body_pose"], atol=1e-6)
+    assert set(shipped["subject"]) <= {"01", "03", "07", "131", "135"}  # training subjects only
+
+
+def test_residual_offsets_are_capped(body_model, posed_output):
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+
+    body = MeshField.from_body(posed_output)
+
+    class Blob(torch.nn.Module):  # a layer that wants the surface 50 cm out everywhere
+        def forward(self, s, c):
+            return s - 0.5
+
+    field = ResidualField(body, Blob(), max_offset=0.1)
+    q = posed_output.vertices[0][::97][None].float()
+    assert torch.allclose(field(q, with_semantics=False).sdf, body(q, with_semantics=False).sdf - 0.1, atol=1e-6)
+
+
+def _rot(axis, angle):
+    from humanfield.geometry.transform import rotation_about
+
+    return rotation_about(axis, angle)
+
+
+def test_frame_hypotheses_find_the_up_axis_in_all_24_axis_frames(body_model):
+    """24 axis-aligned frames (and a random one): the best hypothesis takes the scan's up to
+    the body's up and its units right."""
+    from humanfield.data.synthetic import make_scan
+    from humanfield.fit.scan import FitConfig, frame_candidates
+    from humanfield.geometry.mesh import Mesh
+    from humanfield.geometry.transform import Similarity
+    from humanfield.observe import scan_observation
+
+    scan = make_scan(body_model, 5, "naked", resolution=96, frame="body")
+    rots = []
+    for up in [(0, 0, 1), (0, 0, -1), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)]:
+        R_up = torch.eye(3, dtype=torch.float64)
+        u = torch.tensor(up, dtype=torch.float64)
+        if up[2] != 1:  # rotate +Z to u
+            axis = torch.linalg.cross(torch.tensor([0.0, 0, 1], dtype=torch.float64), u)
+            R_up = _rot(axis if float(axis.norm()) > 0 else (1.0, 0.0, 0.0), math.pi if up[2] == -1 else math.pi / 2)
+        for k in range(4):
+            rots.append(R_up @ _rot((0, 0, 1), k * math.pi / 2))
+    g = torch.Generator().manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))
+    rots.append(q * torch.sign(torch.det(q)))
+    cfg = FitConfig(hypotheses=4)
+    for i, R in enumerate(rots):
+        to_scan = Similarity(1000.0 if i % 2 else 1.0, R, torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64) * (1000.0 if i % 2 else 1.0))
+        obs = scan_observation(Mesh(to_scan.apply(scan.mesh.vertices.double()), scan.mesh.faces), samples=4000)
+        best = frame_candidates(obs, body_model, cfg)[0]
+        composed = best["frame"].R.double() @ to_scan.R.double()  # body world -> body world
+        assert float(composed[2, 2]) > math.cos(math.radians(30)), (i, best["label"])
+        assert abs(best["frame"].scale * to_scan.scale - 1) < 1e-9
