@@ -35,7 +35,7 @@ from humanfield.body import BodyParams
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fields import MeshField
 from humanfield.fit.objectives import free_space_term, robust, sample_gamma, sign_terms, surface_terms
-from humanfield.fit.solver import Context, Hypotheses, Stage, rotation_angle, solve
+from humanfield.fit.solver import Context, Hypotheses, Stage, evaluate, rotation_angle, solve
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.transform import Similarity, rotation_about
 from humanfield.geometry.triangles import vertex_normals
@@ -53,7 +53,7 @@ class FitConfig:
         hypotheses: (frame, pose) hypotheses kept after the rigid scoring.
         starts: hypotheses carried from the score stage into the pose stage.
         pose_starts: use the starting poses from real motion (else the rest pose only).
-        iters_score, iters_pose, iters_full: the most Adam steps per stage (the pose and full
+        iters_global, iters_score, iters_pose, iters_full: the most Adam steps per stage (the pose and full
             stages stop early once the loss stops improving: ``patience`` steps, ``tol``).
         samples: data points per step in the full stage; chamfer_points in the others.
         normal_match: metres a fully opposite normal adds to a Chamfer match (0: positions only).
@@ -64,6 +64,12 @@ class FitConfig:
         viewpoint: the sensor position in the data frame (single-view clouds; a depth
             camera's own frame has it at the origin): normals are turned towards it, body parts
             facing it must be near the data, and the space it looked through must be free.
+        repair_rounds, repair_samples: while more than ``fail_fraction`` of the data lie
+            farther than ``fail_distance`` from the pose stage's best body, up to
+            ``repair_rounds`` times each limb is re-started from the rest pose, the real-motion
+            starts and ``repair_samples`` sampler poses (and their mirrors), the ``repair_keep``
+            variants that fit best as they are get a short fit; the repair is kept
+            when it lowers the loss by 5 %.
         rival_ratio, retries: the runner-up of the pose stage also gets the full stage (at
             most ``retries`` of them) when its loss is within ``rival_ratio`` of the best and
             its body differs by more than 3 cm on average (another basin).
@@ -84,6 +90,7 @@ class FitConfig:
     hypotheses: int = 16
     starts: int = 4
     pose_starts: bool = True
+    iters_global: int = 20
     iters_score: int = 30
     iters_pose: int = 150
     iters_full: int = 100
@@ -100,6 +107,9 @@ class FitConfig:
     clothing_weight: float = 0.2
     viewpoint: tuple[float, float, float] | None = None
     rival_ratio: float = 1.15
+    repair_rounds: int = 2
+    repair_samples: int = 6
+    repair_keep: int = 12
     retries: int = 1
     fail_distance: float = 0.03
     fail_fraction: float = 0.03
@@ -263,17 +273,35 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(),
             d = torch.cdist(data[s : s + 128], temps[s : s + 128])
             raw.append(robust(d.min(2).values, 0.1).mean(1) + robust(d.min(1).values, 0.1).mean(1))
         raw = torch.cat(raw)
-    top = torch.argsort(raw)[: min(64, len(cands))]
+    # Every rest-pose frame is refined (the safe hypotheses), with the 64 best of the others.
+    rest = torch.tensor([c["pose"].abs().sum() == 0 for c in cands])
+    others = torch.nonzero(~rest)[:, 0]
+    top = torch.cat([torch.nonzero(rest)[:, 0], others[torch.argsort(raw[others])[:64]]])
     w, t, score = _rigid_refine(data[top], temps[top])
-    order = torch.argsort(score)[: config.hypotheses]
-    out = []
+    # Half the hypotheses are rest-pose frames at least 60 degrees apart (a wild start pose
+    # can score well rigidly in a wrong frame and must not crowd the right frame out), the
+    # rest are the best of all by score.
+    order = torch.argsort(score).tolist()
+    chosen: list[int] = []
     for k in order:
+        if len(chosen) >= max(1, config.hypotheses // 2):
+            break
+        if bool(rest[top[k]]) and all(_angle(_refined_R(w, k, cands[int(top[k])]), _refined_R(w, j, cands[int(top[j])])) > math.radians(60) for j in chosen):
+            chosen.append(k)
+    chosen += [k for k in order if k not in chosen][: config.hypotheses - len(chosen)]
+    chosen.sort(key=lambda k: float(score[k]))
+    out = []
+    for k in chosen:
         c = cands[int(top[k])]
         Rw = rotvec_to_rotmat(w[k : k + 1].double())[0]
         f = c["frame"]
         frame = Similarity(f.scale, Rw @ f.R.double(), Rw @ f.t.double() + t[k].double())
         out.append({"frame": frame, "pose": c["pose"], "shape": c["shape"], "score": float(score[k]), "label": c["label"]})
     return out
+
+
+def _refined_R(w: torch.Tensor, k: int, cand: dict) -> torch.Tensor:
+    return rotvec_to_rotmat(w[k : k + 1].double())[0] @ cand["frame"].R.double()
 
 
 def _rigid_refine(x: torch.Tensor, tv: torch.Tensor, steps: int = 20) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -422,6 +450,80 @@ def full_term(ctx: Context) -> torch.Tensor:
     return torch.stack(losses)
 
 
+LIMBS = {
+    "left leg": ("upperleg01.L", "lowerleg01.L", "foot.L"),
+    "right leg": ("upperleg01.R", "lowerleg01.R", "foot.R"),
+    "left arm": ("upperarm01.L", "lowerarm01.L", "wrist.L"),
+    "right arm": ("upperarm01.R", "lowerarm01.R", "wrist.R"),
+}
+
+
+def _limb_library(model, config: FitConfig) -> tuple[torch.Tensor, list[str]]:
+    """(L, J, 3) poses whose limbs a repair tries: the rest pose, the starts from real motion
+    and a few of the sampler's (wide stances, arms out)."""
+    from humanfield.body import sample_bodies
+
+    poses, names = start_poses(model, config.pose_starts)
+    extra = sample_bodies(model, config.repair_samples, seed=config.seed + 7).body_pose.float()
+    return torch.cat([poses, extra]), names + [f"sampler {k}" for k in range(extra.shape[0])]
+
+
+def limb_variants(hyp: Hypotheses, model, library: tuple[torch.Tensor, list[str]]) -> Hypotheses:
+    """From one hypothesis, one per (limb, library pose, mirrored or not): the hypothesis with
+    that limb's joints (:data:`LIMBS`) taken from the library pose (mirrored: the other side's
+    limb reflected). Near-duplicates of the current limb are left out."""
+    from humanfield.data.mocap import mirror_params
+
+    lib, lib_names = library
+    names = model.joint_names
+    with torch.no_grad():
+        p0 = hyp.params()
+        full = p0.body_pose[0].float()
+        mir = mirror_params(BodyParams(torch.zeros(lib.shape[0], 3), lib, torch.zeros(lib.shape[0], 3), p0.shape.expand(lib.shape[0], -1)), names).body_pose.float()
+        cur_mir = mirror_params(p0, names).body_pose[0].float()
+    poses, labels = [], []
+    for limb, bones in LIMBS.items():
+        idx = [names.index(b) for b in bones]
+        sources = [(lib[k], lib_names[k]) for k in range(lib.shape[0])] + [(mir[k], lib_names[k] + " mirrored") for k in range(lib.shape[0])]
+        sources.append((cur_mir, "the other side"))
+        for src, sname in sources:
+            if float((src[idx] - full[idx]).abs().max()) < 0.2:
+                continue
+            p = full.clone()
+            p[idx] = src[idx]
+            poses.append(p)
+            labels.append(f"{hyp.labels[0]}; {limb} from {sname}")
+    b = len(poses)
+    with torch.no_grad():
+        new = Hypotheses(model, p0.global_orient.expand(b, -1), p0.transl.expand(b, -1), torch.stack(poses), p0.shape.expand(b, -1),
+                         free=hyp.free.tolist(), prior=hyp.prior, labels=labels)  # fmt: skip
+    new.tags = {k: v[[0] * b] for k, v in hyp.tags.items()}
+    return new
+
+
+def _concat(a: Hypotheses, b: Hypotheses) -> Hypotheses:
+    """The hypotheses of ``a`` then ``b`` (same model, free joints and prior)."""
+    out = a.select(list(range(a.size)))
+    for n in Hypotheses.LEAVES:
+        setattr(out, n, torch.cat([getattr(a, n).detach(), getattr(b, n).detach()]).requires_grad_(True))
+    out.base = torch.cat([a.base, b.base])
+    out.labels = a.labels + b.labels
+    out.tags = {k: torch.cat([a.tags[k], b.tags[k]]) for k in a.tags}
+    return out
+
+
+def _far_fraction(model, hyp: Hypotheses, pts: torch.Tensor, config: FitConfig, n: int = 5000) -> float:
+    """Fraction of (a subset of) the data farther than ``fail_distance`` from the body's
+    vertices (twice that with clothing; one hypothesis)."""
+    from scipy.spatial import cKDTree
+
+    with torch.no_grad():
+        v = model(hyp.params()).vertices[0]
+    sub = pts[torch.linspace(0, pts.shape[0] - 1, min(n, pts.shape[0])).long()]
+    d, _ = cKDTree(v.numpy()).query(sub.numpy(), workers=-1)
+    return float((d > config.fail_distance * (2.0 if config.clothing else 1.0)).mean())
+
+
 SCAN_TERMS = {"chamfer": chamfer_term, "full": full_term, "pose_prior": pose_prior_term, "shape_prior": shape_prior_term}
 
 
@@ -497,17 +599,51 @@ def fit_body(
     priors = {"pose_prior": w_pose, "shape_prior": config.w_shape}
     lrs = {"transl": 0.5, "shape": 2.0, "pose": 2.0}
     t1 = time.perf_counter()
-    hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.03,
-                      lr_scale={"transl": 0.5}, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
+    # Rigid first (a pose moved before the frame settles twists limbs into wrong basins).
+    hyp = stage(Stage("global", ("orient", "transl", "shape"), {"chamfer": 1.0, "shape_prior": config.w_shape}, config.iters_global,
+                      lr=0.01, lr_scale=lrs), hyp)  # fmt: skip
+    hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.01,
+                      lr_scale=lrs, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
     hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose, lr=0.01,
                       lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size), hyp)  # fmt: skip
+    # A limb in the wrong basin (a leg swung the wrong way, an arm down that is up) leaves
+    # data far from the body: re-start the limbs from other poses and keep what explains more.
+    repairs = []
+    losses = stages_report[-1]["losses"]
+    for _ in range(config.repair_rounds):
+        far = _far_fraction(model, hyp.select([0]), pts[int(hyp.tags["frame"][0])], config)
+        if far <= config.fail_fraction:
+            break
+        data.update(chamfer_points=600, body_points=800)
+        cand = limb_variants(hyp.select([0]), model, _limb_library(model, config))
+        with torch.no_grad():  # one look at every variant, then a short fit of the best few
+            first = torch.cat([evaluate(cand.select(list(range(s, min(s + 64, cand.size)))), SCAN_TERMS, {"chamfer": 1.0}, data)[0]
+                               for s in range(0, cand.size, 64)])  # fmt: skip
+        cand = cand.select(torch.argsort(first)[: config.repair_keep])
+        cand = stage(Stage("repair", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.01,
+                           lr_scale=lrs, keep=2), cand)  # fmt: skip
+        data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
+        cand = stage(Stage("repair pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose,
+                           lr=0.01, lr_scale=lrs, patience=config.patience, tol=config.tol), cand)  # fmt: skip
+        with torch.no_grad():
+            before = float(evaluate(hyp.select([0]), SCAN_TERMS, {"chamfer": 1.0, **priors}, data)[0][0])
+            after = float(evaluate(cand.select([0]), SCAN_TERMS, {"chamfer": 1.0, **priors}, data)[0][0])
+        repairs.append({"far_fraction": far, "tried": cand.labels[0], "loss_before": before, "loss_after": after})
+        if after >= 0.95 * before:
+            break
+        hyp = _concat(cand.select([0]), hyp)
+        with torch.no_grad():
+            now = evaluate(hyp, SCAN_TERMS, {"chamfer": 1.0, **priors}, data)[0]
+        order = torch.argsort(now)
+        hyp, losses = hyp.select(order), [float(now[i]) for i in order]
+    if repairs:
+        report["repairs"] = repairs
     seconds["global_and_pose"] = time.perf_counter() - t1
-    report["starts"] = [{"frame": l, "loss": x} for l, x in zip(stages_report[-1]["kept"], stages_report[-1]["losses"])]
+    report["starts"] = [{"frame": l, "loss": x} for l, x in zip(hyp.labels, losses)]
 
     # The best, and rivals the evidence cannot rule out: a loss within rival_ratio and a body
     # that differs (another basin, not the same fit twice).
-    losses = stages_report[-1]["losses"]
     keep = [0]
     with torch.no_grad():
         vb = model(hyp.params()).vertices
