@@ -173,3 +173,37 @@ def test_frame_hypotheses_find_the_up_axis_in_all_24_axis_frames(body_model):
         composed = best["frame"].R.double() @ to_scan.R.double()  # body world -> body world
         assert float(composed[2, 2]) > math.cos(math.radians(30)), (i, best["label"])
         assert abs(best["frame"].scale * to_scan.scale - 1) < 1e-9
+
+
+def test_limb_repair_finds_the_missed_leg(body_model):
+    """Truth: a body whose left leg is posed as one of the real-motion starts; the hypothesis
+    is the same body with that leg at rest (a wrong basin). Among the repair variants, the one
+    that explains the data best as it is takes the left leg from that start."""
+    from humanfield.data.poses import load_pose_starts
+    from humanfield.fit.scan import LIMBS, SCAN_TERMS, FitConfig, _limb_library, limb_variants
+    from humanfield.fit.solver import evaluate
+
+    names = body_model.joint_names
+    starts = torch.from_numpy(load_pose_starts()["body_pose"]).float()
+    leg = [names.index(b) for b in LIMBS["left leg"]]
+    k = int(starts[:, leg].norm(dim=(1, 2)).argmax())  # the start that moves the left leg most
+    truth = torch.zeros(1, body_model.num_joints, 3)
+    truth[0, leg] = starts[k, leg]
+    shape = torch.full((1, body_model.num_shape), 0.5)
+    with torch.no_grad():
+        out = body_model(BodyParams(torch.zeros(1, 3), truth, torch.zeros(1, 3), shape))
+    pts = out.vertices.float()
+    hyp = Hypotheses(body_model, torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros_like(truth), shape, labels=["rest"])
+    hyp.tags["frame"] = torch.zeros(1, dtype=torch.long)
+    cand = limb_variants(hyp, body_model, _limb_library(body_model, FitConfig()))
+    assert all("the other side" in l or " from " in l for l in cand.labels)
+    data = {"gen": torch.Generator().manual_seed(0), "pts": pts, "nrm": None, "views": None, "faces": body_model.faces,
+            "partial": False, "scale": 0.05, "normal_match": 0.0, "oriented": True, "chamfer_points": 3000, "body_points": 3000}  # fmt: skip
+    with torch.no_grad():
+        loss = evaluate(cand, SCAN_TERMS, {"chamfer": 1.0}, data)[0]
+        base = evaluate(hyp, SCAN_TERMS, {"chamfer": 1.0}, data)[0]
+    best = int(loss.argmin())
+    assert "left leg" in cand.labels[best] and float(loss[best]) < 0.5 * float(base[0])
+    with torch.no_grad():
+        got = cand.select([best]).body_pose()[0, leg]
+    assert torch.allclose(got, truth[0, leg], atol=1e-5)
