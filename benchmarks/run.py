@@ -358,6 +358,7 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         row["p2s_mm"] = 1000 * float(point_to_surface(data, v.float(), fit.faces))
         row["frame"] = fit.report["frame"]
         row["converged"] = fit.report["converged"]
+        row["repairs"] = [r["tried"] for r in fit.report.get("repairs", []) if r["loss_after"] < 0.95 * r["loss_before"]]
         row["fit_seconds"] = fit.report["seconds"]
         if row["pve_mm"] > 30:
             pic = RESULTS / "failures" / f"{name}-{pose_kind.replace(':', '_')}-{seed}.png"
