@@ -173,11 +173,17 @@ def test_cli_fit_scan_then_repose(tmp_path, body_model, scan):
     save_mesh(scan.mesh, tmp_path / "scan.ply")
     out = tmp_path / "fit"
     assert main(["fit-scan", str(tmp_path / "scan.ply"), "--out", str(out), "--effort", "0.3", "--resolution", "64", "--retries", "0"]) == 0
-    for name in ("params.json", "body.ply", "dressed.ply", "residual.safetensors", "report.json", "preview.png"):
+    for name in ("params.json", "body.ply", "report.json", "preview.png"):
         assert (out / name).is_file(), name
     rep = json.loads((out / "report.json").read_text())
-    for key in ("seconds", "body_vs_data", "dressed_vs_data", "frame", "to_body"):
+    for key in ("seconds", "body_vs_data", "dressed_vs_data", "frame", "to_body", "residual_kept"):
         assert key in rep
+    # The residual surface is written only when it is nearer the data than the body (at this
+    # low effort it often is not); either way the report says which and why.
+    kept = rep["residual_kept"]
+    assert (out / "dressed.ply").is_file() == kept and (out / "residual.safetensors").is_file() == kept
+    worse = rep["dressed_vs_data"]["p2s_m"] > rep["body_vs_data"]["p2s_m"]
+    assert worse != kept and (kept or any("dropped" in n for n in rep["notes"]))
     assert {"p2s_m", "s2p_m", "chamfer_l2_x1e-3", "normal_consistency"} <= set(rep["body_vs_data"])
     # body.ply is in the scan's own frame and units: it overlaps the scan.
     body = load_mesh(out / "body.ply")

@@ -389,7 +389,7 @@ def cmd_repose(args: argparse.Namespace) -> None:
     from humanfield.io import save_mesh
 
     d = pathlib.Path(args.dir)
-    for name in ("params.json", "residual.safetensors", "report.json"):
+    for name in ("params.json", "report.json"):
         if not (d / name).is_file():
             raise UserError(f"{d}: no {name} (make the directory with fit-scan or fit-points)")
     if not args.params and not args.shape:
@@ -416,17 +416,25 @@ def cmd_repose(args: argparse.Namespace) -> None:
                 raise UserError(f"--shape: unknown phenotype {k!r} (known: {', '.join(model.shape_names)})")
             shape[0, model.shape_names.index(k)] = float(v)
         new = BodyParams(new.global_orient, new.body_pose, new.transl, shape, new.model)
-    mlp = ResidualMLP.load(d / "residual.safetensors")
     with torch.no_grad():
         out = model(new)
-    field = ResidualField(MeshField.from_body(out), mlp)
-    with _progress() as progress:
-        mesh = extract_mesh(field, args.resolution, progress=progress).mesh
+    # A fit without a residual layer (not converged, or its surface was dropped as farther
+    # from the data than the body) reposes the body alone.
+    has_residual = (d / "residual.safetensors").is_file()
+    if has_residual:
+        field = ResidualField(MeshField.from_body(out), ResidualMLP.load(d / "residual.safetensors"))
+        with _progress() as progress:
+            mesh = extract_mesh(field, args.resolution, progress=progress).mesh
+    else:
+        from humanfield.io import body_mesh
+
+        mesh = body_mesh(out, 0)
     if args.frame == "data":
         to_data = Similarity.from_dict(json.loads((d / "report.json").read_text())["to_body"]).inverse()
         mesh = Mesh(to_data.apply(mesh.vertices.double()).float(), mesh.faces, colors=mesh.colors)
     save_mesh(mesh, args.out)
-    print(f"wrote {args.out}: {mesh.num_vertices} vertices ({'new pose and shape' if args.params else 'new shape'}, {args.frame} frame)")
+    what = "new pose and shape" if args.params else "new shape"
+    print(f"wrote {args.out}: {mesh.num_vertices} vertices ({what}, {args.frame} frame{'' if has_residual else '; body only: the fit has no residual layer'})")
 
 
 def cmd_synthetic_scan(args: argparse.Namespace) -> None:
