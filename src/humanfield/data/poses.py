@@ -270,12 +270,7 @@ def sample_people(
         orient, pose = base.global_orient, prior.sample(count, seed=seed + 2).to(base.body_pose)
     else:
         orient, pose = base.global_orient, base.body_pose
-    params = BodyParams(orient.float(), pose.float(), torch.zeros(count, 3), shape.float(), model.name)
-    with torch.no_grad():
-        v = model(params).vertices
-    lo, hi = v.amin(1), v.amax(1)
-    shift = torch.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], dim=1)
-    return BodyParams(params.global_orient, params.body_pose, shift, params.shape, model.name)
+    return _on_ground(model, orient, pose, shape)
 
 
 def pose_starts_path() -> pathlib.Path:
@@ -408,7 +403,12 @@ def hard_people(model, kind: str, count: int, seed: int = 0) -> BodyParams:
         axis = torch.stack([torch.cos(az), torch.sin(az), torch.zeros(count)], 1)
         orient = rotmat_to_rotvec(rotvec_to_rotmat(axis * ang[:, None]) @ rotvec_to_rotmat(orient))
     shape = population_shapes(model, count, seed=seed + 1)
-    params = BodyParams(orient.float(), pose.float(), torch.zeros(count, 3), shape.float(), model.name)
+    return _on_ground(model, orient, pose, shape)
+
+
+def _on_ground(model, orient: torch.Tensor, pose: torch.Tensor, shape: torch.Tensor) -> BodyParams:
+    """Bodies (B,) translated so that each stands centred on x, y with its lowest point at z = 0."""
+    params = BodyParams(orient.float(), pose.float(), torch.zeros(orient.shape[0], 3), shape.float(), model.name)
     with torch.no_grad():
         v = model(params).vertices
     lo, hi = v.amin(1), v.amax(1)
