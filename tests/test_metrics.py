@@ -84,3 +84,31 @@ def test_iou_zshift_finds_a_known_shift():
     pred2[5:15, 5:15, 10:15] = True
     iou2, _ = iou_zshift(pred2, gt, max_shift=0)
     assert math.isclose(float(iou2), 0.5)
+
+
+def test_nearest_neighbours_match_the_distance_matrix_and_carry_gradients():
+    from humanfield.metrics import _nn
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.randn(300, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    d, k = _nn(a, b)
+    ref_d, ref_k = torch.cdist(a.detach(), b).min(dim=1)
+    assert torch.equal(k, ref_k)
+    assert torch.allclose(d.detach(), ref_d, atol=1e-12)
+    d.sum().backward()  # d|a - b_k| / da is the unit vector from b_k to a
+    unit = (a.detach() - b[k]) / ref_d[:, None]
+    assert torch.allclose(a.grad, unit, atol=1e-10)
+
+
+def test_surface_metrics_agree_with_the_metric_functions():
+    from humanfield.fit.pipeline import surface_metrics
+
+    a = _sphere_points(2000, 1.0)
+    b = _sphere_points(1500, 1.05, seed=3)
+    m = surface_metrics((a, a), (b, b / 1.05), samples=5000)
+    assert math.isclose(m["chamfer_l2_x1e-3"], float(chamfer_distance(a, b)) * 1e3, rel_tol=1e-5)
+    assert math.isclose(m["chamfer_l1_m"], float(chamfer_distance(a, b, norm="l1")), rel_tol=1e-5)
+    assert math.isclose(m["normal_consistency"], float(normal_consistency(a, a, b, b / 1.05)), rel_tol=1e-5)
+    naive_p2s = sum(float(((b - x) ** 2).sum(-1).min().sqrt()) for x in a) / len(a)
+    assert math.isclose(m["p2s_m"], naive_p2s, rel_tol=1e-5)

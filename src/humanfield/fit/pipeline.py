@@ -86,16 +86,19 @@ def surface_metrics(a: Mesh | tuple, b: Mesh | tuple, samples: int = 50000, seed
     pb, nb = pts(b)
     from humanfield.metrics import _nn
 
-    dab, _ = _nn(pa, pb)
-    dba, _ = _nn(pb, pa)
+    # One neighbour search each way serves every figure (the same sums chamfer_distance and
+    # normal_consistency make; tests/test_metrics.py holds those to naive loops).
+    dab, iab = _nn(pa, pb)
+    dba, iba = _nn(pb, pa)
     out = {
         "p2s_m": float(dab.mean()),
         "s2p_m": float(dba.mean()),
-        "chamfer_l2_x1e-3": float(chamfer_distance(pa, pb)) * 1e3,
-        "chamfer_l1_m": float(chamfer_distance(pa, pb, "l1")),
+        "chamfer_l2_x1e-3": float(0.5 * ((dab**2).mean() + (dba**2).mean())) * 1e3,
+        "chamfer_l1_m": float(0.5 * (dab.mean() + dba.mean())),
     }
     if na is not None and nb is not None:
-        out["normal_consistency"] = float(normal_consistency(pa, na, pb, nb))
+        nc = 0.5 * ((na * nb[iab]).sum(-1).abs().mean() + (nb * na[iba]).sum(-1).abs().mean())
+        out["normal_consistency"] = float(nc)
     return out
 
 
