@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import platform
 import resource
@@ -304,11 +305,20 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         if kind == "naked":
             obs = scan_observation(scan.mesh)
             fit = fit_body(model, obs, FitConfig(), pose_prior=pose_prior)
-        elif kind == "partial":
+        elif kind in ("partial", "partial-est"):
             yaw = float((seed * 37) % 360)
             pts, sensor = partial_view(scan, yaw_deg=yaw, seed=seed)
             row["view_yaw"] = yaw
             obs = points_observation(pts)
+            if kind == "partial-est":  # the sensor estimated from the cloud, as fit-points does
+                from humanfield.observe.viewpoint import estimate_viewpoint
+
+                est = estimate_viewpoint(pts)
+                c = 0.5 * (pts.min(0).values + pts.max(0).values)
+                a, b = sensor - c, est.position - c
+                row["sensor_angle_error_deg"] = math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b / (a.norm() * b.norm()))))))
+                row["sensor_confident"] = est.confident
+                sensor = est.position
             fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())), pose_prior=pose_prior)
             data_pts = scan.to_scan.inverse().apply(obs.points.double())
         else:

@@ -163,3 +163,25 @@ def test_sampler_is_reproducible_across_processes(body_model):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout.split()
     p = sample_bodies(body_model, 2, seed=5)
     assert float(out[-2]) == p.body_pose.sum().item() and float(out[-1]) == p.shape.sum().item()
+
+
+def test_landmarks_only_forward_matches_the_full_forward(body_model):
+    from humanfield.body.regressor import LandmarkRegressor
+
+    params = sample_bodies(body_model, 3, seed=11, config=SamplerConfig(pose_scale=1.0))
+    params.shape.requires_grad_(True)
+    full = body_model(params)
+    fast = body_model.landmarks(params)
+    # The model's own BlazePose-33: COCO rows pruned to 99.9 % of their mass.
+    assert fast.shape == full.keypoints["blazepose33"].shape
+    assert float((fast - full.keypoints["blazepose33"]).norm(dim=-1).max()) < 1e-3
+    # A sparse vertex regressor: exactly the full forward's combination of the same vertices.
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randint(full.vertices.shape[1], (5, 4), generator=g)
+    w = torch.rand(5, 4, generator=g)
+    reg = LandmarkRegressor(idx, w / w.sum(1, keepdim=True), [f"l{k}" for k in range(5)])
+    assert torch.allclose(body_model.landmarks(params, reg), reg(full), atol=1e-5)
+    # Gradients reach every parameter as through the full forward.
+    (gs,) = torch.autograd.grad(body_model.landmarks(params, reg).sum(), params.shape)
+    (gf,) = torch.autograd.grad(reg(body_model(params)).sum(), params.shape)
+    assert torch.allclose(gs, gf, atol=1e-4, rtol=1e-3)

@@ -88,13 +88,17 @@ class BodyModel(abc.ABC):
 
 def _largest_component(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     """Vertex indices of the largest face-connected component (anny ships eyes and teeth as
-    separate closed shells inside the head; the body surface is the largest one)."""
-    import trimesh.graph
+    separate closed shells inside the head; the body surface is the largest one).
 
-    comps = trimesh.graph.connected_components(
-        edges=np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]]), nodes=np.arange(num_vertices)
-    )
-    return np.sort(max(comps, key=len))
+    Vertices in no face count as components of their own. scipy's sparse graph search (a few
+    milliseconds; trimesh's took 0.9 s of every command's start)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(num_vertices, num_vertices))
+    _, label = connected_components(graph, directed=False)
+    return np.flatnonzero(label == np.bincount(label).argmax())
 
 
 class AnnyBody(BodyModel):
@@ -213,6 +217,90 @@ class AnnyBody(BodyModel):
                 self._models[dtype] = copy.deepcopy(self._models[torch.float64]).to(dtype=dtype)
                 self._coco_weights[dtype] = self._coco_weights[torch.float64].to(dtype)
             return self._models[dtype]
+
+    # ---------------------------------------------------------------- landmarks only
+    def _sliced(self, full_idx: torch.Tensor, dtype: torch.dtype) -> torch.nn.Module:
+        """Anny with only the vertices ``full_idx`` (indices of the full mesh): the same bones
+        (their rest positions have blendshapes of their own), a fraction of the skinning."""
+        import copy
+
+        key = (hash(full_idx.cpu().numpy().tobytes()), int(full_idx.numel()), dtype)
+        base = self._model(dtype)  # takes the lock itself (not re-entrant)
+        with self._lock:
+            cache = self.__dict__.setdefault("_sliced_models", {})
+            if key not in cache:
+                sub = copy.copy(base)  # shares parameters; the per-vertex buffers are replaced
+                sub._buffers = dict(base._buffers)
+                v = base.template_vertices.shape[0]
+                for name, buf in base._buffers.items():
+                    if buf is None:
+                        continue
+                    if buf.ndim >= 1 and buf.shape[0] == v:
+                        sub._buffers[name] = buf[full_idx]
+                    elif name == "blendshapes":
+                        sub._buffers[name] = buf[:, full_idx]
+                cache[key] = sub
+            return cache[key]
+
+    def _default_landmark_support(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The BlazePose-33 landmarks as (33, N) weights over N full-mesh vertices (plus the
+        bones, handled apart): COCO regressor rows pruned to the largest weights that hold
+        99.9 % of each row's mass and renormalised (moves a keypoint well under 1 mm: their
+        vertices lie within centimetres), head-vertex picks as one-hot rows."""
+        if "_lm_support" in self.__dict__:
+            return self._lm_support
+        W = self._coco_weights[torch.float64]
+        rows = []
+        for k in range(W.shape[0]):
+            w = W[k]
+            order = torch.argsort(w.abs(), descending=True)
+            mass = torch.cumsum(w.abs()[order], 0) / w.abs().sum()
+            n = int((mass < 0.999).sum()) + 1
+            keep = torch.zeros_like(w)
+            keep[order[:n]] = w[order[:n]]
+            rows.append(keep / keep.sum())
+        pruned = torch.stack(rows)
+        dense = torch.zeros(len(self._blaze), W.shape[1], dtype=torch.float64)
+        for r, (kind, i) in enumerate(self._blaze):
+            if kind == "coco":
+                dense[r] = pruned[i]
+            elif kind == "vertex":
+                dense[r, self._keep[i]] = 1.0
+        support = torch.nonzero(dense.abs().sum(0) > 0)[:, 0]
+        self._lm_support = (support, dense[:, support])
+        return self._lm_support
+
+    def landmarks(self, params: BodyParams, regressor=None) -> torch.Tensor:
+        """(B, K, 3) landmarks without skinning the whole mesh: only the vertices they use.
+
+        ``regressor``: a :class:`~humanfield.body.regressor.LandmarkRegressor` (indices into
+        this model's vertices), exactly ``regressor(self(params))``; None: the model's own
+        BlazePose-33 (``self(params).keypoints["blazepose33"]`` up to the COCO rows'
+        pruning, under 1 mm). Differentiable like :meth:`forward`; several times faster
+        (about 2,000 of 13,718 vertices are skinned)."""
+        self.check_params(params)
+        params = params.to(device=self.device)
+        dtype = params.dtype
+        if regressor is not None:
+            full = self._keep[regressor.indices.to(self.device)]  # (K, M) full-mesh indices
+            support, inverse = torch.unique(full, return_inverse=True)
+        else:
+            support, weights = self._default_landmark_support()
+        model = self._sliced(support, dtype)
+        root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
+        local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
+        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), phenotype_kwargs=params.shape)
+        v = out["vertices"]  # (B, N, 3)
+        if regressor is not None:
+            w = regressor.weights.to(v)
+            return (v[:, inverse] * w[None, ..., None]).sum(2)
+        lm = torch.einsum("kn,bnd->bkd", weights.to(v), v)
+        joints = out["bone_poses"][..., :3, 3]
+        bones = [(r, i) for r, (kind, i) in enumerate(self._blaze) if kind == "bone"]
+        if bones:
+            rows = torch.tensor([r for r, _ in bones])
+            lm = lm.index_copy(1, rows.to(lm.device), joints[:, [i for _, i in bones]])
+        return lm
 
     # ---------------------------------------------------------------- forward
     def forward(self, params: BodyParams) -> BodyOutput:

@@ -312,6 +312,24 @@ def _preview(fit, data_field, points=None, size: int = 384):
     return strip(panels, gap=8)
 
 
+def _sensor(args: argparse.Namespace, obs, partial: bool) -> tuple[float, float, float] | None:
+    """The sensor position of a single view: --viewpoint, else the file's, else estimated from
+    the cloud (--no-viewpoint: none). Says where it came from in the observation's notes."""
+    if not partial or args.no_viewpoint:
+        return None
+    if args.viewpoint:
+        obs.notes.append("sensor position from --viewpoint")
+        return tuple(float(x) for x in args.viewpoint)
+    if obs.viewpoint is not None:
+        return tuple(float(x) for x in obs.viewpoint)
+    from humanfield.observe.viewpoint import estimate_viewpoint
+
+    est = estimate_viewpoint(obs.points)
+    obs.notes.append(est.describe() + "; give --viewpoint X Y Z if you know it")
+    print(est.describe())
+    return tuple(float(x) for x in est.position)
+
+
 def cmd_fit(args: argparse.Namespace) -> None:
     import torch
 
@@ -329,13 +347,15 @@ def cmd_fit(args: argparse.Namespace) -> None:
     if not points_mode and obs.mesh is None:
         raise UserError(f"{args.input}: has no triangles; use `humanfield fit-points` for point clouds")
     model = load_body_model()
+    partial = points_mode and not args.complete
+    viewpoint = _sensor(args, obs, partial)
     config = FitConfig(
-        partial=points_mode and not args.complete,
+        partial=partial,
         robust_scale=0.03 if points_mode else None,
         units=args.units,
         up=args.up,
         clothing=args.dressed,
-        viewpoint=tuple(args.viewpoint) if args.viewpoint else None,
+        viewpoint=viewpoint,
         retries=max(0, args.retries),
         iters_pose=int(150 * args.effort),
         iters_full=int(100 * args.effort),
@@ -779,8 +799,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
-            p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"), help="sensor position in the cloud's frame (a depth camera's own frame: 0 0 0); tells front from back")
-        p.set_defaults(func=cmd_fit, complete=False, viewpoint=None)
+            p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                           help="sensor position in the cloud's frame (a depth camera's own frame: 0 0 0); tells front from back "
+                                "(default: a .pcd file's VIEWPOINT, else estimated from the cloud)")  # fmt: skip
+            p.add_argument("--no-viewpoint", action="store_true", help="fit a single view without a sensor position (no free-space term)")
+        p.set_defaults(func=cmd_fit, complete=False, viewpoint=None, no_viewpoint=False)
 
     p = sub.add_parser("synthetic-scan", help="write a synthetic scan of a random body (known truth), for trying the fitters")
     p.add_argument("--seed", type=int, default=0)

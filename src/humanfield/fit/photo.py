@@ -263,8 +263,17 @@ def fit_photo(
     from humanfield.fields import MeshField
     from humanfield.render.silhouette import soft_silhouette
 
+    from humanfield.body.regressor import LandmarkRegressor
+
     progress = progress or (lambda stage, f: None)
+    # The keypoint stages need the landmarks only: a model that can skin just the vertices
+    # they use (AnnyBody.landmarks, ~2,000 of 13,718) saves most of each step's forward pass.
+    regressor = landmarks if isinstance(landmarks, LandmarkRegressor) else None
+    fast = hasattr(model, "landmarks") and (landmarks is None or regressor is not None)
     landmarks = landmarks or (lambda out: out.keypoints["blazepose33"])
+
+    def landmarks_of(params: BodyParams) -> torch.Tensor:
+        return model.landmarks(params, regressor) if fast else landmarks(model(params))
     t0 = time.perf_counter()
     seconds: dict[str, float] = {}
     prior = pose_prior or HandSetPosePrior(model, widen=config.prior_widen)
@@ -319,9 +328,12 @@ def fit_photo(
         if stage == "global":
             out = None
             lm = rest_lm @ rotvec_to_rotmat(params.global_orient).transpose(1, 2) + params.transl[:, None]
-        else:
+        elif stage == "silhouette":  # the silhouette term needs the whole mesh
             out = model(params)
             lm = landmarks(out)
+        else:
+            out = None
+            lm = landmarks_of(params)
         uv, z = cam.project(lm)
         r = (uv - kp).norm(dim=-1)
         e2d = (weights * robust(r, scale)).sum(-1) / weights.sum().clamp_min(1e-6) / scale
@@ -378,7 +390,7 @@ def fit_photo(
 
     def worst_residual() -> float:
         with torch.no_grad():
-            uv, _ = cam.project(landmarks(model(batch.params())))
+            uv, _ = cam.project(landmarks_of(batch.params()))
         r = (uv[0] - kp).norm(dim=-1)
         return float(r[ok].max()) / size_px if ok.any() else 0.0
 

@@ -127,6 +127,11 @@ def fit_observation(
     frame = fit.to_body
     report = {"frame": fit.report["frame"], "to_body": frame.to_dict(), "notes": list(obs.notes), "source": obs.source}
     report["seconds"] = dict(fit.report["seconds"])
+    # Per-stage steps, seconds, losses and kept hypotheses, and any limb repairs: what a user
+    # needs to see why a fit went where it went.
+    report["stages"] = [{k: v for k, v in st.items() if k != "terms"} for st in fit.report.get("stages", [])]
+    if "repairs" in fit.report:
+        report["repairs"] = fit.report["repairs"]
     with torch.no_grad():
         out = model(fit.params)
     body_mesh = Mesh(out.vertices[0].detach().double(), out.faces)

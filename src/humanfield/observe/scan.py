@@ -12,7 +12,7 @@ import torch
 from humanfield.geometry.mesh import Mesh
 
 MIN_POINTS = 200
-POINT_SUFFIXES = (".ply", ".xyz", ".txt", ".pts", ".npy", ".npz", ".obj", ".off", ".stl", ".glb")
+POINT_SUFFIXES = (".ply", ".pcd", ".xyz", ".txt", ".pts", ".npy", ".npz", ".obj", ".off", ".stl", ".glb")
 
 
 @dataclasses.dataclass
@@ -25,6 +25,8 @@ class Observation3D:
         mesh: the cleaned triangle mesh for scans, None for point clouds.
         source: where it came from, for reports.
         notes: what cleaning did (dropped non-finite vertices, degenerate faces, ...).
+        viewpoint: (3,) float64 sensor position in the file's frame when the file gives one
+            (a PCD VIEWPOINT other than PCL's default identity), else None.
     """
 
     points: torch.Tensor
@@ -32,6 +34,7 @@ class Observation3D:
     mesh: Mesh | None
     source: str = ""
     notes: list[str] = dataclasses.field(default_factory=list)
+    viewpoint: torch.Tensor | None = None
 
     @property
     def is_scan(self) -> bool:
@@ -141,6 +144,16 @@ def load_observation(path: str | os.PathLike, as_points: bool = False, samples: 
             raise ValueError(f"{src}: needs at least 3 columns (x y z [nx ny nz])")
         normals = torch.from_numpy(data[:, 3:6]) if data.shape[1] >= 6 else None
         return points_observation(torch.from_numpy(data[:, :3]), normals, src)
+    if suffix == ".pcd":
+        from humanfield.observe.pcd import read_pcd
+
+        cloud = read_pcd(path)
+        obs = points_observation(torch.from_numpy(cloud.points), None if cloud.normals is None else torch.from_numpy(cloud.normals), src)
+        if cloud.viewpoint is not None and np.abs(cloud.viewpoint).max() > 0:
+            # PCL writes VIEWPOINT 0 0 0 1 0 0 0 whether or not it knows: only another one says.
+            obs.viewpoint = torch.from_numpy(cloud.viewpoint)
+            obs.notes.append("sensor position from the file's VIEWPOINT: " + " ".join(f"{x:.4g}" for x in cloud.viewpoint))
+        return obs
     if suffix in (".npy", ".npz"):
         try:
             arr = np.load(path, allow_pickle=False)
