@@ -138,7 +138,7 @@ class ResidualTrainConfig:
     seed: int = 0
     # 128 wide with 3 Fourier octaves of c: on two dressed synthetic scans (seeds 100, 101) the
     # dressed P2S was 3.3 / 4.1 mm in 20 s of training, against 4.4 / 4.9 mm in 43-50 s for the
-    # paper's 256-wide plain input (same 1500 steps; /tmp experiment, numbers in docs/fitting.md).
+    # paper's 256-wide plain input (same 1500 steps; benchmarks/residual_width.py).
     width: int = 128
     fourier: int = 3
 
