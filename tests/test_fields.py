@@ -115,3 +115,22 @@ def test_meshfield_rejects_bad_input():
     field = MeshField(torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2]]))
     with pytest.raises(ValueError, match="shape"):
         field(torch.zeros(5, 3))
+
+
+def test_a_moved_mesh_field_answers_as_a_fresh_one(body_model):
+    from humanfield.body import sample_bodies
+    from humanfield.fields import MeshField
+
+    a, b = (body_model(p).vertices for p in (sample_bodies(body_model, 1, seed=1), sample_bodies(body_model, 1, seed=2)))
+    g = torch.Generator().manual_seed(0)
+    q = (torch.rand(1, 4000, 3, generator=g) - 0.5) * torch.tensor([1.0, 1.0, 2.2]) + torch.tensor([0.0, 0.0, 0.9])
+    old = MeshField(a, body_model.faces)
+    old(q, with_semantics=False)  # warm: the BVH of pose a is used before the move
+    moved = old.moved(b)
+    fresh = MeshField(b, body_model.faces)
+    got, ref = moved(q, with_semantics=False).sdf, fresh(q, with_semantics=False).sdf
+    assert torch.allclose(got, ref, atol=1e-6)
+    with pytest.raises(RuntimeError, match="moved"):
+        old(q, with_semantics=False)
+    with pytest.raises(ValueError, match="shape"):
+        moved.moved(b[:, :10])

@@ -95,6 +95,32 @@ class MeshField(Field):
         self._near = 2.0 * float(np.linalg.norm(edges, axis=-1).mean())
         self.query_count = 0  # number of points evaluated so far (for reports)
 
+    def moved(self, vertices: torch.Tensor) -> "MeshField":
+        """The same triangles at new vertex positions (the shape of ``self.vertices``).
+
+        The BVHs are refitted in place instead of rebuilt (about 5.5 against 16 ms for Anny's
+        27k triangles): the tree keeps its topology, which stays efficient for the small moves
+        between optimisation steps; the answers are exact whatever the move. ``self`` gives
+        its BVHs away: querying it afterwards raises RuntimeError."""
+        import copy
+
+        if vertices.ndim == 2:
+            vertices = vertices[None]
+        if vertices.shape != self.vertices.shape:
+            raise ValueError(f"moved() needs vertices of shape {tuple(self.vertices.shape)}, got {tuple(vertices.shape)}")
+        if not torch.isfinite(vertices.detach()).all():
+            raise ValueError("vertices contain NaN or infinite values")
+        new = copy.copy(self)
+        v_np = vertices.detach().float().cpu().numpy()
+        for b, mesh in enumerate(self._meshes):
+            mesh.points.assign(np.ascontiguousarray(v_np[b]))
+            mesh.refit()
+        new.vertices, new._v_np, new._uncertain, new.query_count = vertices, v_np, {}, 0
+        edges = v_np[0][self._f_np[:, [0, 1, 2]]] - v_np[0][self._f_np[:, [1, 2, 0]]]
+        new._near = 2.0 * float(np.linalg.norm(edges, axis=-1).mean())
+        self._meshes = _MovedAway()
+        return new
+
     @classmethod
     def from_body(cls, output, **kwargs) -> "MeshField":
         """Field of a ``BodyOutput`` batch, with its semantics and part labels."""
@@ -263,3 +289,13 @@ def _morton_order(points: torch.Tensor, bits: int = 10) -> torch.Tensor:
         for axis in range(3):
             code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
     return torch.argsort(code)
+
+
+class _MovedAway:
+    """Stands in for the BVHs of a MeshField whose BVHs went to :meth:`MeshField.moved`."""
+
+    def __getitem__(self, b):
+        raise RuntimeError("this MeshField's BVHs were moved to the field moved() returned; query that one")
+
+    def __iter__(self):
+        return self.__getitem__(0)

@@ -419,7 +419,11 @@ def full_term(ctx: Context) -> torch.Tensor:
 
             field = NeuralField(ctx.params[b], hyp.model, network=d["network"])
         else:
-            field = MeshField(v, faces)
+            # Refit the BVH of this hypothesis's field from the last step rather than build anew.
+            cache = d.setdefault("mesh_fields", {})
+            prev = cache.get((id(hyp), b))
+            field = prev.moved(v) if prev is not None and prev.vertices.shape[1] == v.shape[0] else MeshField(v, faces)
+            cache[(id(hyp), b)] = field
         idx = torch.randint(pts.shape[0], (cfg.samples,), generator=g)
         sp, sn = pts[idx], None if nrm is None else nrm[idx]
         w_out = cfg.clothing_weight if cfg.clothing else 1.0
