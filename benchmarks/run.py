@@ -281,7 +281,12 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
     from humanfield.metrics import point_to_surface
     from humanfield.observe import points_observation, scan_observation
 
-    model = load_body_model()
+    # "offspace" / "offspace-local": naked scans of bodies with random local modifiers
+    # (outside the phenotypes' space, as a real person or another body model is), fitted with
+    # the phenotypes alone / with the local modifiers too (--shape-space local).
+    space = {"offspace": "phenotypes", "offspace-local": "local"}.get(kind)
+    model = load_body_model("anny-local" if space == "local" else "anny")
+    truth_model = load_body_model("anny-local") if space else model
     pose_prior = None
     if prior == "learned":
         from humanfield.models.pose_prior import load_pose_prior
@@ -298,11 +303,11 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
     rows = []
     for seed, pose_kind in jobs:
         scan_kind = {"dressed": "dressed", "limb": "limb"}.get(kind, "naked")
-        scan = make_scan(model, seed, scan_kind, poses=pose_kind)
+        scan = make_scan(truth_model, seed, scan_kind, poses=pose_kind, local_spread=0.15 if space else 0.0)
         t = time.perf_counter()
         row = {"seed": seed, "poses": pose_kind}
         data_pts = None
-        if kind == "naked":
+        if kind == "naked" or space:
             obs = scan_observation(scan.mesh)
             fit = fit_body(model, obs, FitConfig(), pose_prior=pose_prior)
         elif kind in ("partial", "partial-est"):

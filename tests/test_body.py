@@ -174,7 +174,7 @@ def test_landmarks_only_forward_matches_the_full_forward(body_model):
     fast = body_model.landmarks(params)
     # The model's own BlazePose-33: COCO rows pruned to 99.9 % of their mass.
     assert fast.shape == full.keypoints["blazepose33"].shape
-    assert float((fast - full.keypoints["blazepose33"]).norm(dim=-1).max()) < 1e-3
+    assert float((fast - full.keypoints["blazepose33"]).detach().norm(dim=-1).max()) < 1e-3
     # A sparse vertex regressor: exactly the full forward's combination of the same vertices.
     g = torch.Generator().manual_seed(0)
     idx = torch.randint(full.vertices.shape[1], (5, 4), generator=g)
@@ -185,3 +185,57 @@ def test_landmarks_only_forward_matches_the_full_forward(body_model):
     (gs,) = torch.autograd.grad(body_model.landmarks(params, reg).sum(), params.shape)
     (gf,) = torch.autograd.grad(reg(body_model(params)).sum(), params.shape)
     assert torch.allclose(gs, gf, atol=1e-4, rtol=1e-3)
+
+
+def test_local_shape_dimensions_match_annys_own_model():
+    import anny
+
+    from humanfield.body import load_body_model
+    from humanfield.body.model import LOCAL_SHAPE
+
+    m = load_body_model("anny-local")
+    base = load_body_model("anny")
+    assert m.name == "anny-local" and m.shape_names[:6] == base.shape_names
+    assert sorted(m.shape_names[6:]) == sorted(LOCAL_SHAPE)
+    g = torch.Generator().manual_seed(3)
+    params = m.neutral_params(2, dtype=torch.float64)
+    params.shape[:] = 0.2 + 0.6 * torch.rand(params.shape.shape, generator=g, dtype=torch.float64)
+    ours = m(params).vertices
+    # anny itself, arguments by name (local changes in [-1, 1]), rest pose at the origin.
+    ref_model = anny.Anny(local_changes=list(LOCAL_SHAPE)).to(dtype=torch.float64)
+    pheno = {n: params.shape[:, i] for i, n in enumerate(m.shape_names[:6])}
+    local = {n: 2 * params.shape[:, 6 + i] - 1 for i, n in enumerate(m.shape_names[6:])}
+    ref = ref_model(phenotype_kwargs=pheno, local_changes_kwargs=local)["vertices"][:, m._keep]
+    assert torch.allclose(ours, ref, atol=1e-9)
+    # The local dimensions move the body, and 0.5 is the unmodified one.
+    flat = m.neutral_params(2, dtype=torch.float64)
+    flat.shape[:, :6] = params.shape[:, :6]
+    plain = BodyParams(flat.global_orient, flat.body_pose, flat.transl, params.shape[:, :6], model="anny")
+    assert torch.allclose(m(flat).vertices, base(plain).vertices, atol=1e-9)
+    assert float((ours - m(flat).vertices).norm(dim=-1).max()) > 0.01
+
+
+def test_local_shape_explains_a_body_the_phenotypes_cannot():
+    # A body with random local modifiers, its pose known: a shape-only fit of its vertices
+    # through the phenotypes alone stays centimetres off, with the local dimensions it closes in.
+    from humanfield.body import load_body_model
+
+    local, plain = load_body_model("anny-local"), load_body_model("anny")
+    g = torch.Generator().manual_seed(4)
+    truth = local.neutral_params(1)
+    truth.shape[0, 6:] = (0.5 + 0.15 * torch.randn(len(local.local_names), generator=g)).clamp(0.1, 0.9)
+    target = local(truth).vertices.detach()
+
+    def fit(model):
+        logit = torch.zeros(1, model.num_shape, requires_grad=True)
+        opt = torch.optim.Adam([logit], lr=0.05)
+        for _ in range(150):
+            p = BodyParams(truth.global_orient, truth.body_pose, truth.transl, torch.sigmoid(logit), model=model.name)
+            err = (model(p).vertices - target).norm(dim=-1).mean()
+            opt.zero_grad()
+            err.backward()
+            opt.step()
+        return float(err)
+
+    e_plain, e_local = fit(plain), fit(local)
+    assert e_plain > 0.004 and e_local < 0.5 * e_plain

@@ -207,3 +207,23 @@ def test_cli_fit_bad_input(tmp_path, capsys):
     assert main(["repose", str(tmp_path), "--out", str(tmp_path / "d.ply")]) == 2
     err = capsys.readouterr().err
     assert err.count("error:") == 4 and not any((tmp_path / n).exists() for n in ("b", "c", "d.ply"))
+
+
+def test_cli_fit_scan_in_the_local_shape_space_then_reshape(tmp_path, scan):
+    from humanfield.body import BodyParams
+    from humanfield.body.model import LOCAL_SHAPE
+    from humanfield.cli.main import main
+    from humanfield.io import load_mesh, save_mesh
+
+    save_mesh(scan.mesh, tmp_path / "scan.ply")
+    out = tmp_path / "fit"
+    args = ["fit-scan", str(tmp_path / "scan.ply"), "--out", str(out), "--effort", "0.2", "--retries", "0", "--no-residual", "--shape-space", "local"]
+    assert main(args) == 0
+    params = BodyParams.load_json(out / "params.json")
+    assert params.model == "anny-local" and params.shape.shape[1] == 6 + len(LOCAL_SHAPE)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["body_vs_data"]["p2s_m"] < 0.02
+    # A local modifier by name reshapes the fitted person (repose reloads the model named).
+    arm = '{"measure-upperarm-length-incr": 0.9}'
+    assert main(["repose", str(out), "--shape", arm, "--out", str(tmp_path / "long_arms.ply"), "--resolution", "64"]) == 0
+    assert load_mesh(tmp_path / "long_arms.ply").num_vertices > 1000

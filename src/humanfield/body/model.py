@@ -113,7 +113,10 @@ class AnnyBody(BodyModel):
 
     name = "anny"
 
-    def __init__(self, device: str | torch.device = "cpu") -> None:
+    def __init__(self, device: str | torch.device = "cpu", local_changes: tuple[str, ...] = ()) -> None:
+        """``local_changes``: MakeHuman local modifiers (anny's ``local_changes``, e.g.
+        ``LOCAL_SHAPE``) added as shape dimensions after the six phenotypes; the model is then
+        named "anny-local"."""
         import warp
 
         warp.config.quiet = True  # anny initialises warp; keep its banner off the console
@@ -124,13 +127,19 @@ class AnnyBody(BodyModel):
 
         anny.paths.set_anny_cache_path(anny_cache_dir())
         self.device = torch.device(device)
-        base = anny.Anny().to(device=self.device, dtype=torch.float64)
+        base = anny.Anny(local_changes=list(local_changes) if local_changes else "none").to(device=self.device, dtype=torch.float64)
+        if local_changes:
+            self.name = "anny-local"
         self._models: dict[torch.dtype, torch.nn.Module] = {torch.float64: base}
         self._lock = threading.Lock()
         self.bone_labels: list[str] = list(base.bone_labels)
         self.bone_parents: list[int] = [int(x) for x in base.bone_parents]  # into bone_labels; -1 for the root
         self.joint_names = self.bone_labels[1:]
-        self.shape_names = list(base.phenotype_labels)
+        self.phenotype_names = list(base.phenotype_labels)
+        # Local modifiers in anny's own order; in BodyParams each is u in [0, 1] with 0.5 the
+        # unmodified body: anny's value 2u - 1 in [-1, 1] (the range MakeHuman's sliders have).
+        self.local_names = list(getattr(base, "local_change_labels", None) or [])
+        self.shape_names = self.phenotype_names + self.local_names
         self.part_names = list(PART_NAMES)
 
         full_faces = base.faces.cpu().numpy().astype(np.int64)
@@ -148,7 +157,7 @@ class AnnyBody(BodyModel):
 
         # Mean rest body: semantics, parts, keypoint vertex picks.
         with torch.no_grad():
-            rest = base(phenotype_kwargs=torch.full((1, len(self.shape_names)), 0.5, dtype=torch.float64))
+            rest = base(**self._shape_kwargs(torch.full((1, len(self.shape_names)), 0.5, dtype=torch.float64)))
         rest_v_full = rest["vertices"][0]
         rest_v = rest_v_full[self._keep]
         lo, hi = rest_v.min(0).values, rest_v.max(0).values
@@ -217,6 +226,14 @@ class AnnyBody(BodyModel):
                 self._models[dtype] = copy.deepcopy(self._models[torch.float64]).to(dtype=dtype)
                 self._coco_weights[dtype] = self._coco_weights[torch.float64].to(dtype)
             return self._models[dtype]
+
+    def _shape_kwargs(self, shape: torch.Tensor) -> dict[str, torch.Tensor]:
+        """BodyParams.shape (B, S) -> anny's phenotype and local-change arguments."""
+        k = len(self.phenotype_names)
+        out = {"phenotype_kwargs": shape[:, :k]}
+        if self.local_names:
+            out["local_changes_kwargs"] = 2.0 * shape[:, k:] - 1.0
+        return out
 
     # ---------------------------------------------------------------- landmarks only
     def _sliced(self, full_idx: torch.Tensor, dtype: torch.dtype) -> torch.nn.Module:
@@ -289,7 +306,7 @@ class AnnyBody(BodyModel):
         model = self._sliced(support, dtype)
         root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
         local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
-        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), phenotype_kwargs=params.shape)
+        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), **self._shape_kwargs(params.shape))
         v = out["vertices"]  # (B, N, 3)
         if regressor is not None:
             w = regressor.weights.to(v)
@@ -312,7 +329,7 @@ class AnnyBody(BodyModel):
         root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)  # (B,4,4)
         local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))  # (B,J,4,4)
         pose = torch.cat([root[:, None], local], dim=1)
-        out = model(pose_parameters=pose, phenotype_kwargs=params.shape)
+        out = model(pose_parameters=pose, **self._shape_kwargs(params.shape))
         v_full = out["vertices"]
         joints = out["bone_poses"][..., :3, 3]
         coco = torch.einsum("kv,bvd->bkd", self._coco_weights[dtype], v_full)
@@ -345,4 +362,22 @@ def load_body_model(name: str = "anny", device: str = "cpu") -> BodyModel:
     """The process-wide instance of a body model (built or loaded from cache once)."""
     if name == "anny":
         return AnnyBody(device=device)
-    raise ValueError(f"unknown body model {name!r} (available: 'anny')")
+    if name == "anny-local":
+        return AnnyBody(device=device, local_changes=LOCAL_SHAPE)
+    raise ValueError(f"unknown body model {name!r} (available: 'anny', 'anny-local')")
+
+
+# Local modifiers a scan can show (lengths, girths, torso, hips, stomach, chest, head, hands
+# and feet scale): "anny-local"'s shape dimensions after the phenotypes. Faces, ears and the
+# like are left out: a body scan rarely resolves them and they would only fit noise.
+LOCAL_SHAPE = (
+    "measure-upperarm-length-incr", "measure-lowerarm-length-incr", "measure-upperarm-circ-incr", "measure-wrist-circ-incr",
+    "measure-upperleg-height-incr", "measure-lowerleg-height-incr", "measure-thigh-circ-incr", "measure-calf-circ-incr",
+    "measure-knee-circ-incr", "measure-ankle-circ-incr", "measure-neck-circ-incr", "measure-neck-height-incr",
+    "measure-shoulder-dist-incr", "measure-bust-circ-incr", "measure-underbust-circ-incr", "measure-waist-circ-incr",
+    "measure-hips-circ-incr", "measure-napetowaist-dist-incr", "measure-waisttohip-dist-incr", "measure-frontchest-dist-incr",
+    "torso-scale-depth-incr", "torso-scale-horiz-incr", "torso-vshape-incr", "hip-scale-horiz-incr", "hip-scale-depth-incr",
+    "stomach-pregnant-incr", "buttocks-volume-incr", "breast-volume-vert-up", "torso-muscle-pectoral-incr",
+    "head-scale-vert-incr", "head-scale-horiz-incr", "head-scale-depth-incr",
+    "l-foot-scale-incr", "r-foot-scale-incr", "l-hand-scale-incr", "r-hand-scale-incr",
+)  # fmt: skip

@@ -346,7 +346,7 @@ def cmd_fit(args: argparse.Namespace) -> None:
     obs = load_observation(args.input, as_points=points_mode)
     if not points_mode and obs.mesh is None:
         raise UserError(f"{args.input}: has no triangles; use `humanfield fit-points` for point clouds")
-    model = load_body_model()
+    model = load_body_model("anny-local" if args.shape_space == "local" else "anny")
     partial = points_mode and not args.complete
     viewpoint = _sensor(args, obs, partial)
     config = FitConfig(
@@ -796,6 +796,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
         p.add_argument("--retries", type=int, default=2, help="further frame hypotheses to try when the fit stays far from the data")
         p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
+        p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "local"],
+                       help="phenotypes: Anny's 6; local: also 36 MakeHuman local modifiers (limb lengths and girths, torso, hips, ...)")
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")

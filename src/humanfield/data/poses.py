@@ -160,7 +160,9 @@ def population_shapes(model, count: int, seed: int = 0, min_age: float = 5.0, ma
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         _, pheno = dist.sample(count)
-    return torch.stack([pheno[n].clamp(0, 1) for n in model.shape_names], dim=1).float()
+    # Local modifiers (an "anny-local" model) stay at 0.5, the unmodified body.
+    return torch.stack([pheno[n].clamp(0, 1) if n in pheno else torch.full((count,), 0.5, dtype=torch.float64)
+                        for n in model.shape_names], dim=1).float()  # fmt: skip
 
 
 @functools.lru_cache(maxsize=2)
@@ -211,7 +213,7 @@ def mocap_poses(
     flip = torch.rand(count, generator=g) < mirror_prob
     yaw = (2 * torch.rand(count, generator=g) - 1) * yaw_range
     noise = torch.randn(count, len(ps.driven), 3, generator=g) * perturb
-    p = BodyParams(ps.global_orient[pick], ps.body_pose[pick].clone(), torch.zeros(count, 3), torch.full((count, model.num_shape), 0.5))
+    p = BodyParams(ps.global_orient[pick], ps.body_pose[pick].clone(), torch.zeros(count, 3), torch.full((count, model.num_shape), 0.5), model.name)
     p = mirror(p, ps.joint_names, flip)
     pose = p.body_pose
     if perturb > 0:
@@ -288,7 +290,7 @@ def build_pose_starts(model, count: int = 12, split: str = "train", stride: int 
     idx = np.arange(0, len(ps), stride)
     sub = ps.select(idx)
     n = len(sub)
-    p = BodyParams(torch.zeros(n, 3), sub.body_pose.float(), torch.zeros(n, 3), torch.full((n, model.num_shape), 0.5))
+    p = BodyParams(torch.zeros(n, 3), sub.body_pose.float(), torch.zeros(n, 3), torch.full((n, model.num_shape), 0.5), model.name)
     flip = torch.ones(n, dtype=torch.bool)
     both = mirror(p, ps.joint_names, flip)
     pose = torch.cat([p.body_pose, both.body_pose])
@@ -298,7 +300,7 @@ def build_pose_starts(model, count: int = 12, split: str = "train", stride: int 
         for s in range(0, pose.shape[0], 256):
             q = pose[s : s + 256]
             b = q.shape[0]
-            out = model(BodyParams(torch.zeros(b, 3), q, torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5)))
+            out = model(BodyParams(torch.zeros(b, 3), q, torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5), model.name))
             j = out.joints
             feats.append((j - j[:, :1]).reshape(b, -1))
         rest = model(model.neutral_params(1)).joints
@@ -346,7 +348,7 @@ def _held_out_joints(model_name: str, splits: tuple[str, ...]):
     with torch.no_grad():
         for s in range(0, len(ps), 256):
             b = min(256, len(ps) - s)
-            p = BodyParams(ps.global_orient[s : s + b].float(), ps.body_pose[s : s + b].float(), torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5))
+            p = BodyParams(ps.global_orient[s : s + b].float(), ps.body_pose[s : s + b].float(), torch.zeros(b, 3), torch.full((b, model.num_shape), 0.5), model.name)
             out.append(model(p).joints)
     return ps, torch.cat(out)
 

@@ -93,6 +93,7 @@ def make_scan(
     pose_scale: float = 0.6,
     poses: str = "uniform",
     split: str = "test",
+    local_spread: float = 0.0,
 ) -> SyntheticScan:
     """A synthetic scan of a random body (seeded; same seed, same scan).
 
@@ -109,6 +110,9 @@ def make_scan(
             set's ``split``, by default the held-out test subjects, and a person from Anny's
             population model), or "hard:KIND" (a held-out frame in a hard pose, KIND one of
             ``humanfield.data.poses.HARD_POSES``: arms_up, knee_raised, crouch, sitting, lying).
+        local_spread: with a model that has local modifiers ("anny-local"), draw each from
+            0.5 + local_spread N(0, 1), clamped to [0.1, 0.9] (a body outside the phenotypes'
+            space: the case of a scan of a real person, or of another body model).
     """
     from humanfield.body.sampler import SamplerConfig
     from humanfield.extract import extract_mesh
@@ -127,6 +131,13 @@ def make_scan(
 
         p = sample_people(model, 1, seed=seed, poses=poses, split=split, yaw_range=0.0)
         params = BodyParams(p.global_orient, p.body_pose, torch.zeros_like(p.transl), p.shape, p.model)
+    local = getattr(model, "local_names", [])
+    if local_spread > 0 and local:
+        k = len(model.shape_names) - len(local)
+        shape = params.shape.clone()
+        draw = 0.5 + local_spread * torch.randn(shape.shape[0], len(local), generator=torch.Generator().manual_seed(int(seed) + 104729))
+        shape[:, k:] = draw.clamp(0.1, 0.9).to(shape.dtype)
+        params = BodyParams(params.global_orient, params.body_pose, params.transl, shape, params.model)
     with torch.no_grad():
         out = model(params)
     body = MeshField.from_body(out)

@@ -75,7 +75,7 @@ class FitConfig:
             its body differs by more than 3 cm on average (another basin).
         fail_distance, fail_fraction: the fit is reported not converged when more than
             ``fail_fraction`` of the data lie farther than ``fail_distance`` metres from the body
-            (times 2 with ``clothing``).
+            (times 4 with ``clothing``).
         clothing: the data may be dressed: the body may lie inside it but not outside, so
             data-to-body distances outside the body and body-to-data distances inside the
             data count only ``clothing_weight``.
@@ -213,7 +213,7 @@ def _template_bodies(model, poses: torch.Tensor, template: _Template) -> tuple[t
     shape = template.shapes.float()[:, None].expand(t, p, -1).reshape(t * p, -1)
     pose = poses[None].expand(t, p, -1, -1).reshape(t * p, model.num_joints, 3)
     with torch.no_grad():
-        v = model(BodyParams(torch.zeros(t * p, 3), pose, torch.zeros(t * p, 3), shape)).vertices.double()
+        v = model(BodyParams(torch.zeros(t * p, 3), pose, torch.zeros(t * p, 3), shape, model.name)).vertices.double()
     v = v.reshape(t, p, -1, 3)
     return v, v[..., 2].amax(-1) - v[..., 2].amin(-1)
 
@@ -483,7 +483,7 @@ def limb_variants(hyp: Hypotheses, model, library: tuple[torch.Tensor, list[str]
     with torch.no_grad():
         p0 = hyp.params()
         full = p0.body_pose[0].float()
-        mir = mirror_params(BodyParams(torch.zeros(lib.shape[0], 3), lib, torch.zeros(lib.shape[0], 3), p0.shape.expand(lib.shape[0], -1)), names).body_pose.float()
+        mir = mirror_params(BodyParams(torch.zeros(lib.shape[0], 3), lib, torch.zeros(lib.shape[0], 3), p0.shape.expand(lib.shape[0], -1), p0.model), names).body_pose.float()
         cur_mir = mirror_params(p0, names).body_pose[0].float()
     poses, labels = [], []
     for limb, bones in LIMBS.items():
@@ -525,7 +525,7 @@ def _far_fraction(model, hyp: Hypotheses, pts: torch.Tensor, config: FitConfig, 
         v = model(hyp.params()).vertices[0]
     sub = pts[torch.linspace(0, pts.shape[0] - 1, min(n, pts.shape[0])).long()]
     d, _ = cKDTree(v.numpy()).query(sub.numpy(), workers=-1)
-    return float((d > config.fail_distance * (2.0 if config.clothing else 1.0)).mean())
+    return float((d > _fail_limit(config)).mean())
 
 
 SCAN_TERMS = {"chamfer": chamfer_term, "full": full_term, "pose_prior": pose_prior_term, "shape_prior": shape_prior_term}
@@ -691,7 +691,7 @@ def fit_body(
         vertices = model(params).vertices[0]
     seconds["full"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t_start
-    limit = config.fail_distance * (2.0 if config.clothing else 1.0)
+    limit = _fail_limit(config)
     far = float((dd > limit).double().mean())
     converged = far <= config.fail_fraction
     report.update({
@@ -702,6 +702,14 @@ def fit_body(
         report["failure"] = (f"{100 * far:.1f}% of the data lie more than {100 * limit:.0f} cm from the fitted body "
                              f"(allowed {100 * config.fail_fraction:.0f}%): a limb or pose was probably missed")  # fmt: skip
     return FitResult(params, frames[fi], vertices, model.faces, report)
+
+
+def _fail_limit(config: FitConfig) -> float:
+    """Metres beyond which data counts as unexplained by the body: ``fail_distance``, times 4
+    for dressed data (a dress or a coat hangs 10 cm and more off the legs; at 2x every dress
+    of the benchmark was reported failed and got no dressed surface, with the body itself
+    7-10 mm from the truth)."""
+    return config.fail_distance * (4.0 if config.clothing else 1.0)
 
 
 def _angle(R1: torch.Tensor, R2: torch.Tensor) -> float:
