@@ -235,7 +235,7 @@ def test_local_shape_explains_a_body_the_phenotypes_cannot():
             opt.zero_grad()
             err.backward()
             opt.step()
-        return float(err)
+        return float(err.detach())
 
     e_plain, e_local = fit(plain), fit(local)
     assert e_plain > 0.004 and e_local < 0.5 * e_plain
