@@ -234,12 +234,10 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 def _failure_picture(path: pathlib.Path, truth_v, fit_v, faces, data_pts=None, size: int = 256) -> None:
     """Front and side views of the truth (grey), the data (dots, single views) and the fit
     (blue), for looking at a gross failure."""
-    import numpy as np
-
     from humanfield.fields import MeshField
     from humanfield.io import save_image
     from humanfield.render import render
-    from humanfield.render.images import shaded_picture, strip
+    from humanfield.render.images import points_picture, shaded_picture, strip
     from humanfield.render.views import view_cameras
 
     truth = MeshField(truth_v.float(), faces)
@@ -249,12 +247,7 @@ def _failure_picture(path: pathlib.Path, truth_v, fit_v, faces, data_pts=None, s
         cam = view_cameras(truth, yaw, width=size, margin=0.2)
         panels.append(shaded_picture(render(truth, cam, with_semantics=False), colour=(199, 180, 160)))
         if data_pts is not None:
-            img = np.full((size, size, 3), 255, np.uint8)
-            uv, z = cam.project(data_pts[None].float())
-            px = uv[0].round().long()
-            ok = (z[0] > 0) & (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
-            img[px[ok, 1].numpy(), px[ok, 0].numpy()] = (150, 90, 60)
-            panels.append(img)
+            panels.append(points_picture(cam, data_pts))
         panels.append(shaded_picture(render(fit, cam, with_semantics=False)))
     path.parent.mkdir(parents=True, exist_ok=True)
     save_image(strip(panels, gap=6), path)

@@ -292,3 +292,17 @@ def test_render_cli_bad_input(tmp_path):
     r = _cli("render", "--mesh", "m.obj", "--kind", "depth", "--out", "x.png", "--size", "32", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "x.png").exists()
+
+
+def test_points_picture_puts_each_point_at_its_projection():
+    from humanfield.geometry.camera import Camera
+    from humanfield.render.images import points_picture
+
+    cam = Camera.photo(40, 30, 50.0)  # at the origin looking along +Y, principal point (20, 15)
+    pts = torch.tensor([[0.0, 2.0, 0.0], [0.4, 2.0, 0.0], [0.0, -2.0, 0.0], [50.0, 1.0, 0.0]])
+    img = points_picture(cam, pts, colour=(1, 2, 3))
+    assert img.shape == (30, 40, 3)
+    uv, _ = cam.project(pts[:2][None])
+    for u, v in uv[0].round().long().tolist():
+        assert img[v, u].tolist() == [1, 2, 3]
+    assert (img == [1, 2, 3]).all(-1).sum() == 2  # behind the camera and outside: not drawn

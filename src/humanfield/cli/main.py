@@ -286,11 +286,9 @@ def _output_dir(path: str):
 def _preview(fit, data_field, points=None, size: int = 384):
     """Front views side by side: the data (scan, or the cloud's points as dots), the fitted
     body, and the dressed surface when there is one."""
-    import numpy as np
-
     from humanfield.fields import MeshField
     from humanfield.render import render
-    from humanfield.render.images import shaded_picture, strip
+    from humanfield.render.images import points_picture, shaded_picture, strip
     from humanfield.render.views import view_cameras
 
     body = MeshField(fit.fit.vertices, fit.fit.faces)
@@ -299,12 +297,7 @@ def _preview(fit, data_field, points=None, size: int = 384):
     if data_field is not None:
         panels.append(shaded_picture(render(data_field, cam, with_semantics=False), colour=(199, 180, 160)))
     if points is not None:
-        img = np.full((size, size, 3), 255, np.uint8)
-        uv, z = cam.project(points[None].float())
-        px = uv[0].round().long()
-        ok = (z[0] > 0) & (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
-        img[px[ok, 1].numpy(), px[ok, 0].numpy()] = (150, 90, 60)
-        panels.append(img)
+        panels.append(points_picture(cam, points))
     panels.append(shaded_picture(render(body, cam, with_semantics=False)))
     if fit.dressed is not None:
         dressed = MeshField(fit.dressed.vertices.float(), fit.dressed.faces)

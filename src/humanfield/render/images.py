@@ -72,6 +72,20 @@ def shaded_picture(
     return _compose(shade * np.asarray(colour, dtype=np.float64), res.hit[view].numpy(), background)
 
 
+def points_picture(camera, points: torch.Tensor, colour: Colour = (150, 90, 60), background: Colour = WHITE) -> np.ndarray:
+    """(H, W, 3) picture of points (N, 3) as one-pixel dots seen by ``camera`` (a point
+    cloud beside shaded surfaces, in the same view). Points behind the camera or outside the
+    picture are left out."""
+    w, h = int(camera.width), int(camera.height)
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = background
+    uv, z = camera.project(points[None].float())
+    px = uv[0].round().long()
+    ok = (z[0] > 0) & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    img[px[ok, 1].numpy(), px[ok, 0].numpy()] = colour
+    return img
+
+
 def normal_picture(res: RenderResult, view: int = 0, background: Colour | None = WHITE) -> np.ndarray:
     """Normal map of the field's gradient: camera-space normal (x right, y up, z towards the
     viewer) as RGB = 255 (n + 1) / 2."""
