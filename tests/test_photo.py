@@ -393,3 +393,25 @@ def test_cli_reconstruct_bad_input(tmp_path):
     assert main(["reconstruct", str(tmp_path / "missing.png"), "--out", str(out)]) == 2
     assert main(["reconstruct", str(RYOTA), "--out", str(out), "--height", "7"]) == 2
     assert not out.exists()
+
+
+def test_hands_found_and_fitted_on_a_real_photo(body_model, ryota_rec):
+    """Both hands of the example photo are found near the wrists, their landmarks lie on the
+    person (the hand-made mask), and the fitted fingers reproduce them."""
+    from scipy.ndimage import binary_dilation
+
+    from humanfield.body.hands import hand_rig, relaxed_angles
+
+    hands = ryota_rec.observation.hands
+    assert set(hands) == {"left", "right"}
+    mask = binary_dilation(_hand_mask(), iterations=3)
+    for s, h in hands.items():
+        uv = np.rint(h.keypoints).astype(int)
+        inside = mask[uv[:, 1].clip(0, 511), uv[:, 0].clip(0, 511)]
+        assert inside.mean() >= 0.9, (s, inside.mean())
+        rep = ryota_rec.report["fit"]["hands"][s]
+        assert rep["fitted"] and rep["error_over_hand_size"] < 0.2, rep
+        rig = hand_rig(body_model, s)
+        a = rig.angles(ryota_rec.fit.params.body_pose[:, list(rig.joints)])[0]
+        assert float((a - relaxed_angles()).abs().max()) > 0.05  # moved from the prior's pose
+    assert ryota_rec.report["person"]["hands"]["left"]["score"] > 0.5

@@ -170,6 +170,7 @@ class AnnyBody(BodyModel):
         idx = base.vertex_bone_indices[self._keep]
         dominant = idx.gather(1, w.argmax(dim=1, keepdim=True))[:, 0]
         self._part = bone_part[dominant.long()]
+        self.dominant_bone = dominant.long()  # (V,) index into bone_labels of each vertex's main bone
 
         self._blaze = self._blazepose_definition(rest_v, (self._coco_weights[torch.float64] @ rest_v_full).float())
 
@@ -318,6 +319,24 @@ class AnnyBody(BodyModel):
             rows = torch.tensor([r for r, _ in bones])
             lm = lm.index_copy(1, rows.to(lm.device), joints[:, [i for _, i in bones]])
         return lm
+
+    def hand_points(self, params: BodyParams, sides: tuple[str, ...] = ("left", "right")) -> torch.Tensor:
+        """(B, 21 * len(sides), 3) mediapipe hand landmarks (:mod:`humanfield.body.hands`) of
+        ``sides``, skinning only the ten fingertip vertices. Equal to
+        ``hand_keypoints(model, model(params))``; differentiable like :meth:`forward`."""
+        from humanfield.body.hands import hand_rig
+
+        self.check_params(params)
+        params = params.to(device=self.device)
+        rigs = [hand_rig(self, s) for s in sides]
+        tips = sorted({v for r in rigs for v in r.tip_vertices})
+        row = {v: k for k, v in enumerate(tips)}
+        model = self._sliced(self._keep[torch.tensor(tips)], params.dtype)
+        root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
+        local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
+        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), **self._shape_kwargs(params.shape))
+        joints = out["bone_poses"][..., :3, 3]
+        return torch.cat([r.points(joints, out["vertices"], row) for r in rigs], dim=1)
 
     # ---------------------------------------------------------------- forward
     def forward(self, params: BodyParams) -> BodyOutput:

@@ -32,6 +32,7 @@ import torch
 from humanfield.body import BodyParams
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
+from humanfield.fit.hands import HandFitConfig, fit_hands
 from humanfield.fit.objectives import robust
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.camera import Camera
@@ -110,6 +111,9 @@ class PhotoFitConfig:
         retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
             the person's size after the refine stage, refine the next-best start too (up to
             ``retries`` more) and keep the lower loss.
+        hands: how the fingers are fitted to the hands in ``obs.hands``
+            (:func:`~humanfield.fit.hands.fit_hands`; hands not seen are relaxed); None leaves
+            the fingers at rest.
         level, max_tilt: move a root tilt of up to ``max_tilt`` degrees into the camera
             (:func:`level_camera`), so a photo taken from above gives an upright body.
     """
@@ -142,6 +146,7 @@ class PhotoFitConfig:
     w_latent: float = 0.005
     w_delta: float | None = None
     seed: int = 0
+    hands: HandFitConfig | None = dataclasses.field(default_factory=HandFitConfig)
     level: bool = True
     max_tilt: float = 35.0
 
@@ -427,6 +432,11 @@ def fit_photo(
     seconds["silhouette"] = time.perf_counter() - ta
 
     params = batch.params().detach()
+    hand_report = None
+    if config.hands is not None and hasattr(model, "bone_labels"):
+        ta = time.perf_counter()
+        params, hand_report = fit_hands(model, params, camera, getattr(obs, "hands", {}) or {}, config.hands)
+        seconds["hands"] = time.perf_counter() - ta
     camera_fit = camera
     tilt = 0.0
     if config.level:
@@ -443,6 +453,7 @@ def fit_photo(
         "start_losses": start_losses,
         "starts_refined": [{"start": labels[i], "loss": round(l, 5), "worst_keypoint_over_size": round(r, 4)} for l, _, i, r in tried],
         "depth_init_m": round(depth, 3),
+        "hands": hand_report,
         "camera_tilt_deg": round(tilt, 2),
         "keypoint_error_px": {
             "mean_confident": round(float(r[ok].mean()), 2) if ok.any() else None,

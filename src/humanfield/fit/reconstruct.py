@@ -33,6 +33,8 @@ class ReconstructConfig:
         height: the person's height in metres, if known.
         bbox: (u0, v0, u1, v1) of the person to fit when the photo shows several.
         dressed: fit the dressed surface (residual layer) as well.
+        hands: look for the hands near the wrists and fit the fingers to them
+            (:mod:`humanfield.observe.hands`, :mod:`humanfield.fit.hands`).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
     """
@@ -42,6 +44,7 @@ class ReconstructConfig:
     height: float | None = None
     bbox: Sequence[float] | None = None
     dressed: bool = True
+    hands: bool = True
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
     fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
@@ -118,6 +121,12 @@ def reconstruct(
     t = time.perf_counter()
     obs = observe_photo(photo, detector, bbox=config.bbox)
     seconds["detect"] = time.perf_counter() - t
+    if config.hands:
+        from humanfield.observe.hands import observe_hands
+
+        t = time.perf_counter()
+        obs.hands = observe_hands(photo.rgb, obs)
+        seconds["detect_hands"] = time.perf_counter() - t
     camera, focal_source = photo_camera(photo, config.fov, config.focal)
     fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
     landmarks = landmarks or default_landmarks(model)

@@ -287,6 +287,8 @@ class Observation2D:
         people: boxes of every person found; chosen: the index of the one kept.
         image_size: (width, height).
         detector: the detector's name; seconds: detection time.
+        hands: the person's hands found so far ({"left"/"right": HandObservation}; filled by
+            :func:`humanfield.observe.hands.observe_hands`).
     """
 
     keypoints: np.ndarray
@@ -301,9 +303,11 @@ class Observation2D:
     detector: str
     seconds: float = 0.0
     chosen_by: str = "largest"
+    hands: dict = dataclasses.field(default_factory=dict)  # side -> observe.hands.HandObservation
 
     def report(self) -> dict:
         return {
+            "hands": {s: h.report() for s, h in self.hands.items()},
             "detector": self.detector,
             "people_found": len(self.people),
             "chosen": self.chosen,
