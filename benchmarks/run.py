@@ -432,6 +432,14 @@ def _coco_pck(rec, ann: dict, threshold: float = 0.1) -> tuple[int, int, list[fl
     return ok, n, errs
 
 
+def _hand_rows(rec) -> dict:
+    """Per side of a reconstruction: whether a hand was found and fitted, and the fitted
+    hand's landmark error (relative to its wrist) over the hand's size in pixels."""
+    h = rec.report["fit"].get("hands") or {}
+    return {s: ({"error_over_hand_size": h[s]["error_over_hand_size"], "size_px": round(rec.observation.hands[s].size_px, 1)} if h.get(s, {}).get("fitted") else None)
+            for s in ("left", "right")}  # fmt: skip
+
+
 def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
     """Photo reconstruction. ``real``: ryota.png against its hand-made mask (body and dressed
     IoU), every labelled person of photos_coco (PCK@0.1 of the box, keypoints labelled
@@ -463,6 +471,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
             "dressed_iou_vs_hand_mask": mask_iou(rec.dressed_hit, gt),
             "detector_mask_iou_vs_hand_mask": mask_iou(rec.observation.mask >= 0.5, gt),
             "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
+            "hands": _hand_rows(rec),
         }
         print(json.dumps({"ryota": ryota}), file=sys.stderr, flush=True)
         coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
@@ -489,6 +498,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
                 "max_err_over_box": max(errs) if errs else None, "seconds": time.perf_counter() - t,
                 "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
                 "body_iou_vs_detector": rec.report["mask_iou_vs_detector"]["body"],
+                "hands": _hand_rows(rec),
             }
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
@@ -503,10 +513,15 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
                 "body_iou_vs_detector": rec.report["mask_iou_vs_detector"]["body"],
                 "dressed_iou_vs_detector": rec.report["mask_iou_vs_detector"]["dressed"],
                 "people_found": rec.report["person"]["people_found"],
+                "hands": _hand_rows(rec),
             })
             print(json.dumps(others[-1]), file=sys.stderr, flush=True)
         secs = [ryota["seconds"]] + [r["seconds"] for r in rows if r.get("found")]
+        fitted = [h["error_over_hand_size"] for r in [ryota] + rows + others for h in (r.get("hands") or {}).values() if h]
         return {
+            "hands_fitted": len(fitted), "hands_of_people": 2 * (1 + found + len(others)),
+            "hand_error_over_size_mean": float(np.mean(fitted)) if fitted else None,
+            "hand_error_over_size_max": float(np.max(fitted)) if fitted else None,
             "case": "photo-real", "seconds": float(np.median(secs)), "ryota": ryota,
             "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
             "coco": rows, "other_photos": others,

@@ -12,7 +12,13 @@ optimised (Adam), the rest of the body held fixed, against
 * the 3D direction of the hand's 20 segments from the landmarker's metric "world" landmarks
   (camera-aligned axes): 1 - cos between the body's and the detector's segment, which settles
   what the image leaves open (is a finger curled towards or away from the camera);
+* the body detector's own hand points (BlazePose's index and pinky knuckles and thumb, relative
+  to its wrist), when given: the two detectors must agree on where the hand points, so that a
+  tiny or misread hand cannot turn the wrist over;
 * the hand prior (relaxed hand, flexion range) and a pull of the wrist correction towards 0.
+
+Hands smaller than ``min_size_px`` are not fitted (a landmarker reading of a few pixels says
+more about noise than about fingers).
 
 Hands that were not detected get the relaxed pose (:data:`~humanfield.body.hands.RELAXED_FLEXION`).
 """
@@ -42,6 +48,8 @@ class HandFitConfig:
         w_prior: weight of :func:`~humanfield.body.hands.hand_prior`.
         wrist: also correct the wrist's rotation; w_wrist weighs its squared norm (radians).
         min_score: hands the landmarker scored lower are treated as not seen.
+        min_size_px: hands smaller than this (pixels across) are treated as not seen.
+        w_anchor: weight of the agreement with the body detector's hand points.
     """
 
     iters: int = 60
@@ -53,6 +61,13 @@ class HandFitConfig:
     wrist: bool = True
     w_wrist: float = 0.05
     min_score: float = 0.5
+    min_size_px: float = 16.0
+    w_anchor: float = 0.3
+
+
+# The body detector's hand points (BlazePose) as hand landmarks: index and pinky knuckles (MCP),
+# the thumb's IP joint (humanfield.body.keypoints.BLAZEPOSE_SOURCES).
+ANCHORS = {"index": 5, "pinky": 17, "thumb": 3}
 
 
 def _hand_points(model, params: BodyParams, sides: tuple[str, ...]) -> torch.Tensor:
@@ -65,20 +80,31 @@ def _hand_points(model, params: BodyParams, sides: tuple[str, ...]) -> torch.Ten
     return pts.reshape(pts.shape[0], len(sides), 21, 3)
 
 
-def fit_hands(model, params: BodyParams, camera: Camera, hands: dict, config: HandFitConfig = HandFitConfig()) -> tuple[BodyParams, dict]:
+def fit_hands(
+    model, params: BodyParams, camera: Camera, hands: dict, config: HandFitConfig = HandFitConfig(), anchors: dict | None = None
+) -> tuple[BodyParams, dict]:
     """``params`` (batch 1) with the fingers of each hand in ``hands`` ({"left"/"right":
     :class:`~humanfield.observe.hands.HandObservation`}) fitted, the others relaxed.
+
+    ``anchors``: {"left"/"right": ((4, 2) pixels of the body detector's wrist, index, pinky and
+    thumb, (4,) confidences)}, see :func:`pose_anchors`.
 
     Returns the new parameters (detached) and a report: per side whether it was fitted, the
     mean and largest landmark error in pixels (relative to the wrist) and over the hand's size."""
     t0 = time.perf_counter()
     base = params.detach()
     pose = base.body_pose.clone()
-    sides = tuple(s for s in ("left", "right") if s in hands and hands[s].score >= config.min_score)
+    sides = tuple(
+        s for s in ("left", "right") if s in hands and hands[s].score >= config.min_score and hands[s].size_px >= config.min_size_px
+    )
     for s in ("left", "right"):
         if s not in sides:
             pose = set_fingers(pose, hand_rig(model, s), relaxed_angles(pose.dtype))
     report: dict = {s: {"fitted": s in sides} for s in ("left", "right")}
+    for s in ("left", "right"):
+        if s in hands and s not in sides:
+            report[s]["skipped"] = "too small" if hands[s].size_px < config.min_size_px else "low score"
+    anchors = anchors or {}
     if not sides:
         report["seconds"] = round(time.perf_counter() - t0, 3)
         return BodyParams(base.global_orient, pose, base.transl, base.shape, base.model), report
@@ -98,6 +124,14 @@ def fit_hands(model, params: BodyParams, camera: Camera, hands: dict, config: Ha
     angles = torch.stack([relaxed_angles(dtype)] * len(sides)).requires_grad_(True)
     wrist = torch.zeros(len(sides), 3, dtype=dtype, requires_grad=True)
     wrist_idx = torch.tensor([r.wrist for r in rigs])
+    aidx = torch.tensor(list(ANCHORS.values()))
+    a_uv = torch.zeros(len(sides), len(ANCHORS), 2, dtype=dtype)
+    a_w = torch.zeros(len(sides), len(ANCHORS), dtype=dtype)
+    for k, s in enumerate(sides):
+        if s in anchors:
+            uv_a, conf_a = (torch.as_tensor(x, dtype=dtype) for x in anchors[s])
+            a_uv[k] = uv_a[1:] - uv_a[:1]
+            a_w[k] = conf_a[1:] * conf_a[0]
 
     def posed(angles: torch.Tensor, wrist: torch.Tensor) -> BodyParams:
         p = pose
@@ -113,6 +147,10 @@ def fit_hands(model, params: BodyParams, camera: Camera, hands: dict, config: Ha
         uv = uv[0].reshape(len(sides), 21, 2)
         r = ((uv - uv[:, :1]) - (kp - kp[:, :1])).norm(dim=-1)[:, 1:]
         e2d = (robust(r, scale) / scale).mean(-1)  # (S,)
+        if config.w_anchor > 0 and bool((a_w > 0).any()):
+            ra = ((uv[:, aidx] - uv[:, :1]) - a_uv).norm(dim=-1)
+            sa = base_scale * 0.5
+            e2d = e2d + config.w_anchor * (a_w * robust(ra, sa) / sa).sum(-1) / a_w.sum(-1).clamp_min(1e-6)
         e3d = torch.zeros_like(e2d)
         if use_world:
             pc = cam.world_to_camera(pts.reshape(1, -1, 3))[0].reshape(len(sides), 21, 3)
@@ -149,6 +187,20 @@ def fit_hands(model, params: BodyParams, camera: Camera, hands: dict, config: Ha
         )
     report["seconds"] = round(time.perf_counter() - t0, 3)
     return BodyParams(out.global_orient.detach(), out.body_pose.detach(), out.transl.detach(), out.shape.detach(), out.model), report
+
+
+def pose_anchors(obs) -> dict:
+    """The body detector's wrist, index, pinky and thumb per side of an Observation2D, as
+    :func:`fit_hands` takes them."""
+    names = list(obs.names)
+    out = {}
+    for s in ("left", "right"):
+        try:
+            idx = [names.index(f"{s}_{k}") for k in ("wrist", "index", "pinky", "thumb")]
+        except ValueError:
+            return {}
+        out[s] = (obs.keypoints[idx], obs.confidence[idx])
+    return out
 
 
 def hands_in_view(model, params: BodyParams, camera: Camera) -> torch.Tensor:

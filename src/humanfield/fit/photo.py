@@ -32,7 +32,7 @@ import torch
 from humanfield.body import BodyParams
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
-from humanfield.fit.hands import HandFitConfig, fit_hands
+from humanfield.fit.hands import HandFitConfig, fit_hands, pose_anchors
 from humanfield.fit.objectives import robust
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.camera import Camera
@@ -435,7 +435,7 @@ def fit_photo(
     hand_report = None
     if config.hands is not None and hasattr(model, "bone_labels"):
         ta = time.perf_counter()
-        params, hand_report = fit_hands(model, params, camera, getattr(obs, "hands", {}) or {}, config.hands)
+        params, hand_report = fit_hands(model, params, camera, getattr(obs, "hands", {}) or {}, config.hands, pose_anchors(obs))
         seconds["hands"] = time.perf_counter() - ta
     camera_fit = camera
     tilt = 0.0
