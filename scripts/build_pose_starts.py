@@ -26,8 +26,8 @@ def main() -> int:
     arrays = build_pose_starts(load_body_model(), count=args.count)
     out = pathlib.Path(args.out)
     np.savez_compressed(out, **arrays)
-    for s, c, f, m in zip(arrays["subject"], arrays["clip"], arrays["frame"], arrays["mirrored"]):
-        print(f"  {c} frame {f}{' (mirrored)' if m else ''}")
+    for c, f, m, k in zip(arrays["clip"], arrays["frame"], arrays["mirrored"], arrays["kind"]):
+        print(f"  {k:12s} {c} frame {f}{' (mirrored)' if m else ''}")
     print(f"wrote {out}: {len(arrays['subject'])} starts in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -116,7 +116,8 @@ def test_pose_starts_rebuild_matches_the_shipped_file(body_model):
     from humanfield.data.poses import build_pose_starts, load_pose_starts
 
     shipped = load_pose_starts()
-    again = build_pose_starts(body_model, count=len(shipped["subject"]))
+    again = build_pose_starts(body_model, count=int((shipped["kind"] == "spread").sum()))
+    assert list(again["kind"]) == list(shipped["kind"])
     assert np.array_equal(again["clip"], shipped["clip"]) and np.array_equal(again["frame"], shipped["frame"])
     assert np.allclose(again["body_pose"], shipped["body_pose"], atol=1e-6)
     assert set(shipped["subject"]) <= {"01", "03", "07", "131", "135"}  # training subjects only

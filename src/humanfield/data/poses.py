@@ -279,13 +279,23 @@ def pose_starts_path() -> pathlib.Path:
     return pathlib.Path(__file__).resolve().parent / "assets" / "pose_starts.npz"
 
 
-def build_pose_starts(model, count: int = 12, split: str = "train", stride: int = 4, neighbours: int = 15) -> dict[str, np.ndarray]:
+def build_pose_starts(model, count: int = 12, split: str = "train", stride: int = 4, neighbours: int = 15, categories: bool = True) -> dict[str, np.ndarray]:
     """Starting poses for fitting that cover the pose set's extremes (arms raised, sitting,
     crouching, kicks...): farthest-point sampling of the ``split``'s frames (every ``stride``-th,
     and their mirror images) in the space of root-relative joint positions of the mean body,
     from the rest pose; each pick is then replaced by the medoid of its ``neighbours`` nearest
-    frames (so a single glitchy frame is never a start). Returns {"body_pose": (count, J, 3),
-    "subject", "clip", "frame": (count,)} (the rest pose is not among them)."""
+    frames (so a single glitchy frame is never a start).
+
+    With ``categories``, the medoid frame of each hard pose family follows (the same families
+    the hard-pose benchmark draws from held-out subjects, here from ``split``): both arms above
+    the head, the left knee raised and its mirror image (the right), a crouch, and a seated
+    pose (the frames' median upper body on hips flexed 1.45 rad and knees 1.6 rad: the pose set
+    has no one on a chair). A far-flung farthest-point pick is an extreme of one joint; these
+    are the typical members of the families a person is scanned in.
+
+    Returns {"body_pose": (N, J, 3), "subject", "clip", "frame", "mirrored", "kind": (N,)}
+    ("kind": "spread" for the farthest-point picks, else the family; the rest pose is not among
+    them)."""
     ps = load_pose_set(split)
     idx = np.arange(0, len(ps), stride)
     sub = ps.select(idx)
@@ -317,13 +327,59 @@ def build_pose_starts(model, count: int = 12, split: str = "train", stride: int 
         near = torch.topk((x - x[k]).norm(dim=1), neighbours, largest=False).indices
         dd = torch.cdist(x[near], x[near]).sum(1)
         chosen.append(int(near[dd.argmin()]))
+    kinds = ["spread"] * len(chosen)
+    poses = [pose[c] for c in chosen]
+    if categories:
+        names = ["root"] + list(model.joint_names)
+        jz = x.reshape(x.shape[0], -1, 3)[..., 2]
+        col = lambda nm: jz[:, names.index(nm)]  # noqa: E731
+        head = col("head")
+        height = head - jz.amin(1)
+        families = {
+            "arms_up": (col("wrist.L") > head + 0.1) & (col("wrist.R") > head + 0.1),
+            "knee_raised": col("lowerleg01.L") - col("upperleg01.L") > -0.15,
+            "crouch": height < 0.72 * height.median(),
+        }
+        g = torch.Generator().manual_seed(0)
+        for fam, sel in families.items():
+            members = torch.nonzero(sel)[:, 0]
+            if members.numel() == 0:
+                continue
+            if members.numel() > 400:
+                members = members[torch.randperm(members.numel(), generator=g)[:400]]
+            k = int(members[torch.cdist(x[members], x[members]).sum(1).argmin()])
+            chosen.append(k)
+            kinds.append(fam)
+            poses.append(pose[k])
+            if fam == "knee_raised":  # its mirror image: the right knee raised
+                k2 = (k + n) % (2 * n)
+                chosen.append(k2)
+                kinds.append(fam)
+                poses.append(pose[k2])
+        # Seated: the upper body of the median frame (the medoid of all), hips and knees bent.
+        from humanfield.body.sampler import hinge_limits
+
+        members = torch.randperm(x.shape[0], generator=g)[:400]
+        k = int(members[torch.cdist(x[members], x[members]).sum(1).argmin()])
+        sit = pose[k].clone()
+        for bone in ("upperleg01.L", "upperleg01.R"):
+            sit[model.joint_names.index(bone)] = torch.tensor([-1.45, 0.0, 0.0])
+        for i, axis, lo, hi in hinge_limits(model):
+            if model.joint_names[i].startswith("lowerleg"):
+                sit[i] = 1.6 * axis
+        for bone in ("foot.L", "foot.R"):
+            sit[model.joint_names.index(bone)] = 0.0
+        chosen.append(k)
+        kinds.append("seated")
+        poses.append(sit)
     ci = np.asarray(chosen)
     return {
-        "body_pose": pose[ci].numpy().astype(np.float32),
+        "body_pose": torch.stack(poses).numpy().astype(np.float32),
         "subject": ps.subject[src[ci]],
         "clip": ps.clip[src[ci]],
         "frame": ps.frame[src[ci]],
         "mirrored": (ci >= n),
+        "kind": np.asarray(kinds),
     }
 
 
@@ -355,7 +411,8 @@ def _held_out_joints(model_name: str, splits: tuple[str, ...]):
 
 def hard_pose_frames(model, kind: str, splits: tuple[str, ...] = ("val", "test")) -> PoseSet:
     """Frames of the held-out subjects (never seen by the prior or the starts) in a hard
-    pose: "arms_up" (both wrists above the head), "knee_raised" (a knee within 15 cm of its
+    pose: "arms_up" (both wrists 10 cm above the head joint, the skull's base: hands above the
+    head, not at the ears), "knee_raised" (a knee within 15 cm of its
     hip's height), "crouch" (the head lower than 72 % of the median frame's). "sitting" and
     "lying" have no such frames; :func:`hard_people` makes them from any held-out frame."""
     ps, j = _held_out_joints(model.name, tuple(splits))
@@ -364,7 +421,7 @@ def hard_pose_frames(model, kind: str, splits: tuple[str, ...] = ("val", "test")
     col = lambda n: z[:, names.index(n)]  # noqa: E731
     head = col("head")
     if kind == "arms_up":
-        sel = (col("wrist.L") > head) & (col("wrist.R") > head)
+        sel = (col("wrist.L") > head + 0.1) & (col("wrist.R") > head + 0.1)
     elif kind == "knee_raised":
         sel = torch.maximum(col("lowerleg01.L") - col("upperleg01.L"), col("lowerleg01.R") - col("upperleg01.R")) > -0.15
     elif kind == "crouch":

@@ -1,6 +1,8 @@
 """Fit the fingers (and the wrists) of a fitted body to detected hand landmarks.
 
-For each detected hand the 15 finger joints' angles (:mod:`humanfield.body.hands`: flexion,
+It runs on the shared solver (:mod:`humanfield.fit.solver`: one hypothesis whose free joints
+are the fitted hands' fingers and wrists; the terms of :data:`HAND_TERMS`). For each detected
+hand the 15 finger joints' angles (:mod:`humanfield.body.hands`: flexion,
 abduction, twist about axes of the rest skeleton) and a correction of the wrist's rotation are
 optimised (Adam), the rest of the body held fixed, against
 
@@ -26,6 +28,7 @@ Hands that were not detected get the relaxed pose (:data:`~humanfield.body.hands
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import torch
@@ -33,6 +36,7 @@ import torch
 from humanfield.body import BodyParams
 from humanfield.body.hands import HAND_SEGMENTS, hand_keypoints, hand_prior, hand_rig, relaxed_angles, set_fingers
 from humanfield.fit.objectives import robust
+from humanfield.fit.solver import Context, Hypotheses, Stage, solve
 from humanfield.geometry.camera import Camera
 
 
@@ -110,83 +114,114 @@ def fit_hands(
         return BodyParams(base.global_orient, pose, base.transl, base.shape, base.model), report
 
     rigs = [hand_rig(model, s) for s in sides]
-    dtype = pose.dtype
-    kp = torch.stack([torch.as_tensor(hands[s].keypoints, dtype=dtype) for s in sides])  # (S, 21, 2)
-    size = torch.tensor([hands[s].size_px for s in sides], dtype=dtype)
-    base_scale = size[:, None]
-    par, chi = torch.tensor([a for a, _ in HAND_SEGMENTS]), torch.tensor([b for _, b in HAND_SEGMENTS])
+    kp = torch.stack([torch.as_tensor(hands[s].keypoints, dtype=torch.float32) for s in sides])  # (S, 21, 2)
+    size = torch.tensor([hands[s].size_px for s in sides])
     world = [hands[s].world for s in sides]
-    use_world = config.w_world > 0 and all(w is not None for w in world)
-    if use_world:
-        wl = torch.stack([torch.as_tensor(w, dtype=dtype) for w in world])
-        wseg = torch.nn.functional.normalize(wl[:, chi] - wl[:, par], dim=-1)  # (S, 20, 3)
-    cam = camera.to(dtype=dtype)
-    angles = torch.stack([relaxed_angles(dtype)] * len(sides)).requires_grad_(True)
-    wrist = torch.zeros(len(sides), 3, dtype=dtype, requires_grad=True)
-    wrist_idx = torch.tensor([r.wrist for r in rigs])
-    aidx = torch.tensor(list(ANCHORS.values()))
-    a_uv = torch.zeros(len(sides), len(ANCHORS), 2, dtype=dtype)
-    a_w = torch.zeros(len(sides), len(ANCHORS), dtype=dtype)
+    data = {"sides": sides, "rigs": rigs, "kp": kp, "size": size[:, None], "cam": camera.to(dtype=torch.float32), "wseg": None,
+            "a_uv": torch.zeros(len(sides), len(ANCHORS), 2), "a_w": torch.zeros(len(sides), len(ANCHORS))}  # fmt: skip
+    if config.w_world > 0 and all(w is not None for w in world):
+        wl = torch.stack([torch.as_tensor(w, dtype=torch.float32) for w in world])
+        data["wseg"] = torch.nn.functional.normalize(wl[:, _CHILD] - wl[:, _PARENT], dim=-1)  # (S, 20, 3)
     for k, s in enumerate(sides):
         if s in anchors:
-            uv_a, conf_a = (torch.as_tensor(x, dtype=dtype) for x in anchors[s])
-            a_uv[k] = uv_a[1:] - uv_a[:1]
-            a_w[k] = conf_a[1:] * conf_a[0]
-
-    def posed(angles: torch.Tensor, wrist: torch.Tensor) -> BodyParams:
-        p = pose
-        for k, r in enumerate(rigs):
-            p = set_fingers(p, r, angles[k : k + 1])
-        if config.wrist:
-            p = p.index_add(1, wrist_idx, wrist[None])
-        return BodyParams(base.global_orient, p, base.transl, base.shape, base.model)
-
-    def terms(angles, wrist, scale):
-        pts = _hand_points(model, posed(angles, wrist), sides)[0]  # (S, 21, 3)
-        uv, _ = cam.project(pts.reshape(1, -1, 3))
-        uv = uv[0].reshape(len(sides), 21, 2)
-        r = ((uv - uv[:, :1]) - (kp - kp[:, :1])).norm(dim=-1)[:, 1:]
-        e2d = (robust(r, scale) / scale).mean(-1)  # (S,)
-        if config.w_anchor > 0 and bool((a_w > 0).any()):
-            ra = ((uv[:, aidx] - uv[:, :1]) - a_uv).norm(dim=-1)
-            sa = base_scale * 0.5
-            e2d = e2d + config.w_anchor * (a_w * robust(ra, sa) / sa).sum(-1) / a_w.sum(-1).clamp_min(1e-6)
-        e3d = torch.zeros_like(e2d)
-        if use_world:
-            pc = cam.world_to_camera(pts.reshape(1, -1, 3))[0].reshape(len(sides), 21, 3)
-            seg = torch.nn.functional.normalize(pc[:, chi] - pc[:, par], dim=-1)
-            e3d = (1.0 - (seg * wseg).sum(-1)).mean(-1)
-        return e2d, e3d, r
-
-    params_opt = [angles] + ([wrist] if config.wrist else [])
-    opt = torch.optim.Adam(params_opt, lr=config.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(config.iters, 1), eta_min=0.1 * config.lr)
-    for it in range(config.iters):
-        opt.zero_grad()
-        f = it / max(config.iters - 1, 1)
-        scale = base_scale * config.robust_start * (config.robust_scale / config.robust_start) ** f
-        e2d, e3d, _ = terms(angles, wrist, scale)
-        total = (e2d + config.w_world * e3d).sum() + config.w_prior * hand_prior(angles).sum()
-        if config.wrist:
-            total = total + config.w_wrist * (wrist**2).sum()
-        total.backward()
-        opt.step()
-        sched.step()
+            uv_a, conf_a = (torch.as_tensor(x, dtype=torch.float32) for x in anchors[s])
+            data["a_uv"][k] = uv_a[1:] - uv_a[:1]
+            data["a_w"][k] = conf_a[1:] * conf_a[0]
+    # One hypothesis on the shared solver: only the fitted hands' finger joints (and wrists) move.
+    free = sorted({j for r in rigs for j in r.joints} | ({r.wrist for r in rigs} if config.wrist else set()))
+    hyp = Hypotheses(model, base.global_orient, base.transl, pose, base.shape, free=free, labels=["hands"])
+    data["wrist_index"] = torch.tensor([free.index(r.wrist) for r in rigs]) if config.wrist else None
+    data["wrist_rest"] = pose[0, [r.wrist for r in rigs]].float()
+    weights = {"hand_landmarks": 1.0, "hand_anchor": config.w_anchor, "hand_prior": config.w_prior, "wrist": config.w_wrist if config.wrist else 0.0}
+    if data["wseg"] is not None:
+        weights["hand_directions"] = config.w_world
+    hyp, rep = solve(hyp, Stage("hands", ("pose",), weights, config.iters, lr=config.lr,
+                                options={"scale": (config.robust_start, config.robust_scale)}), HAND_TERMS, data)  # fmt: skip
     with torch.no_grad():
-        e2d, e3d, r = terms(angles, wrist, base_scale * config.robust_scale)
-        out = posed(angles, wrist)
+        final = hyp.body_pose().to(pose)
+        ctx = Context(hyp, None, 1.0, data)
+        r = _residuals(ctx)[1]
+        e3d = hand_directions_term(ctx) if data["wseg"] is not None else None
     for k, s in enumerate(sides):
+        turn = float((final[0, rigs[k].wrist] - pose[0, rigs[k].wrist]).norm()) if config.wrist else 0.0
         report[s].update(
             {
                 "error_px_mean": round(float(r[k].mean()), 2),
                 "error_px_max": round(float(r[k].max()), 2),
                 "error_over_hand_size": round(float(r[k].mean() / size[k]), 4),
-                "direction_error": round(float(e3d[k]), 4) if use_world else None,
-                "wrist_correction_deg": round(float(wrist[k].detach().norm()) * 57.29578, 1) if config.wrist else 0.0,
+                "direction_error": round(float(e3d[k]), 4) if e3d is not None else None,
+                "wrist_correction_deg": round(math.degrees(turn), 1),
             }
         )
+    report["steps"] = rep.steps
     report["seconds"] = round(time.perf_counter() - t0, 3)
-    return BodyParams(out.global_orient.detach(), out.body_pose.detach(), out.transl.detach(), out.shape.detach(), out.model), report
+    return BodyParams(base.global_orient, final, base.transl, base.shape, base.model), report
+
+
+_PARENT = torch.tensor([a for a, _ in HAND_SEGMENTS])
+_CHILD = torch.tensor([b for _, b in HAND_SEGMENTS])
+
+
+# ------------------------------------------------------------------------------ terms
+# Functions of a solver Context (humanfield.fit.solver) over one body; each returns (1,).
+def _residuals(ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fitted hands' landmark pixels (S, 21, 2) and the residuals (S, 20) of the 20 after
+    the wrist, relative to the wrist (cached on the context)."""
+    if getattr(ctx, "_hand", None) is None:
+        d = ctx.data
+        pts = _hand_points(ctx.hyp.model, ctx.params, d["sides"])[0]  # (S, 21, 3)
+        uv, _ = d["cam"].project(pts.reshape(1, -1, 3))
+        uv = uv[0].reshape(len(d["sides"]), 21, 2)
+        r = ((uv - uv[:, :1]) - (d["kp"] - d["kp"][:, :1])).norm(dim=-1)[:, 1:]
+        ctx._hand = (uv, r, pts)
+    return ctx._hand[0], ctx._hand[1]
+
+
+def hand_landmarks_term(ctx: Context) -> torch.Tensor:
+    """Geman-McClure residuals in hand sizes (the scale from the stage's "scale" option)."""
+    _, r = _residuals(ctx)
+    scale = ctx.data["size"] * ctx.option("scale", 0.1)
+    return (robust(r, scale) / scale).mean(-1).sum().reshape(1)
+
+
+def hand_anchor_term(ctx: Context) -> torch.Tensor:
+    """Agreement with the body detector's index, pinky and thumb (relative to its wrist)."""
+    d = ctx.data
+    if not bool((d["a_w"] > 0).any()):
+        return torch.zeros(1)
+    uv, _ = _residuals(ctx)
+    ra = ((uv[:, list(ANCHORS.values())] - uv[:, :1]) - d["a_uv"]).norm(dim=-1)
+    sa = d["size"] * 0.5
+    return ((d["a_w"] * robust(ra, sa) / sa).sum(-1) / d["a_w"].sum(-1).clamp_min(1e-6)).sum().reshape(1)
+
+
+def hand_directions_term(ctx: Context) -> torch.Tensor:
+    """(S,) 1 - cos between the body's hand segments (camera axes) and the landmarker's."""
+    _residuals(ctx)
+    pts = ctx._hand[2]
+    d = ctx.data
+    pc = d["cam"].world_to_camera(pts.reshape(1, -1, 3))[0].reshape(pts.shape)
+    seg = torch.nn.functional.normalize(pc[:, _CHILD] - pc[:, _PARENT], dim=-1)
+    e = (1.0 - (seg * d["wseg"]).sum(-1)).mean(-1)
+    return e if ctx.stage is None else e.sum().reshape(1)
+
+
+def hand_prior_term(ctx: Context) -> torch.Tensor:
+    pose = ctx.params.body_pose
+    return sum(hand_prior(r.angles(pose[:, list(r.joints)])) for r in ctx.data["rigs"])
+
+
+def wrist_term(ctx: Context) -> torch.Tensor:
+    """Squared rotation-vector change of the wrists (the correction pulled towards none)."""
+    d = ctx.data
+    if d["wrist_index"] is None:
+        return torch.zeros(1)
+    w = ctx.params.body_pose[:, [r.wrist for r in d["rigs"]]]
+    return ((w - d["wrist_rest"]) ** 2).sum((1, 2))
+
+
+HAND_TERMS = {"hand_landmarks": hand_landmarks_term, "hand_anchor": hand_anchor_term, "hand_directions": hand_directions_term,
+              "hand_prior": hand_prior_term, "wrist": wrist_term}  # fmt: skip
 
 
 def pose_anchors(obs) -> dict:

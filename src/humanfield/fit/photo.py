@@ -3,7 +3,9 @@
 The camera sits at the world origin looking along +Y (the body's front faces it at yaw 0), so
 the fitted body keeps the project's Z-up world and the camera is a plain OpenCV pinhole.
 
-Stages (Adam over batched BodyParams; SMPLify-style, imGHUM §4.3 for the silhouette):
+Stages (SMPLify-style, imGHUM §4.3 for the silhouette), run by the shared solver
+(:mod:`humanfield.fit.solver`: batched hypotheses, stages as data, the terms of
+:data:`PHOTO_TERMS`):
 
 1. **Global**: orientation and translation from the torso keypoints, from several facing
    directions at once (front, back and both sides), the depth started from the person's size.
@@ -34,6 +36,7 @@ from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fit.hands import HandFitConfig, fit_hands, pose_anchors
 from humanfield.fit.objectives import robust
+from humanfield.fit.solver import Context, Hypotheses, Stage, solve
 from humanfield.geometry.rotations import rotvec_to_rotmat
 from humanfield.geometry.camera import Camera
 from humanfield.observe.photo import Observation2D, Photo
@@ -169,64 +172,6 @@ class PhotoFit:
     report: dict
 
 
-class _Batch:
-    """B optimised bodies (free joints only; shape through a sigmoid)."""
-
-    def __init__(self, model, prior: PosePrior, yaws: list[float], depth: float, centre: torch.Tensor, seated: list[bool] | None = None,
-                 latent: bool = False, free_delta: bool = False) -> None:  # fmt: skip
-        b = len(yaws)
-        self.free_delta = free_delta
-        self.model = model
-        self.prior = prior if latent else None
-        self.free = torch.tensor(prior.free)
-        self.orient = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws]).requires_grad_(True)
-        self.transl = centre.float().reshape(1, 3).repeat(b, 1).requires_grad_(True)
-        pose = torch.zeros(b, len(prior.free), 3)
-        if seated is not None and any(seated):
-            sit = seated_pose(model)[self.free]
-            pose[torch.tensor(seated)] = sit
-        if self.prior is not None:
-            # VPoser-style: optimise the prior's latent code, the pose is its decoding
-            full = torch.zeros(b, model.num_joints, 3).index_copy(1, self.free, pose)
-            with torch.no_grad():
-                pose = self.prior.encode(full)
-        self.pose = pose.requires_grad_(True)
-        # with a latent pose: a free correction of the decoded joints, penalised by the fitter
-        self.delta = torch.zeros(b, len(prior.free), 3, requires_grad=True)
-        self.logit = torch.zeros(b, model.num_shape, requires_grad=True)
-
-    NAMES = ("orient", "transl", "pose", "delta", "logit")
-
-    @property
-    def size(self) -> int:
-        return self.orient.shape[0]
-
-    def params(self) -> BodyParams:
-        b = self.size
-        if self.prior is not None:
-            pose = self.prior.decode(self.pose).index_add(1, self.free, self.delta)
-        else:
-            pose = torch.zeros(b, self.model.num_joints, 3)
-            pose = pose.index_copy(1, self.free, self.pose)
-        return BodyParams(self.orient, pose, self.transl, torch.sigmoid(self.logit), model=self.model.name)
-
-    def groups(self, stage: str, lr: float) -> list[dict]:
-        g = [{"params": [self.orient], "lr": lr}, {"params": [self.transl], "lr": lr}]
-        if stage != "global":
-            g += [{"params": [self.pose], "lr": lr}, {"params": [self.logit], "lr": 2 * lr}]
-            if self.prior is not None and self.free_delta:
-                g.append({"params": [self.delta], "lr": lr})
-        return g
-
-    def state(self) -> list[torch.Tensor]:
-        return [getattr(self, n).detach().clone() for n in self.NAMES]
-
-    def load(self, state: list[torch.Tensor], i: int) -> None:
-        """Continue with start ``i`` of a saved state alone (batch 1)."""
-        for name, x in zip(self.NAMES, state):
-            setattr(self, name, x[i : i + 1].clone().requires_grad_(True))
-
-
 def seated_pose(model) -> torch.Tensor:
     """(J, 3) pose with both hips flexed 1.4 rad and both knees 1.5 rad (a seated person)."""
     from humanfield.body.sampler import hinge_limits
@@ -248,6 +193,85 @@ def _rest_height(model, shape: torch.Tensor) -> torch.Tensor:
     return z.amax(1) - z.amin(1)
 
 
+# ------------------------------------------------------------------------------ terms
+# Each term maps a solver Context to (B,) values; ctx.data holds the evidence (see fit_photo).
+def _landmarks(ctx: Context) -> torch.Tensor:
+    """(B, 33, 3) the bodies' landmarks, once per step: "rest" (the global stage: rigid motion of
+    landmarks computed once at the identity; Anny's root transform is x = R x0 + t), "full"
+    (from the whole mesh, which the silhouette needs anyway) or "fast" (only the vertices the
+    landmarks use)."""
+    if getattr(ctx, "_lm", None) is None:
+        d, mode, params = ctx.data, ctx.option("landmarks", "fast"), ctx.params
+        if mode == "rest":
+            ctx._lm = d["rest_lm"] @ rotvec_to_rotmat(params.global_orient).transpose(1, 2) + params.transl[:, None]
+        elif mode == "full":
+            ctx._lm = d["landmarks"](ctx.output)
+        else:
+            ctx._lm = d["landmarks_of"](params)
+    return ctx._lm
+
+
+def keypoint_term(ctx: Context) -> torch.Tensor:
+    """Confidence-weighted Geman-McClure pixel residuals in units of the robust scale (the
+    person's size x ``robust_scale`` x the stage's "scale" option, which may shrink)."""
+    d = ctx.data
+    uv, _ = d["cam"].project(_landmarks(ctx))
+    r = (uv - d["kp"]).norm(dim=-1)
+    scale = d["scale"] * ctx.option("scale", 1.0)
+    w = d["weights"][ctx.option("weights", "all")]
+    return (w * robust(r, scale)).sum(-1) / w.sum().clamp_min(1e-6) / scale
+
+
+def world_term(ctx: Context) -> torch.Tensor:
+    """The detector's metric landmarks: root-relative positions in camera axes, robust."""
+    d = ctx.data
+    pc = d["cam"].world_to_camera(_landmarks(ctx))
+    lh, rh = _IDX["left_hip"], _IDX["right_hip"]
+    rel = pc - 0.5 * (pc[:, lh : lh + 1] + pc[:, rh : rh + 1])
+    d3 = (rel - d["world"]).norm(dim=-1)
+    ww, s = d["world_weights"], d["world_scale"]
+    return (ww * robust(d3, s)).sum(-1) / ww.sum() / s
+
+
+def latent_term(ctx: Context) -> torch.Tensor:
+    return (ctx.hyp.pose**2).sum(-1)
+
+
+def delta_term(ctx: Context) -> torch.Tensor:
+    return (ctx.hyp.delta**2).sum((1, 2))
+
+
+def pose_prior_term(ctx: Context) -> torch.Tensor:
+    return ctx.data["prior"](ctx.params.body_pose)
+
+
+def shape_prior_term(ctx: Context) -> torch.Tensor:
+    return shape_prior(ctx.params.shape)
+
+
+def height_term(ctx: Context) -> torch.Tensor:
+    return (_rest_height(ctx.hyp.model, ctx.params.shape) - ctx.data["height"]) ** 2
+
+
+def silhouette_term(ctx: Context) -> torch.Tensor:
+    """The sphere-traced soft silhouette of the body's exact field against the person mask,
+    asymmetric (body outside the mask costs ``sil_outside`` times more). Batch 1."""
+    from humanfield.fields import MeshField
+    from humanfield.render.silhouette import soft_silhouette
+
+    d = ctx.data
+    field = MeshField(ctx.output.vertices[0], ctx.hyp.model.faces)
+    b = soft_silhouette(field, d["sil_camera"], eta=d["sil_eta"])[0]
+    wgt = torch.where(b.detach() > d["sil_target"], d["sil_outside"], 1.0)
+    return ((wgt * (b - d["sil_target"]) ** 2).mean() / 0.05).reshape(1)
+
+
+PHOTO_TERMS = {
+    "keypoints": keypoint_term, "world": world_term, "latent": latent_term, "delta": delta_term, "pose_prior": pose_prior_term,
+    "shape_prior": shape_prior_term, "height": height_term, "silhouette": silhouette_term,
+}  # fmt: skip
+
+
 def fit_photo(
     model,
     obs: Observation2D,
@@ -259,15 +283,15 @@ def fit_photo(
 ) -> PhotoFit:
     """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
 
+    The stages run on the shared solver (:mod:`humanfield.fit.solver`) with the terms of
+    :data:`PHOTO_TERMS`.
+
     ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one,
     widened by ``config.prior_widen``); a learned prior is weighted by ``config.w_pose_learned``.
 
     ``landmarks(output) -> (B, 33, 3)`` gives the body's BlazePose landmarks (default: the
     model's ``blazepose33`` keypoints; a detector-calibrated regressor compares like with like).
     """
-    from humanfield.fields import MeshField
-    from humanfield.render.silhouette import soft_silhouette
-
     from humanfield.body.regressor import LandmarkRegressor
 
     progress = progress or (lambda stage, f: None)
@@ -279,6 +303,7 @@ def fit_photo(
 
     def landmarks_of(params: BodyParams) -> torch.Tensor:
         return model.landmarks(params, regressor) if fast else landmarks(model(params))
+
     t0 = time.perf_counter()
     seconds: dict[str, float] = {}
     prior = pose_prior or HandSetPosePrior(model, widen=config.prior_widen)
@@ -288,7 +313,6 @@ def fit_photo(
     w = landmark_weights() * conf * (conf >= config.min_confidence)
     u0, v0, u1, v1 = obs.bbox
     size_px = max(v1 - v0, u1 - u0, 8.0)
-    scale = config.robust_scale * size_px
     cam = camera.to(dtype=torch.float32)
     f = float(cam.fx[0])
 
@@ -311,127 +335,96 @@ def fit_photo(
         centre_px = torch.tensor([(u0 + u1) / 2, (v0 + v1) / 2])
     centre = cam.unproject(centre_px.reshape(1, 1, 2), torch.tensor([[depth]]))[0, 0]
 
+    # The starts: standing from several facing directions, and seated ones.
     yaws = list(config.yaws) + list(config.seated_yaws)
     labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
     latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)
-    batch = _Batch(model, prior, yaws, depth, centre, [False] * len(config.yaws) + [True] * len(config.seated_yaws), latent=latent,
-                   free_delta=config.w_delta is not None)  # fmt: skip
+    b = len(yaws)
+    pose0 = torch.zeros(b, model.num_joints, 3)
+    if config.seated_yaws:
+        pose0[len(config.yaws) :] = seated_pose(model) * torch.zeros(model.num_joints, 1).index_fill(0, torch.tensor(prior.free), 1.0)
+    orient0 = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws])
+    hyp = Hypotheses(model, orient0, centre.float().reshape(1, 3).repeat(b, 1), pose0, torch.full((b, model.num_shape), 0.5),
+                     free=prior.free, prior=prior if latent else None, labels=labels)  # fmt: skip
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
-        lm0 = landmarks(model(batch.params()))
-        mid0 = 0.25 * sum(lm0[:, i] for i in TORSO)
-        batch.transl += centre - mid0
+        lm0 = landmarks(model(hyp.params()))
+        hyp.transl += centre - 0.25 * sum(lm0[:, i] for i in TORSO)
+        p0 = hyp.params()
+        rest_lm = landmarks(model(BodyParams(torch.zeros_like(p0.global_orient), p0.body_pose, torch.zeros_like(p0.transl), p0.shape, p0.model)))
     wt = torch.zeros_like(w)
     wt[TORSO] = w[TORSO]
+    data = {
+        "cam": cam, "kp": kp, "scale": config.robust_scale * size_px, "weights": {"all": w, "torso": wt}, "world": world,
+        "world_weights": landmark_weights() * conf, "world_scale": config.world_scale, "rest_lm": rest_lm, "landmarks": landmarks,
+        "landmarks_of": landmarks_of, "prior": prior, "height": config.height,
+    }  # fmt: skip
 
-    # The global stage moves the bodies rigidly (pose and shape fixed), and Anny's root
-    # transform is x = R x0 + t about the origin: landmarks at the identity, once, suffice.
-    with torch.no_grad():
-        p0 = batch.params()
-        rest_lm = landmarks(model(BodyParams(torch.zeros_like(p0.global_orient), p0.body_pose, torch.zeros_like(p0.transl), p0.shape, p0.model)))
+    # Which terms count beyond the keypoints (the global stage has the torso keypoints alone).
+    extra: dict[str, float] = {}
+    if world is not None:
+        extra["world"] = config.w_world
+    if latent:
+        extra["latent"] = config.w_latent
+        if config.w_delta is not None:
+            extra["delta"] = config.w_delta
+    else:
+        extra["pose_prior"] = w_pose
+    extra["shape_prior"] = config.w_shape
+    if config.height is not None:
+        extra["height"] = config.w_height
+    moving = ("orient", "transl", "pose", "shape") + (("delta",) if latent and config.w_delta is not None else ())
+    lrs = {"shape": 2.0}
+    stages_report = []
 
-    def loss_terms(params: BodyParams, weights: torch.Tensor, stage: str, scale: float = scale):
-        if stage == "global":
-            out = None
-            lm = rest_lm @ rotvec_to_rotmat(params.global_orient).transpose(1, 2) + params.transl[:, None]
-        elif stage == "silhouette":  # the silhouette term needs the whole mesh
-            out = model(params)
-            lm = landmarks(out)
-        else:
-            out = None
-            lm = landmarks_of(params)
-        uv, z = cam.project(lm)
-        r = (uv - kp).norm(dim=-1)
-        e2d = (weights * robust(r, scale)).sum(-1) / weights.sum().clamp_min(1e-6) / scale
-        total = e2d
-        if stage != "global":
-            if world is not None:
-                pc = cam.world_to_camera(lm)
-                rel = pc - 0.5 * (pc[:, _IDX["left_hip"] : _IDX["left_hip"] + 1] + pc[:, _IDX["right_hip"] : _IDX["right_hip"] + 1])
-                d3 = (rel - world).norm(dim=-1)
-                ww = landmark_weights() * conf
-                total = total + config.w_world * (ww * robust(d3, config.world_scale)).sum(-1) / ww.sum() / config.world_scale
-            if latent:
-                total = total + config.w_latent * (batch.pose**2).sum(-1)
-                if config.w_delta is not None:
-                    total = total + config.w_delta * (batch.delta**2).sum((1, 2))
-                total = total + config.w_shape * shape_prior(params.shape)
-            else:
-                total = total + w_pose * prior(params.body_pose) + config.w_shape * shape_prior(params.shape)
-            if config.height is not None:
-                total = total + config.w_height * (_rest_height(model, params.shape) - config.height) ** 2
-        return total, out
+    def stage(st: Stage, h: Hypotheses) -> Hypotheses:
+        h, rep = solve(h, st, PHOTO_TERMS, data, progress)
+        stages_report.append(rep.to_dict())
+        return h
 
-    def run(stage: str, iters: int, weights: torch.Tensor, extra=None, lr: float | None = None, scales=(1.0, 1.0)) -> torch.Tensor:
-        """Adam on ``stage``'s parameters; the keypoints' robust scale goes geometrically from
-        scales[0] to scales[1] times its final value (graduated non-convexity: a far-off
-        keypoint still pulls at first, instead of being written off as an outlier)."""
-        lr = config.lr if lr is None else lr
-        opt = torch.optim.Adam(batch.groups(stage, lr))
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=0.1 * lr)
-        per = torch.zeros(batch.size)
-        for it in range(iters):
-            opt.zero_grad()
-            params = batch.params()
-            f = it / max(iters - 1, 1)
-            total, out = loss_terms(params, weights, stage, scale * scales[0] * (scales[1] / scales[0]) ** f)
-            if extra is not None:
-                total = total + extra(out)
-            total.sum().backward()
-            opt.step()
-            sched.step()
-            per = total.detach()
-            progress(stage, (it + 1) / iters)
-        return per
-
+    # The keypoints' robust scale goes geometrically from the first to the second factor times
+    # its final value (graduated non-convexity: a far-off keypoint still pulls at first).
     ta = time.perf_counter()
-    run("global", config.iters_global, wt, scales=(10.0, 4.0))
+    hyp = stage(Stage("global", ("orient", "transl"), {"keypoints": 1.0}, config.iters_global, lr=config.lr,
+                      options={"landmarks": "rest", "weights": "torso", "scale": (10.0, 4.0)}), hyp)  # fmt: skip
     seconds["global"] = time.perf_counter() - ta
     ta = time.perf_counter()
-    per = run("keypoints", config.iters_keypoints, w, scales=(6.0, 2.0))
-    order = [int(i) for i in torch.argsort(per)]
-    start_losses = [round(float(x), 5) for x in per]
-    saved = batch.state()
+    hyp = stage(Stage("keypoints", moving, {"keypoints": 1.0, **extra}, config.iters_keypoints, lr=config.lr, lr_scale=lrs,
+                      keep=hyp.size, options={"scale": (6.0, 2.0)}), hyp)  # fmt: skip
+    ranked = stages_report[-1]
+    start_losses = {label: loss for label, loss in zip(ranked["kept"], ranked["losses"])}
     ok = conf >= 0.5
 
-    def worst_residual() -> float:
+    def worst_residual(h: Hypotheses) -> float:
         with torch.no_grad():
-            uv, _ = cam.project(landmarks_of(batch.params()))
+            uv, _ = cam.project(landmarks_of(h.params()))
         r = (uv[0] - kp).norm(dim=-1)
         return float(r[ok].max()) / size_px if ok.any() else 0.0
 
     # The best start; while a confident keypoint stays off by more than ``retry_above`` of the
     # person's size (a wrong basin), the next starts too, keeping the lowest loss.
+    refine = Stage("refine", moving, {"keypoints": 1.0, **extra}, config.iters_refine, lr=config.lr, lr_scale=lrs, options={"scale": (2.0, 1.0)})
     tried = []
-    for k, i in enumerate(order[: 1 + config.retries]):
-        batch.load(saved, i)
-        loss = float(run("refine", config.iters_refine, w, scales=(2.0, 1.0))[0])
-        tried.append((loss, batch.state(), i, worst_residual()))
+    for k in range(min(hyp.size, 1 + config.retries)):
+        one = stage(refine, hyp.select([k]))
+        tried.append((stages_report[-1]["losses"][0], one, one.labels[0], worst_residual(one)))
         if tried[-1][3] <= config.retry_above:
             break
-    loss, state, best, _ = min(tried, key=lambda x: x[0])
-    batch.load(state, 0)
+    loss, hyp, best_label, _ = min(tried, key=lambda x: x[0])
     seconds["keypoints"] = time.perf_counter() - ta
 
     ta = time.perf_counter()
     if obs.mask is not None and config.iters_silhouette > 0 and config.w_sil > 0:
         s = config.silhouette_size / max(cam.width, cam.height)
         sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
-        small = cam.resized(sw, sh)
-        target = torch.from_numpy(_area_resize(obs.mask, sw, sh).copy())
-        faces = model.faces
-
-        def sil_term(out):
-            field = MeshField(out.vertices[0], faces)
-            b = soft_silhouette(field, small, eta=config.sil_eta)[0]
-            wgt = torch.where(b.detach() > target, config.sil_outside, 1.0)
-            return config.w_sil * (wgt * (b - target) ** 2).mean() / 0.05
-
+        data.update(sil_camera=cam.resized(sw, sh), sil_target=torch.from_numpy(_area_resize(obs.mask, sw, sh).copy()),
+                    sil_eta=config.sil_eta, sil_outside=config.sil_outside)  # fmt: skip
         # A fine-tuning: fresh Adam moves every parameter by ~lr per step whatever its
         # gradient, so a full learning rate here would first undo the keypoint fit.
-        run("silhouette", config.iters_silhouette, w, sil_term, lr=config.lr_silhouette)
+        hyp = stage(Stage("silhouette", moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, config.iters_silhouette,
+                          lr=config.lr_silhouette, lr_scale=lrs, options={"landmarks": "full"}), hyp)  # fmt: skip
     seconds["silhouette"] = time.perf_counter() - ta
 
-    params = batch.params().detach()
+    params = hyp.params().detach()
     hand_report = None
     if config.hands is not None and hasattr(model, "bone_labels"):
         ta = time.perf_counter()
@@ -446,12 +439,11 @@ def fit_photo(
         out = model(params)
         uv, _ = cam.project(landmarks(out))
         r = (uv[0] - kp).norm(dim=-1)
-    ok = conf >= 0.5
     seconds["total"] = time.perf_counter() - t0
     report = {
-        "start": labels[best],
-        "start_losses": start_losses,
-        "starts_refined": [{"start": labels[i], "loss": round(l, 5), "worst_keypoint_over_size": round(r, 4)} for l, _, i, r in tried],
+        "start": best_label,
+        "start_losses": [round(start_losses[lab], 5) for lab in labels],
+        "starts_refined": [{"start": lab, "loss": round(l, 5), "worst_keypoint_over_size": round(r_, 4)} for l, _, lab, r_ in tried],
         "depth_init_m": round(depth, 3),
         "hands": hand_report,
         "camera_tilt_deg": round(tilt, 2),
@@ -462,6 +454,7 @@ def fit_photo(
             "max_confident_over_height": round(float(r[ok].max()) / size_px, 4) if ok.any() else None,
             "per_landmark": {n: round(float(x), 2) for n, x in zip(BLAZEPOSE33_NAMES, r)},
         },
+        "stages": stages_report,
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
     }
     return PhotoFit(params=params, camera=camera_fit, vertices=out.vertices[0], faces=model.faces, report=report)

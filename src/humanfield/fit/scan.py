@@ -70,6 +70,8 @@ class FitConfig:
             starts and ``repair_samples`` sampler poses (and their mirrors), the ``repair_keep``
             variants that fit best as they are get a short fit; the repair is kept
             when it lowers the loss by 5 %.
+        wide_hypotheses, wide_starts: a fit that does not converge is searched once more with
+            this many hypotheses, this many carried into the pose stage (None: never).
         rival_ratio, retries: the runner-up of the pose stage also gets the full stage (at
             most ``retries`` of them) when its loss is within ``rival_ratio`` of the best and
             its body differs by more than 3 cm on average (another basin).
@@ -107,6 +109,8 @@ class FitConfig:
     clothing_weight: float = 0.2
     viewpoint: tuple[float, float, float] | None = None
     rival_ratio: float = 1.15
+    wide_hypotheses: int | None = 48
+    wide_starts: int = 12
     repair_rounds: int = 2
     repair_samples: int = 6
     repair_keep: int = 12
@@ -203,7 +207,8 @@ def start_poses(model, use_starts: bool = True) -> tuple[torch.Tensor, list[str]
 
         st = load_pose_starts()
         poses.append(torch.from_numpy(st["body_pose"]).float())
-        names += [f"{c}:{f}{'m' if m else ''}" for c, f, m in zip(st["clip"], st["frame"], st["mirrored"])]
+        kinds = st["kind"] if "kind" in st else ["spread"] * len(st["clip"])
+        names += [("" if k == "spread" else f"{k} ") + f"{c}:{f}{'m' if m else ''}" for c, f, m, k in zip(st["clip"], st["frame"], st["mirrored"], kinds)]
     return torch.cat(poses), names
 
 
@@ -460,6 +465,12 @@ LIMBS = {
     "left arm": ("upperarm01.L", "lowerarm01.L", "wrist.L"),
     "right arm": ("upperarm01.R", "lowerarm01.R", "wrist.R"),
 }
+# Limbs that move together in the poses a standing start misses most (both arms over the head,
+# a squat): re-started as one, since moving either alone explains too little to be kept.
+LIMB_PAIRS = {
+    "both arms": LIMBS["left arm"] + LIMBS["right arm"],
+    "both legs": LIMBS["left leg"] + LIMBS["right leg"],
+}
 
 
 def _limb_library(model, config: FitConfig) -> tuple[torch.Tensor, list[str]]:
@@ -474,8 +485,9 @@ def _limb_library(model, config: FitConfig) -> tuple[torch.Tensor, list[str]]:
 
 def limb_variants(hyp: Hypotheses, model, library: tuple[torch.Tensor, list[str]]) -> Hypotheses:
     """From one hypothesis, one per (limb, library pose, mirrored or not): the hypothesis with
-    that limb's joints (:data:`LIMBS`) taken from the library pose (mirrored: the other side's
-    limb reflected). Near-duplicates of the current limb are left out."""
+    that limb's joints (:data:`LIMBS`, and both arms or both legs at once: :data:`LIMB_PAIRS`)
+    taken from the library pose (mirrored: the other side's limb reflected). Near-duplicates of
+    the current limb are left out."""
     from humanfield.data.mocap import mirror_params
 
     lib, lib_names = library
@@ -486,10 +498,12 @@ def limb_variants(hyp: Hypotheses, model, library: tuple[torch.Tensor, list[str]
         mir = mirror_params(BodyParams(torch.zeros(lib.shape[0], 3), lib, torch.zeros(lib.shape[0], 3), p0.shape.expand(lib.shape[0], -1), p0.model), names).body_pose.float()
         cur_mir = mirror_params(p0, names).body_pose[0].float()
     poses, labels = [], []
-    for limb, bones in LIMBS.items():
+    for limb, bones in {**LIMBS, **LIMB_PAIRS}.items():
         idx = [names.index(b) for b in bones]
-        sources = [(lib[k], lib_names[k]) for k in range(lib.shape[0])] + [(mir[k], lib_names[k] + " mirrored") for k in range(lib.shape[0])]
-        sources.append((cur_mir, "the other side"))
+        sources = [(lib[k], lib_names[k]) for k in range(lib.shape[0])]
+        if limb in LIMBS:  # a pair's mirror image is another library pose's pair, near enough
+            sources += [(mir[k], lib_names[k] + " mirrored") for k in range(lib.shape[0])]
+            sources.append((cur_mir, "the other side"))
         for src, sname in sources:
             if float((src[idx] - full[idx]).abs().max()) < 0.2:
                 continue
@@ -545,12 +559,46 @@ def fit_body(
 ) -> FitResult:
     """Fit ``model`` to a scan or point cloud ``obs`` (any frame and units). See module doc.
 
+    When the fit leaves data unexplained (not converged) and ``config.wide_hypotheses`` is set,
+    the search runs once more with ``wide_hypotheses`` hypotheses and ``wide_starts`` of them
+    carried into the pose stage (a person with both arms over the head scores worse rigidly in
+    the right frame than a standing template in a wrong one, and falls out of the narrow
+    search), and the fit that leaves less data unexplained is kept (``report["wide_search"]``).
+    The cost is paid only by fits that need it.
+
     ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one);
     a learned prior is weighted by ``config.w_pose_learned``.
 
     ``on_stage(name, params, frame)`` is called after each stage with the best hypothesis.
     The report holds seconds per stage, each stage's losses and kept hypotheses, the chosen
     frame, ``converged`` and (when not) ``failure``."""
+    first = _fit_search(model, obs, config, progress, on_stage, pose_prior)
+    if first.report["converged"] or not config.wide_hypotheses or config.wide_hypotheses <= config.hypotheses:
+        return first
+    wide_config = dataclasses.replace(config, hypotheses=config.wide_hypotheses, starts=max(config.starts, config.wide_starts))
+    second = _fit_search(model, obs, wide_config, progress, on_stage, pose_prior)
+    a, b = first.report, second.report
+    better = (b["data_far_fraction"], b["data_to_body_m"]) < (a["data_far_fraction"], a["data_to_body_m"])
+    best = second if better else first
+    secs = {k: a["seconds"].get(k, 0.0) + b["seconds"].get(k, 0.0) for k in set(a["seconds"]) | set(b["seconds"])}
+    best.report["seconds"] = secs
+    best.report["wide_search"] = {
+        "hypotheses": config.wide_hypotheses, "starts": wide_config.starts, "kept": "wide" if better else "first",
+        "far_fraction_first": a["data_far_fraction"], "far_fraction_wide": b["data_far_fraction"],
+        "frame_first": a["frame"], "frame_wide": b["frame"], "seconds": b["seconds"]["total"],
+    }  # fmt: skip
+    return best
+
+
+def _fit_search(
+    model,
+    obs: Observation3D,
+    config: FitConfig,
+    progress: Progress | None = None,
+    on_stage: Callable[[str, BodyParams, Similarity], None] | None = None,
+    pose_prior: PosePrior | None = None,
+) -> FitResult:
+    """One search of :func:`fit_body` (hypotheses, stages, the best fit) with ``config`` as given."""
     from scipy.spatial import cKDTree
 
     if config.body_field not in ("exact", "neural"):
