@@ -21,11 +21,11 @@ def test_surface_and_sign_terms_against_an_analytic_sphere():
     g = torch.Generator().manual_seed(0)
     n = torch.nn.functional.normalize(torch.randn(500, 3, generator=g, dtype=torch.float64), dim=-1)
     on = 0.5 * n
-    dist, normal = surface_terms(sphere, on, n)
+    dist, normal = (x.detach() for x in surface_terms(sphere, on, n))
     assert float(dist) < 1e-12 and float(normal) < 1e-6
     # 1 cm outside with normals turned by 90 degrees: |S| = 0.01, ||grad - n|| = sqrt(2).
     turned = torch.nn.functional.normalize(torch.linalg.cross(n, torch.randn(500, 3, generator=g, dtype=torch.float64)), dim=-1)
-    dist, normal = surface_terms(sphere, 0.51 * n, turned)
+    dist, normal = (x.detach() for x in surface_terms(sphere, 0.51 * n, turned))
     assert abs(float(dist) - 0.01) < 1e-9 and abs(float(normal) - math.sqrt(2)) < 1e-6
     gamma = torch.full((500,), 0.02, dtype=torch.float64)
     plus, minus = sign_terms(sphere, on, n, gamma, k=100.0)
