@@ -440,14 +440,16 @@ def _hand_rows(rec) -> dict:
             for s in ("left", "right")}  # fmt: skip
 
 
-def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
+def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "phenotypes") -> dict:
     """Photo reconstruction. ``real``: ryota.png against its hand-made mask (body and dressed
     IoU), every labelled person of photos_coco (PCK@0.1 of the box, keypoints labelled
     visible, the person picked by its box), seconds per photo. ``synthetic``: ``count``
     renders of random bodies from the hand-set sampler (yaw within +-90 deg), the real
     detector, the fit; PA-MPJPE (COCO-17) and PA-PVE against the truth, pelvis-aligned MPJPE
     and PVE beside them. ``mocap``: the same on renders of people in held-out (test-subject)
-    mocap poses with population shapes. ``prior``: the fit's pose prior, "hand" or "learned"."""
+    mocap poses with population shapes. ``prior``: the fit's pose prior, "hand" or "learned".
+    ``shape``: "phenotypes" or "proportions" (the anny-proportions body model; e.g.
+    ``photo:real:0:hand:proportions``)."""
     import numpy as np
     from PIL import Image
 
@@ -455,7 +457,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
     from humanfield.fit.reconstruct import ReconstructConfig, mask_iou, reconstruct
     from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, load_photo
 
-    model = load_body_model()
+    model = load_body_model("anny-proportions" if shape == "proportions" else "anny")
     det = MediapipeDetector()
     if kind == "real":
         rows = []
@@ -522,7 +524,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
             "hands_fitted": len(fitted), "hands_of_people": 2 * (1 + found + len(others)),
             "hand_error_over_size_mean": float(np.mean(fitted)) if fitted else None,
             "hand_error_over_size_max": float(np.max(fitted)) if fitted else None,
-            "case": "photo-real", "seconds": float(np.median(secs)), "ryota": ryota,
+            "case": "photo-real" + ("" if shape == "phenotypes" else f"-{shape}"), "seconds": float(np.median(secs)), "ryota": ryota,
             "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
             "coco": rows, "other_photos": others,
         }
@@ -575,7 +577,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand") -> dict:
     def stat(k, f):
         return float(f([r[k] for r in ok])) if ok else None
 
-    res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}"), "prior": prior, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
+    res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}") + ("" if shape == "phenotypes" else f"-{shape}"), "prior": prior, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
     for k in ("pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"):
         res[f"mean_{k}"] = stat(k, np.mean)
         res[f"median_{k}"] = stat(k, np.median)
@@ -623,7 +625,7 @@ def main() -> None:
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),
             "fit": lambda k, n, poses="uniform", prior="hand": case_fit(k, int(n), poses, prior),
-            "photo": lambda k, n=20, prior="hand": case_photo(k, int(n), prior),
+            "photo": lambda k, n=20, prior="hand", shape="phenotypes": case_photo(k, int(n), prior, shape),
             "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
         }[name]
         print(json.dumps(fn(*rest)))

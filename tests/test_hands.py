@@ -187,3 +187,41 @@ def test_feet_direction_follows_heel_and_toe_landmarks(body_model):
     for h, e in zip(ih, it):
         assert angle(r[e] - r[h], t[e] - t[h]) > 25.0  # the feet did turn
         assert angle(f[e] - f[h], t[e] - t[h]) < 12.0
+
+
+def test_photo_fit_recovers_proportions_the_phenotypes_cannot_express():
+    """A body with long lower legs, short upper arms and broad shoulders (anny's local
+    modifiers), seen by a camera with exact landmarks: the "anny-proportions" fit reproduces
+    the landmarks much better than a phenotypes-only fit, and finds the modifiers' signs."""
+    from humanfield.body import load_body_model
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo
+    from humanfield.observe.photo import Observation2D
+
+    prop = load_body_model("anny-proportions")
+    plain = load_body_model("anny")
+    shape = torch.full((1, prop.num_shape), 0.5)
+    change = {"measure-lowerleg-height-incr": 0.95, "measure-upperarm-length-incr": 0.1, "measure-shoulder-dist-incr": 0.9}
+    for k, v in change.items():
+        shape[0, prop.shape_names.index(k)] = v
+    p = prop.neutral_params(1)
+    pose = p.body_pose.clone()
+    for bone, rv in (("upperarm01.L", (0.0, -0.6, 0.0)), ("upperarm01.R", (0.0, 0.6, 0.0)), ("lowerarm01.L", (0.0, 0.0, 0.5))):
+        pose[0, prop.joint_names.index(bone)] = torch.tensor(rv)
+    truth = BodyParams(torch.tensor([[0.0, 0.0, math.radians(15)]]), pose, torch.tensor([[0.0, 3.2, 0.0]]), shape, prop.name)
+    cam = Camera.photo(512, 512, 600.0)
+    with torch.no_grad():
+        out = prop(truth)
+        lm = out.keypoints["blazepose33"]
+        uv, _ = cam.project(lm)
+        pc = cam.world_to_camera(lm)[0]
+    names = out.keypoint_names["blazepose33"]
+    world = (pc - 0.5 * (pc[names.index("left_hip")] + pc[names.index("right_hip")])).double().numpy()
+    k = uv[0].double().numpy()
+    obs = Observation2D(k, np.ones(33), names, None, world, (*k.min(0), *k.max(0)), [], 0, (512, 512), "truth")
+    cfg = PhotoFitConfig(iters_silhouette=0, level=False, hands=None)
+    fits = {m.name: fit_photo(m, obs, cam, cfg) for m in (plain, prop)}
+    err = {n: f.report["keypoint_error_px"]["mean_confident"] for n, f in fits.items()}
+    assert err["anny-proportions"] < 0.5 * err["anny"], err
+    got = fits["anny-proportions"].params.shape[0]
+    for k_, v in change.items():
+        assert (float(got[prop.shape_names.index(k_)]) - 0.5) * (v - 0.5) > 0, (k_, float(got[prop.shape_names.index(k_)]))

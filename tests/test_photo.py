@@ -356,9 +356,13 @@ def test_cli_reconstruct_writes_every_file(tmp_path, ryota_rec, monkeypatch):
     from humanfield.cli.main import main
 
     # The fit itself is tested above: reuse it so this test checks the files the CLI writes.
-    monkeypatch.setattr(rec_mod, "reconstruct", lambda *a, **k: ryota_rec)
+    seen = []
+    monkeypatch.setattr(rec_mod, "reconstruct", lambda *a, **k: seen.append(k["config"]) or ryota_rec)
     out = tmp_path / "out"
     assert main(["reconstruct", str(RYOTA), "--out", str(out)]) == 0
+    assert seen[-1].hands and seen[-1].shape_space == "phenotypes"
+    assert main(["reconstruct", str(RYOTA), "--out", str(tmp_path / "o2"), "--no-hands", "--shape-space", "proportions"]) == 0
+    assert not seen[-1].hands and seen[-1].shape_space == "proportions"
     names = {p.name for p in out.iterdir()}
     need = {"params.json", "body.ply", "body.glb", "dressed.ply", "overlay.png", "views.png", "silhouette.png",
             "keypoints_2d.json", "semantic_map.png", "semantic_volume.npz", "report.json"}

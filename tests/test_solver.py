@@ -208,3 +208,37 @@ def test_limb_repair_finds_the_missed_leg(body_model):
     with torch.no_grad():
         got = cand.select([best]).body_pose()[0, leg]
     assert torch.allclose(got, truth[0, leg], atol=1e-5)
+
+
+def test_wider_search_runs_only_when_the_fit_does_not_converge(monkeypatch):
+    """fit_body searches again, wider, only after a fit that left data unexplained, and keeps
+    whichever of the two explains more of the data."""
+    from humanfield.fit import scan as scan_mod
+
+    calls = []
+
+    def fake_search(model, obs, config, *a, **k):
+        calls.append(config.hypotheses)
+        wide = config.hypotheses == config.wide_hypotheses if config.wide_hypotheses else False
+        far = fars[len(calls) - 1]
+        rep = {"converged": far <= config.fail_fraction, "data_far_fraction": far, "data_to_body_m": far / 10, "frame": f"search {len(calls)}",
+               "seconds": {"total": 1.0, "full": 0.5}}  # fmt: skip
+        return scan_mod.FitResult(None, None, torch.zeros(1, 3), torch.zeros(1, 3, dtype=torch.long), rep | {"wide": wide})
+
+    monkeypatch.setattr(scan_mod, "_fit_search", fake_search)
+    fars = [0.01]  # converged: one search
+    r = scan_mod.fit_body(None, None, scan_mod.FitConfig())
+    assert calls == [16] and "wide_search" not in r.report
+    calls.clear()
+    fars = [0.2, 0.0]  # not converged, the wide search explains all: kept
+    r = scan_mod.fit_body(None, None, scan_mod.FitConfig())
+    assert calls == [16, 48] and r.report["wide"] and r.report["wide_search"]["kept"] == "wide"
+    assert r.report["seconds"]["total"] == 2.0
+    calls.clear()
+    fars = [0.2, 0.3]  # the wide search is worse: the first fit stays
+    r = scan_mod.fit_body(None, None, scan_mod.FitConfig())
+    assert not r.report["wide"] and r.report["wide_search"]["kept"] == "first"
+    calls.clear()
+    fars = [0.2]  # switched off
+    scan_mod.fit_body(None, None, scan_mod.FitConfig(wide_hypotheses=None))
+    assert calls == [16]

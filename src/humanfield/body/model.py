@@ -113,10 +113,10 @@ class AnnyBody(BodyModel):
 
     name = "anny"
 
-    def __init__(self, device: str | torch.device = "cpu", local_changes: tuple[str, ...] = ()) -> None:
+    def __init__(self, device: str | torch.device = "cpu", local_changes: tuple[str, ...] = (), name: str | None = None) -> None:
         """``local_changes``: MakeHuman local modifiers (anny's ``local_changes``, e.g.
         ``LOCAL_SHAPE``) added as shape dimensions after the six phenotypes; the model is then
-        named "anny-local"."""
+        named ``name`` (default "anny-local"). Every variant has the same mesh and skeleton."""
         import warp
 
         warp.config.quiet = True  # anny initialises warp; keep its banner off the console
@@ -129,7 +129,7 @@ class AnnyBody(BodyModel):
         self.device = torch.device(device)
         base = anny.Anny(local_changes=list(local_changes) if local_changes else "none").to(device=self.device, dtype=torch.float64)
         if local_changes:
-            self.name = "anny-local"
+            self.name = name or "anny-local"
         self._models: dict[torch.dtype, torch.nn.Module] = {torch.float64: base}
         self._lock = threading.Lock()
         self.bone_labels: list[str] = list(base.bone_labels)
@@ -383,7 +383,9 @@ def load_body_model(name: str = "anny", device: str = "cpu") -> BodyModel:
         return AnnyBody(device=device)
     if name == "anny-local":
         return AnnyBody(device=device, local_changes=LOCAL_SHAPE)
-    raise ValueError(f"unknown body model {name!r} (available: 'anny', 'anny-local')")
+    if name == "anny-proportions":
+        return AnnyBody(device=device, local_changes=PROPORTIONS, name=name)
+    raise ValueError(f"unknown body model {name!r} (available: 'anny', 'anny-local', 'anny-proportions')")
 
 
 # Local modifiers a scan can show (lengths, girths, torso, hips, stomach, chest, head, hands
@@ -399,4 +401,12 @@ LOCAL_SHAPE = (
     "stomach-pregnant-incr", "buttocks-volume-incr", "breast-volume-vert-up", "torso-muscle-pectoral-incr",
     "head-scale-vert-incr", "head-scale-horiz-incr", "head-scale-depth-incr",
     "l-foot-scale-incr", "r-foot-scale-incr", "l-hand-scale-incr", "r-hand-scale-incr",
+)  # fmt: skip
+
+# What one photo can show of a body beyond the phenotypes: its proportions (limb lengths,
+# shoulder and hip width, torso length), "anny-proportions"'s shape dimensions after the
+# phenotypes (``reconstruct --shape-space proportions``). Girths and depths need more views.
+PROPORTIONS = (
+    "measure-upperarm-length-incr", "measure-lowerarm-length-incr", "measure-upperleg-height-incr",
+    "measure-lowerleg-height-incr", "measure-shoulder-dist-incr", "hip-scale-horiz-incr", "measure-napetowaist-dist-incr",
 )  # fmt: skip

@@ -70,11 +70,13 @@ class LandmarkRegressor:
 
 
 def default_landmarks(model):
-    """The calibrated mediapipe regressor when it is shipped and fits ``model``'s mesh, else the
-    model's own BlazePose definition (``keypoints['blazepose33']``)."""
+    """The calibrated mediapipe regressor when it is shipped and fits ``model``'s mesh (Anny's
+    variants with local modifiers share Anny's mesh: "anny-local" uses the "anny" regressor),
+    else the model's own BlazePose definition (``keypoints['blazepose33']``)."""
     if MEDIAPIPE_FILE.is_file():
         reg = LandmarkRegressor.load(MEDIAPIPE_FILE)
-        if int(reg.indices.max()) < model.rest_vertices.shape[0] and reg.info.get("model") == model.name:
+        family = model.name.split("-")[0]
+        if int(reg.indices.max()) < model.rest_vertices.shape[0] and reg.info.get("model") in (model.name, family):
             return reg
     return lambda output: output.keypoints["blazepose33"]
 

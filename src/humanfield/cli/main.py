@@ -485,7 +485,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")
     photo = load_photo(args.photo)
-    config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands)
+    config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
+                              shape_space=args.shape_space)
     try:
         with _progress() as progress:
             rec = reconstruct(photo, config=config, progress=progress, pose_prior=_pose_prior(args.pose_prior))
@@ -719,6 +720,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bbox", type=float, nargs=4, metavar=("U0", "V0", "U1", "V1"), help="box around the person to fit (pixels), when the photo shows several")
     p.add_argument("--no-dressed", action="store_true", help="fit the body only (no dressed surface)")
     p.add_argument("--no-hands", action="store_true", help="do not look for the hands (fingers are left relaxed)")
+    p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "proportions"],
+                   help="proportions: also fit limb lengths, shoulder and hip width, torso length (the anny-proportions model)")
     p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
     p.set_defaults(func=cmd_reconstruct)
 

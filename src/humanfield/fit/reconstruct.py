@@ -33,6 +33,9 @@ class ReconstructConfig:
         height: the person's height in metres, if known.
         bbox: (u0, v0, u1, v1) of the person to fit when the photo shows several.
         dressed: fit the dressed surface (residual layer) as well.
+        shape_space: "phenotypes" (Anny's six) or "proportions" (also the seven local modifiers a
+            photo shows: limb lengths, shoulder and hip width, torso length; the
+            "anny-proportions" body model). Used when no ``model`` is given.
         hands: look for the hands near the wrists and fit the fingers to them
             (:mod:`humanfield.observe.hands`, :mod:`humanfield.fit.hands`).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
@@ -45,6 +48,7 @@ class ReconstructConfig:
     bbox: Sequence[float] | None = None
     dressed: bool = True
     hands: bool = True
+    shape_space: str = "phenotypes"
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
     fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
@@ -116,7 +120,10 @@ def reconstruct(
     progress = progress or (lambda stage, f: None)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    model = model or load_body_model()
+    if model is None:
+        if config.shape_space not in ("phenotypes", "proportions"):
+            raise ValueError(f"shape_space must be 'phenotypes' or 'proportions', got {config.shape_space!r}")
+        model = load_body_model("anny-proportions" if config.shape_space == "proportions" else "anny")
     seconds["load_model"] = time.perf_counter() - t0
     t = time.perf_counter()
     obs = observe_photo(photo, detector, bbox=config.bbox)
