@@ -335,7 +335,7 @@ def test_fitting_objectives_work_on_the_neural_field(body_model):
 
     start, end = pve(torch.full((1, 6), 0.5)), pve(shape.detach().clamp(0, 1))
     assert end < 0.25 * start, (start, end, shape)
-    assert abs(float(shape[0, 4]) - 0.85) < 0.05, shape
+    assert abs(float(shape[0, 4].detach()) - 0.85) < 0.05, shape
 
 
 def test_cli_train_resume_and_eval(body_model, tmp_path):
