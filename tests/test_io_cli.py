@@ -66,3 +66,39 @@ def test_cli_bad_input_exits_2_without_output(tmp_path, capsys):
     assert not out.exists()
     assert main(["sample", "--out", str(tmp_path / "x.xyz")]) == 2
     assert not list(tmp_path.glob("*.xyz"))
+
+
+def test_own_ply_reader_and_writer_against_trimesh(tmp_path):
+    """The trimesh-free PLY path: our files read back by trimesh, trimesh's binary files read by
+    ours, identically; layouts it does not handle (ASCII, quads, extra elements) fall back."""
+    import numpy as np
+    import trimesh
+
+    from humanfield.io.ply import read_ply, write_ply
+
+    g = np.random.default_rng(0)
+    v = g.normal(size=(50, 3)).astype(np.float32).astype(np.float64)  # PLY stores float32, as trimesh does
+    f = g.integers(0, 50, size=(80, 3))
+    c = g.integers(0, 256, size=(50, 3)).astype(np.uint8)
+    write_ply(tmp_path / "ours.ply", v, f, c)
+    t = trimesh.load(tmp_path / "ours.ply", process=False)
+    assert np.array_equal(np.asarray(t.vertices), v) and np.array_equal(np.asarray(t.faces), f)
+    assert np.array_equal(np.asarray(t.visual.vertex_colors)[:, :3], c)
+    tm = trimesh.Trimesh(vertices=v, faces=f, process=False)
+    tm.visual.vertex_colors = np.concatenate([c, np.full((50, 1), 255, np.uint8)], 1)
+    tm.export(tmp_path / "theirs.ply", encoding="binary")
+    rv, rf, rc = read_ply(tmp_path / "theirs.ply")
+    assert np.array_equal(rv, v) and np.array_equal(rf, f) and np.array_equal(rc, c)
+    tm.export(tmp_path / "ascii.ply", encoding="ascii")
+    assert read_ply(tmp_path / "ascii.ply") is None
+    quads = trimesh.Trimesh(vertices=v[:8], faces=[[0, 1, 2], [2, 3, 0]], process=False)
+    quads.export(tmp_path / "tri.ply", encoding="binary")
+    raw = (tmp_path / "tri.ply").read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    # turn the last triangle into a quad (count 4, one more index): the records no longer fit
+    (tmp_path / "quad.ply").write_bytes(head + b"end_header\n" + body[:-13] + bytes([4]) + np.array([2, 3, 0, 1], "<i4").tobytes())
+    assert read_ply(tmp_path / "quad.ply") is None
+    from humanfield.io import load_mesh
+
+    m = load_mesh(tmp_path / "theirs.ply")
+    assert np.allclose(m.vertices.numpy(), v, atol=1e-6) and np.array_equal(m.faces.numpy(), f) and np.array_equal(m.colors.numpy(), c)

@@ -39,11 +39,17 @@ def atomic_path(path: str | os.PathLike):
 
 def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
     """Write a mesh (with vertex colours when present) as PLY, OBJ or GLB, by suffix."""
-    import trimesh
-
     path = pathlib.Path(path)
     if path.suffix.lower() not in (".ply", ".obj", ".glb"):
         raise ValueError(f"{path}: unsupported mesh format {path.suffix!r} (use .ply, .obj or .glb)")
+    if path.suffix.lower() == ".ply":  # our own writer: no trimesh import
+        from humanfield.io.ply import write_ply
+
+        colors = None if mesh.colors is None else mesh.colors.cpu().numpy()
+        with atomic_path(path) as tmp:
+            write_ply(tmp, mesh.vertices.detach().cpu().numpy(), mesh.faces.cpu().numpy(), colors)
+        return
+    import trimesh
     tm = trimesh.Trimesh(
         vertices=mesh.vertices.detach().cpu().numpy().astype(np.float64),
         faces=mesh.faces.cpu().numpy(),
@@ -59,8 +65,6 @@ def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a triangle mesh (PLY, OBJ, GLB, STL, OFF); ``ValueError`` with a clear message if the
     file is missing, empty, unreadable or holds no triangles."""
-    import trimesh
-
     path = pathlib.Path(path)
     if not path.exists():
         raise ValueError(f"{path}: no such file")
@@ -70,6 +74,17 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise ValueError(f"{path}: empty file")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise ValueError(f"{path}: unsupported mesh format {path.suffix!r} (use one of {', '.join(MESH_SUFFIXES)})")
+    if path.suffix.lower() == ".ply":
+        from humanfield.io.ply import read_ply
+
+        fast = read_ply(path)
+        if fast is not None and len(fast[1]):
+            v, f, c = fast
+            if not np.isfinite(v).all():
+                raise ValueError(f"{path}: vertices contain NaN or infinite coordinates")
+            return Mesh(torch.as_tensor(v, dtype=torch.float32), torch.as_tensor(f), colors=None if c is None else torch.as_tensor(c))
+    import trimesh
+
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for malformed files

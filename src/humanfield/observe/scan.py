@@ -170,6 +170,18 @@ def load_observation(path: str | os.PathLike, as_points: bool = False, samples: 
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"{src}: points must have shape (N, 3), got {pts.shape}")
         return points_observation(torch.from_numpy(np.asarray(pts, np.float64)), None if nrm is None else torch.from_numpy(np.asarray(nrm, np.float64)), src)
+    if suffix == ".ply" and not as_points:  # the common binary layout without trimesh (~0.9 s to import)
+        from humanfield.io.ply import read_ply
+
+        fast = read_ply(path)
+        if fast is not None:
+            v, f, _ = fast
+            if len(f) == 0:
+                return points_observation(torch.from_numpy(v), None, src)
+            mesh, notes = clean_mesh(v, f, src)
+            obs = scan_observation(mesh, samples, source=src)
+            obs.notes = notes
+            return obs
     import trimesh
 
     try:
