@@ -151,11 +151,27 @@ def test_hand_search_keeps_only_hands_at_the_pose_wrists():
     assert det.calls == 8  # 2 sides x 2 crop sizes x (direct, mirrored)
 
 
+def _exact_observation(model, truth, cam):
+    """The body's own BlazePose landmarks seen exactly by ``cam``: an Observation2D with full
+    confidence and hip-centred metric landmarks in camera axes, and the landmarks (33, 3)."""
+    from humanfield.observe.photo import Observation2D
+
+    with torch.no_grad():
+        out = model(truth)
+        lm = out.keypoints["blazepose33"]
+        uv, _ = cam.project(lm)
+        pc = cam.world_to_camera(lm)[0]
+    names = out.keypoint_names["blazepose33"]
+    world = (pc - 0.5 * (pc[names.index("left_hip")] + pc[names.index("right_hip")])).double().numpy()
+    k = uv[0].double().numpy()
+    obs = Observation2D(k, np.ones(33), names, None, world, (*k.min(0), *k.max(0)), [], 0, (cam.width, cam.height), "truth")
+    return obs, lm[0]
+
+
 def test_feet_direction_follows_heel_and_toe_landmarks(body_model):
     """A body with its feet turned out and pointed, seen from the front: the fit's heel-to-toe
     directions follow the landmarks (the feet's direction comes from heel and foot_index)."""
     from humanfield.fit.photo import PhotoFitConfig, fit_photo
-    from humanfield.observe.photo import Observation2D
 
     p = body_model.neutral_params(1)
     pose = p.body_pose.clone()
@@ -164,22 +180,14 @@ def test_feet_direction_follows_heel_and_toe_landmarks(body_model):
     pose[0, fr] = torch.tensor([-0.25, 0.0, -0.45])
     truth = BodyParams(torch.tensor([[0.0, 0.0, math.radians(20)]]), pose, torch.tensor([[0.0, 3.0, 0.0]]), p.shape, body_model.name)
     cam = Camera.photo(512, 512, 600.0)
-    with torch.no_grad():
-        out = body_model(truth)
-        lm = out.keypoints["blazepose33"]
-        uv, _ = cam.project(lm)
-        pc = cam.world_to_camera(lm)[0]
-    names = out.keypoint_names["blazepose33"]
+    obs, t = _exact_observation(body_model, truth, cam)
+    names = obs.names
     ih, it = [names.index(f"{s}_heel") for s in ("left", "right")], [names.index(f"{s}_foot_index") for s in ("left", "right")]
-    world = (pc - 0.5 * (pc[names.index("left_hip")] + pc[names.index("right_hip")])).double().numpy()
-    k = uv[0].double().numpy()
-    obs = Observation2D(k, np.ones(33), names, None, world, (*k.min(0), *k.max(0)), [], 0, (512, 512), "truth")
     fit = fit_photo(body_model, obs, cam, PhotoFitConfig(iters_silhouette=0, level=False, hands=None))
     flat = BodyParams(truth.global_orient, p.body_pose, truth.transl, p.shape, body_model.name)  # the feet at rest
     with torch.no_grad():
         f = body_model(fit.params).keypoints["blazepose33"][0]
         r = body_model(flat).keypoints["blazepose33"][0]
-    t = lm[0]
 
     def angle(a, b):
         return math.degrees(math.acos(float(torch.nn.functional.cosine_similarity(a, b, dim=0).clamp(-1, 1))))
@@ -195,7 +203,6 @@ def test_photo_fit_recovers_proportions_the_phenotypes_cannot_express():
     the landmarks much better than a phenotypes-only fit, and finds the modifiers' signs."""
     from humanfield.body import load_body_model
     from humanfield.fit.photo import PhotoFitConfig, fit_photo
-    from humanfield.observe.photo import Observation2D
 
     prop = load_body_model("anny-proportions")
     plain = load_body_model("anny")
@@ -209,15 +216,7 @@ def test_photo_fit_recovers_proportions_the_phenotypes_cannot_express():
         pose[0, prop.joint_names.index(bone)] = torch.tensor(rv)
     truth = BodyParams(torch.tensor([[0.0, 0.0, math.radians(15)]]), pose, torch.tensor([[0.0, 3.2, 0.0]]), shape, prop.name)
     cam = Camera.photo(512, 512, 600.0)
-    with torch.no_grad():
-        out = prop(truth)
-        lm = out.keypoints["blazepose33"]
-        uv, _ = cam.project(lm)
-        pc = cam.world_to_camera(lm)[0]
-    names = out.keypoint_names["blazepose33"]
-    world = (pc - 0.5 * (pc[names.index("left_hip")] + pc[names.index("right_hip")])).double().numpy()
-    k = uv[0].double().numpy()
-    obs = Observation2D(k, np.ones(33), names, None, world, (*k.min(0), *k.max(0)), [], 0, (512, 512), "truth")
+    obs, _ = _exact_observation(prop, truth, cam)
     cfg = PhotoFitConfig(iters_silhouette=0, level=False, hands=None)
     fits = {m.name: fit_photo(m, obs, cam, cfg) for m in (plain, prop)}
     err = {n: f.report["keypoint_error_px"]["mean_confident"] for n, f in fits.items()}
