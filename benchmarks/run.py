@@ -94,6 +94,32 @@ def case_meshfield(points: int) -> dict:
     return res
 
 
+def case_signs(seeds: int) -> dict:
+    """Sign agreement of the hybrid and pseudo-normal signs with the winding number's, around
+    2 x ``seeds`` posed bodies (uniform and mocap poses): 200k near points (2 cm noise) and 100k
+    in the box 30 cm around each; points within 10 um of the surface are not counted."""
+    from humanfield.fields import MeshField
+    from humanfield.geometry import sample_surface
+
+    res = {"case": f"signs-{seeds}", "points": 0, "hybrid_disagree": 0, "normal_disagree": 0}
+    for seed in range(seeds):
+        for poses in ("uniform", "mocap"):
+            _, out = _body_field(seed=seed, poses=poses)
+            v = out.vertices[0]
+            g = torch.Generator().manual_seed(seed)
+            p, _, _, _ = sample_surface(v, out.faces, 200_000, generator=g)
+            near = p + torch.randn(p.shape, generator=g) * 0.02
+            lo, hi = v.min(0).values - 0.3, v.max(0).values + 0.3
+            pts = torch.cat([near, lo + (hi - lo) * torch.rand(100_000, 3, generator=g)])[None]
+            w = MeshField.from_body(out, sign="winding")(pts, with_semantics=False).sdf[0]
+            counted = w.abs() > 1e-5
+            res["points"] += int(counted.sum())
+            for mode in ("hybrid", "normal"):
+                s = MeshField.from_body(out, sign=mode)(pts, with_semantics=False).sdf[0]
+                res[f"{mode}_disagree"] += int(((torch.sign(s) != torch.sign(w)) & counted).sum())
+    return res
+
+
 def case_body(batch: int) -> dict:
     from humanfield.body import load_body_model, sample_bodies
 
@@ -621,6 +647,7 @@ def main() -> None:
         fn = {
             "extract": lambda m, r, poses="uniform": case_extract(m, int(r), poses),
             "meshfield": lambda n: case_meshfield(int(n)),
+            "signs": lambda n=6: case_signs(int(n)),
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),

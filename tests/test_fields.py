@@ -41,11 +41,88 @@ def test_meshfield_distance_matches_brute_force(posed_output):
 
 def test_hybrid_sign_equals_winding_number_on_self_intersecting_pose(posed_output):
     v, f = posed_output.vertices[0], posed_output.faces
-    pts = _near_points(v, f, 60000, 0.03, seed=4)
+    # Near points and far ones (closest features: edges and vertices), more than F of them so
+    # that the hybrid path (not the winding number it takes for small queries) runs.
+    lo, hi = v.min(0).values - 0.3, v.max(0).values + 0.3
+    far = lo + (hi - lo) * torch.rand(20000, 3, generator=torch.Generator().manual_seed(5))
+    pts = torch.cat([_near_points(v, f, 60000, 0.03, seed=4), far])
+    assert pts.shape[0] >= f.shape[0]
     w = MeshField(v, f, sign="winding")(pts[None], with_semantics=False).sdf[0]
     h = MeshField(v, f, sign="hybrid")(pts[None], with_semantics=False).sdf[0]
     assert torch.allclose(w.abs(), h.abs(), atol=1e-6)
     assert (torch.sign(w) == torch.sign(h)).float().mean() >= 0.9999
+
+
+def _tetrahedron():
+    v = torch.tensor([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64) * 0.3
+    f = torch.tensor([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    return v, f
+
+
+def test_pseudo_normal_sign_is_exact_at_sharp_edges_and_vertices():
+    # A tetrahedron's dihedral angle is 70.5 degrees: outside a sharp edge or vertex the closest
+    # face's own normal often points away from the point; only the edge's and vertex's
+    # pseudo-normals give the right side. Inside = on the inner side of all four planes.
+    v, f = _tetrahedron()
+    g = torch.Generator().manual_seed(0)
+    pts = (torch.rand(40000, 3, generator=g, dtype=torch.float64) - 0.5) * 2.0
+    tri = v[f]
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert ((n * (tri[:, 0] - v.mean(0))).sum(-1) > 0).all()  # outward, counter-clockwise faces
+    height = ((pts[:, None, :] - tri[None, :, 0]) * n[None]).sum(-1)  # (N, 4), > 0 outside a plane
+    inside = (height < 0).all(dim=1)
+    clear = height.abs().min(dim=1).values / n.norm(dim=-1).max() > 1e-6
+    for mode in ("normal", "hybrid"):
+        field = MeshField(v.float(), f, sign=mode)
+        sdf = field(pts.float()[None], with_semantics=False).sdf[0]
+        assert torch.equal((sdf < 0)[clear], inside[clear]), mode
+        # Sharp features were hit: the closest face's own normal alone gets some signs wrong.
+        if mode == "normal":
+            face = field._last_face
+            own = (n[face] * (pts - tri[face, 0])).sum(-1) < 0
+            assert (own != inside)[clear].sum() > 100
+
+
+def test_pseudo_normal_sign_on_a_coarse_torus_equals_the_winding_number():
+    # Saddle vertices and concave edges (the hole), points near and far.
+    mesh = trimesh.creation.torus(major_radius=0.5, minor_radius=0.2, major_sections=12, minor_sections=6)
+    v, f = torch.tensor(mesh.vertices, dtype=torch.float32), torch.tensor(mesh.faces)
+    g = torch.Generator().manual_seed(1)
+    pts = torch.cat([(torch.rand(30000, 3, generator=g) - 0.5) * torch.tensor([2.0, 2.0, 1.0]), _near_points(v, f, 30000, 0.02, seed=2)])
+    w = MeshField(v, f, sign="winding")(pts[None], with_semantics=False).sdf[0]
+    p = MeshField(v, f, sign="normal")(pts[None], with_semantics=False).sdf[0]
+    clear = w.abs() > 1e-5
+    assert torch.equal(torch.sign(w)[clear], torch.sign(p)[clear])
+    assert torch.allclose(w.abs(), p.abs(), atol=1e-6)
+
+
+def test_edge_neighbours_against_a_naive_edge_map():
+    from humanfield.fields._warp import edge_neighbours
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    faces = np.delete(mesh.faces, [3, 40, 41], axis=0)  # three holes' rims have edges of one face
+    faces = np.concatenate([faces, faces[:1]])  # and one edge of three faces (non-manifold)
+    users: dict = {}
+    for i, tri in enumerate(faces):
+        for k in range(3):
+            users.setdefault(frozenset((tri[k], tri[(k + 1) % 3])), []).append(i)
+    got = edge_neighbours(faces)
+    for i, tri in enumerate(faces):
+        for k in range(3):
+            u = users[frozenset((tri[k], tri[(k + 1) % 3]))]
+            want = [j for j in u if j != i][0] if len(u) == 2 else -1
+            assert got[i, k] == want
+
+
+def test_buried_faces_found_by_rays_equal_those_found_by_probes(posed_output):
+    from humanfield.fields._warp import buried_faces
+
+    field = MeshField.from_body(posed_output)
+    v, f = field._v_np[0], field._f_np
+    by_probes = buried_faces(field._meshes[0], v, f, closed=False)
+    by_rays = buried_faces(field._meshes[0], v, f, closed=True, parallel=field._parallel)
+    assert by_probes.sum() > 0  # the sampled pose does intersect itself
+    assert np.array_equal(by_probes, by_rays)
 
 
 def test_sphere_mesh_against_analytic_field():

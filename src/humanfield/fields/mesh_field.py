@@ -9,7 +9,18 @@ from typing import Literal
 import numpy as np
 import torch
 
-from humanfield.fields._warp import build_mesh, cast_rays, closest_faces, uncertain_faces, unsigned_distances
+from humanfield.fields._warp import (
+    PseudoNormals,
+    PseudoQuery,
+    build_mesh,
+    buried_faces,
+    cast_rays,
+    closest_faces,
+    closest_pseudo,
+    edge_neighbours,
+    morton_order,
+    unsigned_distances,
+)
 from humanfield.fields.base import Field, FieldSample
 from humanfield.geometry.triangles import closest_point_on_triangles, vertex_normals
 
@@ -28,10 +39,11 @@ class MeshField(Field):
       Danskin's theorem the gradient through the fixed closest triangle is the true one);
     * sign: the generalised winding number (threshold 0.5; robust to holes and to the
       self-intersections of posed bodies). ``sign='winding'`` evaluates it at every point;
-      ``sign='hybrid'`` (default) gives the same signs faster: it takes the pseudo-normal sign
-      of the closest face where that face is exposed (winding ~0 outside, ~1 inside, checked
-      once per field) and the winding number elsewhere; ``sign='normal'`` is pseudo-normal
-      only (exact for closed, non-self-intersecting meshes);
+      ``sign='hybrid'`` (default) gives the same signs faster: the angle-weighted pseudo-normal
+      of the closest feature (face, edge or vertex) where the closest face is exposed (winding
+      ~0 outside, ~1 inside, checked once per field, with two rings of neighbours, and every
+      face next to a hole's rim), the winding number elsewhere; ``sign='normal'`` is the
+      pseudo-normal only (exact for closed, non-self-intersecting meshes);
     * semantics and part: interpolated at the closest point (part: the closest corner's label).
 
     Queries are processed in chunks of ``chunk`` points so 10M points run in bounded memory,
@@ -44,6 +56,9 @@ class MeshField(Field):
         sign: "hybrid" (default), "winding" or "normal".
         chunk: points per warp launch (launches run on parallel threads).
         accuracy: Barnes-Hut accuracy of the winding number (warp's beta; higher is exacter).
+        hybrid_accuracy: the same for the winding numbers the hybrid sign takes (buried faces and
+            the one-off face check): 1.0 gave the signs of 2.0 on all of 45k points next to a
+            posed body's buried faces, 3x faster.
         refine: recompute the closest point on the found triangle in torch (exact in float64 and
             differentiable through the barycentrics); None means: when the dtype is float64.
     """
@@ -62,6 +77,7 @@ class MeshField(Field):
         chunk: int = 1 << 16,
         accuracy: float = 2.0,
         refine: bool | None = None,
+        hybrid_accuracy: float = 1.0,
     ) -> None:
         if vertices.ndim == 2:
             vertices = vertices[None]
@@ -83,16 +99,15 @@ class MeshField(Field):
         self.sign = sign
         self.chunk = int(chunk)
         self.accuracy = float(accuracy)
+        self.hybrid_accuracy = float(hybrid_accuracy)
         self.refine = refine
         dev = "cuda:0" if vertices.is_cuda else "cpu"
         v_np = vertices.detach().float().cpu().numpy()
         f_np = faces.cpu().numpy()
         self._meshes = [build_mesh(v_np[b], f_np, device=dev) for b in range(vertices.shape[0])]
         self._v_np, self._f_np, self._dev = v_np, f_np, dev
-        self._uncertain: dict[int, object] = {}
-        edges = v_np[0][f_np[:, [0, 1, 2]]] - v_np[0][f_np[:, [1, 2, 0]]]
-        # Pseudo-normal signs are trusted within two mean edge lengths of the surface.
-        self._near = 2.0 * float(np.linalg.norm(edges, axis=-1).mean())
+        self._tables: dict[tuple[int, str], PseudoNormals] = {}
+        self._neighbours: np.ndarray | None = None  # topology, shared with moved() fields
         self.query_count = 0  # number of points evaluated so far (for reports)
 
     def moved(self, vertices: torch.Tensor) -> "MeshField":
@@ -115,9 +130,7 @@ class MeshField(Field):
         for b, mesh in enumerate(self._meshes):
             mesh.points.assign(np.ascontiguousarray(v_np[b]))
             mesh.refit()
-        new.vertices, new._v_np, new._uncertain, new.query_count = vertices, v_np, {}, 0
-        edges = v_np[0][self._f_np[:, [0, 1, 2]]] - v_np[0][self._f_np[:, [1, 2, 0]]]
-        new._near = 2.0 * float(np.linalg.norm(edges, axis=-1).mean())
+        new.vertices, new._v_np, new._tables, new.query_count = vertices, v_np, {}, 0
         self._meshes = _MovedAway()
         return new
 
@@ -137,30 +150,60 @@ class MeshField(Field):
         return torch.stack([v.min(dim=1).values, v.max(dim=1).values], dim=1)
 
     # ------------------------------------------------------------------ queries
-    def _locate(self, b: int, points: torch.Tensor, outside: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Closest face, warp barycentrics and sign for (N, 3) points, chunked and threaded
-        (``outside``: the caller knows the points are outside; the sign is +1)."""
+    def _pseudo_tables(self, b: int, mode: str) -> PseudoNormals:
+        """The pseudo-normal tables of field ``b``: in "hybrid" mode with the faces that need the
+        winding number flagged (buried ones, and those at a hole's rim), in "normal" none."""
+        key = (b, mode)
+        if key not in self._tables:
+            if self._neighbours is None:
+                self._neighbours = edge_neighbours(self._f_np)
+            if mode == "hybrid":
+                closed = bool((self._neighbours >= 0).all())
+                flags = buried_faces(self._meshes[b], self._v_np[b], self._f_np, self.hybrid_accuracy, parallel=self._parallel, closed=closed)
+                flags |= (self._neighbours < 0).any(axis=1)
+            else:
+                flags = np.zeros(len(self._f_np), dtype=bool)
+            self._tables[key] = PseudoNormals(self._v_np[b], self._f_np, self._neighbours, flags, self._dev)
+        return self._tables[key]
+
+    def _locate(self, b: int, points: torch.Tensor, outside: bool = False):
+        """Closest face (N,), warp barycentrics (N, 2), sign (N,) and the float32 distance (N,)
+        or None, for (N, 3) points, chunked and threaded (``outside``: the caller knows the
+        points are outside; the sign is +1)."""
         n = points.shape[0]
         mesh = self._meshes[b]
-        mode = "normal" if outside else self.sign
-        if mode == "hybrid" and n < 4 * self.faces.shape[0] and b not in self._uncertain:
-            # Classifying the faces costs ~2F winding queries and saves ~2/3 of one per point:
-            # not worth it for fewer than ~4F points (e.g. the queries of one fitting step).
+        mode = "outside" if outside else self.sign
+        if mode == "hybrid" and n < self.faces.shape[0] and (b, "hybrid") not in self._tables:
+            # Flagging the buried faces costs ~2F winding queries at the hybrid's accuracy and
+            # saves most of one per point: not worth it for fewer than ~F points (e.g. the
+            # queries of one fitting step).
             mode = "winding"
-        flags = None
-        if mode == "hybrid":
-            if b not in self._uncertain:
-                self._uncertain[b] = uncertain_faces(mesh, self._v_np[b], self._f_np, self._dev)
-            flags = self._uncertain[b]
+        # The pseudo-normal kernel writes through CPU tensors; CUDA meshes take warp's own
+        # pseudo-normal ("normal") or the winding number.
+        tables = self._pseudo_tables(b, mode) if mode in ("hybrid", "normal") and not self.vertices.is_cuda else None
+        if mode == "hybrid" and tables is None:
+            mode = "winding"
+
+        if tables is not None:
+            # Spatially coherent queries traverse the BVH faster (~25 %): visit them along a
+            # z-order curve; the kernel writes each answer in place.
+            order = morton_order(points) if n > 4 * self.chunk else torch.arange(n)
+            out = PseudoQuery(points, order)
+            self._parallel(n, lambda s: closest_pseudo(mesh, out, s, min(s + self.chunk, n), tables, self.hybrid_accuracy))
+            dev = points.device
+            return out.face.long().to(dev), out.bary.to(dev), out.sign.to(dev), out.dist.to(dev)
 
         order = None
-        if n > 4 * self.chunk:
-            # Spatially coherent queries traverse the BVH faster (~15 %): sort by Morton code.
-            order = _morton_order(points)
+        if n > 4 * self.chunk and not points.is_cuda:
+            order = morton_order(points)
             points = points[order]
 
         def run(s: int):
-            return closest_faces(mesh, points[s : s + self.chunk], mode, self.accuracy, flags, self._near)
+            p = points[s : s + self.chunk]
+            if mode == "outside":
+                f, uv, _ = closest_faces(mesh, p, "normal")
+                return f, uv, None
+            return closest_faces(mesh, p, mode, self.accuracy)
 
         parts = self._parallel(n, run)
         face = torch.cat([p[0] for p in parts]).to(points.device)
@@ -170,7 +213,7 @@ class MeshField(Field):
             inv = torch.empty_like(order)
             inv[order] = torch.arange(n, device=order.device)
             face, bary, sign = face[inv], bary[inv], sign[inv]
-        return face, bary, sign
+        return face, bary, sign, None
 
     def query_one(self, b: int, points: torch.Tensor, with_semantics: bool = True, outside: bool = False) -> FieldSample:
         """Query field ``b`` at (1, N, 3) points (``outside``: see :meth:`Field.query_outside`)."""
@@ -181,14 +224,18 @@ class MeshField(Field):
         self.query_count += p.shape[0]
         dtype = p.dtype
         with torch.no_grad():
-            face, uv, sign = self._locate(b, p, outside)
+            face, uv, sign, kdist = self._locate(b, p, outside)
         if (face < 0).any():
             raise RuntimeError("BVH query found no closest triangle (empty mesh?)")
         self._last_face = face
+        refine = self.refine if self.refine is not None else dtype == torch.float64
+        needs_grad = torch.is_grad_enabled() and (p.requires_grad or self.vertices.requires_grad)
+        if kdist is not None and not refine and not needs_grad and not with_semantics:
+            # The kernel's float32 distance is the one torch would rebuild: skip the gathers.
+            return FieldSample(sign.to(dtype) * kdist.to(dtype))
         verts = self.vertices[b].to(dtype)
         tri_idx = self.faces[face]  # (N, 3)
         a, bb, c = verts[tri_idx[:, 0]], verts[tri_idx[:, 1]], verts[tri_idx[:, 2]]
-        refine = self.refine if self.refine is not None else dtype == torch.float64
         if refine:
             cp, bary = closest_point_on_triangles(p, a, bb, c)
         else:
@@ -209,18 +256,20 @@ class MeshField(Field):
             part = self.part[tri_idx.gather(1, corner)[:, 0]]
         return FieldSample(sdf, sem, part)
 
-    def _parallel(self, n: int, run) -> list:
-        """``run(start)`` over chunks of ``self.chunk`` of n items, on threads for CPU meshes."""
-        if n <= self.chunk or self.vertices.is_cuda:
-            return [run(s) for s in range(0, max(n, 1), self.chunk)]
+    def _parallel(self, n: int, run, chunk: int | None = None) -> list:
+        """``run(start)`` over chunks of ``chunk`` (default ``self.chunk``) of n items, on
+        threads for CPU meshes."""
+        chunk = self.chunk if chunk is None else chunk
+        if n <= chunk or self.vertices.is_cuda:
+            return [run(s) for s in range(0, max(n, 1), chunk)]
         with concurrent.futures.ThreadPoolExecutor(_threads()) as pool:
-            return list(pool.map(run, range(0, n, self.chunk)))
+            return list(pool.map(run, range(0, n, chunk)))
 
     def smooth_normals_one(self, b: int, points: torch.Tensor) -> torch.Tensor:
         """(1, N, 3) vertex normals interpolated at the closest points of (1, N, 3) points
         (Phong shading normals for pictures; not the field's gradient). No gradient."""
         with torch.no_grad():
-            face, uv, _ = self._locate(b, points[0].detach(), outside=True)
+            face, uv, _, _ = self._locate(b, points[0].detach(), outside=True)
             vn = vertex_normals(self.vertices[b].detach().to(points.dtype), self.faces)
             u, v = uv[:, 0].to(points.dtype), uv[:, 1].to(points.dtype)
             tri = vn[self.faces[face]]
@@ -276,19 +325,6 @@ class MeshField(Field):
         sem = None if samples[0].semantics is None else torch.stack([s.semantics for s in samples])
         part = None if samples[0].part is None else torch.stack([s.part for s in samples])
         return FieldSample(sdf, sem, part)
-
-
-def _morton_order(points: torch.Tensor, bits: int = 10) -> torch.Tensor:
-    """Permutation sorting (N, 3) points along a Z-order curve."""
-    p = points.detach()
-    lo = p.min(0).values
-    span = (p.max(0).values - lo).max().clamp_min(1e-12)
-    q = ((p - lo) / span * ((1 << bits) - 1)).long()
-    code = torch.zeros(p.shape[0], dtype=torch.long, device=p.device)
-    for bit in range(bits):
-        for axis in range(3):
-            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
-    return torch.argsort(code)
 
 
 class _MovedAway:
