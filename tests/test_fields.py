@@ -53,6 +53,20 @@ def test_hybrid_sign_equals_winding_number_on_self_intersecting_pose(posed_outpu
     assert (torch.sign(w) == torch.sign(h)).float().mean() >= 0.9999
 
 
+def test_hybrid_sign_equals_winding_number_next_to_a_hole(posed_output):
+    # An 8 cm hole: around it the winding number is fractional, so the hybrid must not trust
+    # pseudo-normals farther out, nor a coarser winding number.
+    v, f = posed_output.vertices[0], posed_output.faces
+    centre = v[1000]
+    f = f[(v[f].mean(1) - centre).norm(dim=1) > 0.04]
+    g = torch.Generator().manual_seed(0)
+    pts = torch.cat([_near_points(v, f, 40000, 0.02, seed=1), centre + torch.randn(20000, 3, generator=g) * 0.05])
+    w = MeshField(v, f, sign="winding")(pts[None], with_semantics=False).sdf[0]
+    h = MeshField(v, f, sign="hybrid")(pts[None], with_semantics=False).sdf[0]
+    clear = w.abs() > 1e-5
+    assert torch.equal(torch.sign(w)[clear], torch.sign(h)[clear])
+
+
 def _tetrahedron():
     v = torch.tensor([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64) * 0.3
     f = torch.tensor([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])

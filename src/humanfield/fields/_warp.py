@@ -75,6 +75,7 @@ def kernels():
         order: wp.array(dtype=wp.int64),
         accuracy: float,
         uncertain: wp.array(dtype=wp.int32),
+        near: float,
         face_n: wp.array(dtype=wp.vec3),
         edge_n: wp.array(dtype=wp.vec3),
         vert_n: wp.array(dtype=wp.vec3),
@@ -87,7 +88,8 @@ def kernels():
         # Sign from the angle-weighted pseudo-normal of the closest feature (Baerentzen and
         # Aanaes 2005: exact for a closed, non-self-intersecting mesh at any distance). The
         # winding number where the closest face may be buried (``uncertain``: flagged once per
-        # field): there the pseudo-normal's side is not the inside.
+        # field): there the pseudo-normal's side is not the inside; and, for a mesh with holes,
+        # farther than ``near`` (where a hole's solid angle can swing the winding number).
         # points[i] is the query order[i]: sorted along a z-order curve by the caller, the
         # traversals of neighbouring threads share cache lines; answers go back in place.
         i = wp.tid()
@@ -105,7 +107,7 @@ def kernels():
         face[tid] = f
         bary[tid] = wp.vec2(u, v)
         dist[tid] = wp.length(d)
-        if uncertain[f] != 0:
+        if uncertain[f] != 0 or dist[tid] > near:
             sign[tid] = wp.mesh_query_point_sign_winding_number(mesh, p, 1.0e6, accuracy, 0.5).sign
             return
         n = face_n[f]
@@ -298,7 +300,8 @@ class PseudoNormals:
     and the flags (F,) int32 of faces whose sign needs the winding number. Warp arrays."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, neighbours: np.ndarray, uncertain: np.ndarray, device: str):
-        """``uncertain``: (F,) bool, the faces signed by the winding number instead."""
+        """``uncertain``: (F,) bool, the faces signed by the winding number instead; for a mesh
+        with a hole's rim, also every point farther than two mean edge lengths."""
         wp = warp()
         v = vertices.astype(np.float64)
         tri = v[faces]
@@ -313,6 +316,8 @@ class PseudoNormals:
             cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
             np.add.at(vert_n, faces[:, k], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * n)
         flags = uncertain
+        edges = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=-1)
+        self.near = float("inf") if (neighbours >= 0).all() else 2.0 * float(edges.mean())
 
         def vec3(x):
             return wp.array(np.ascontiguousarray(x.reshape(-1, 3), dtype=np.float32), dtype=wp.vec3, device=device)
@@ -347,7 +352,8 @@ def closest_pseudo(mesh, query: PseudoQuery, start: int, stop: int, tables: Pseu
     wp = warp()
     t = tables
     pts = wp.from_torch(query.visit[start:stop], dtype=wp.vec3)
-    inputs = [mesh.id, pts, wp.from_torch(query.order[start:stop]), float(accuracy), t.uncertain, t.face_n, t.edge_n, t.vert_n, t.indices]
+    order = wp.from_torch(query.order[start:stop])
+    inputs = [mesh.id, pts, order, float(accuracy), t.uncertain, t.near, t.face_n, t.edge_n, t.vert_n, t.indices]
     _launch("pseudo", dim=stop - start, inputs=inputs, outputs=query._out, device=str(mesh.device))
 
 
@@ -364,7 +370,14 @@ def morton_order(points: torch.Tensor) -> torch.Tensor:
 
 
 def buried_faces(
-    mesh, vertices: np.ndarray, faces: np.ndarray, accuracy: float = 1.0, rings: int = 2, parallel=None, closed: bool = False
+    mesh,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    accuracy: float = 1.0,
+    rings: int = 2,
+    parallel=None,
+    closed: bool = False,
+    also: np.ndarray | None = None,
 ) -> np.ndarray:
     """Flags (F,) bool of faces whose pseudo-normal sign may disagree with the winding number.
 
@@ -374,7 +387,8 @@ def buried_faces(
     ``parallel(n, run, chunk)`` maps ``run(start)`` over chunks (MeshField's thread pool).
     ``closed``: the mesh is watertight, so the winding number just outside a face is 0 when a
     ray from there along the normal meets nothing (it counts the signed crossings of any ray);
-    only the other faces need the two winding-number probes.
+    only the other faces need the two winding-number probes. ``also``: (F,) bool faces to flag
+    besides (a hole's rim), dilated with the rest.
     """
     tri = vertices[faces]
     centroid = tri.mean(axis=1)
@@ -403,6 +417,8 @@ def buried_faces(
     k = len(todo)
     bad = area2 < 1e-14
     bad[todo] |= (sign[:k] < 0) | (sign[k:] > 0)
+    if also is not None:
+        bad |= also
     if bad.any() and rings > 0:
         nv = int(faces.max()) + 1
         for _ in range(rings):

@@ -56,9 +56,10 @@ class MeshField(Field):
         sign: "hybrid" (default), "winding" or "normal".
         chunk: points per warp launch (launches run on parallel threads).
         accuracy: Barnes-Hut accuracy of the winding number (warp's beta; higher is exacter).
-        hybrid_accuracy: the same for the winding numbers the hybrid sign takes (buried faces and
-            the one-off face check): 1.0 gave the signs of 2.0 on all of 45k points next to a
-            posed body's buried faces, 3x faster.
+        hybrid_accuracy: the same for the winding numbers the hybrid sign takes on a closed mesh
+            (buried faces and the one-off face check): 1.0 gave the signs of 2.0 on all of 45k
+            points next to a posed body's buried faces, 3x faster. Meshes with holes use
+            ``accuracy`` there.
         refine: recompute the closest point on the found triangle in torch (exact in float64 and
             differentiable through the barycentrics); None means: when the dtype is float64.
     """
@@ -158,13 +159,22 @@ class MeshField(Field):
             if self._neighbours is None:
                 self._neighbours = edge_neighbours(self._f_np)
             if mode == "hybrid":
-                closed = bool((self._neighbours >= 0).all())
-                flags = buried_faces(self._meshes[b], self._v_np[b], self._f_np, self.hybrid_accuracy, parallel=self._parallel, closed=closed)
-                flags |= (self._neighbours < 0).any(axis=1)
+                rim = (self._neighbours < 0).any(axis=1)
+                flags = buried_faces(
+                    self._meshes[b], self._v_np[b], self._f_np, self._fallback_accuracy(), parallel=self._parallel, closed=not rim.any(), also=rim
+                )
             else:
                 flags = np.zeros(len(self._f_np), dtype=bool)
             self._tables[key] = PseudoNormals(self._v_np[b], self._f_np, self._neighbours, flags, self._dev)
+            if mode == "normal":
+                self._tables[key].near = float("inf")  # the pseudo-normal only, as asked
         return self._tables[key]
+
+    def _fallback_accuracy(self) -> float:
+        """The winding number's accuracy where the hybrid needs it: near-integer values on a
+        closed mesh tolerate ``hybrid_accuracy``; next to a hole they are fractional, and the
+        signs of 1.0 and 2.0 differ there (0.04 % of points around a body with an 8 cm hole)."""
+        return self.hybrid_accuracy if (self._neighbours >= 0).all() else self.accuracy
 
     def _locate(self, b: int, points: torch.Tensor, outside: bool = False):
         """Closest face (N,), warp barycentrics (N, 2), sign (N,) and the float32 distance (N,)
@@ -189,7 +199,8 @@ class MeshField(Field):
             # z-order curve; the kernel writes each answer in place.
             order = morton_order(points) if n > 4 * self.chunk else torch.arange(n)
             out = PseudoQuery(points, order)
-            self._parallel(n, lambda s: closest_pseudo(mesh, out, s, min(s + self.chunk, n), tables, self.hybrid_accuracy))
+            acc = self._fallback_accuracy()
+            self._parallel(n, lambda s: closest_pseudo(mesh, out, s, min(s + self.chunk, n), tables, acc))
             dev = points.device
             return out.face.long().to(dev), out.bary.to(dev), out.sign.to(dev), out.dist.to(dev)
 
