@@ -67,6 +67,22 @@ def test_hybrid_sign_equals_winding_number_next_to_a_hole(posed_output):
     assert torch.equal(torch.sign(w)[clear], torch.sign(h)[clear])
 
 
+def test_hybrid_sign_equals_winding_number_on_a_marching_cubes_scan(body_model):
+    # Extracted surfaces have fins and spikes whose sides' normals nearly cancel: there a
+    # float32 closest point on the wrong side of the feature flips a pseudo-normal's sign.
+    from humanfield.data.synthetic import make_scan
+
+    scan = make_scan(body_model, seed=4, frame="body")
+    v, f = scan.mesh.vertices.float(), scan.mesh.faces
+    g = torch.Generator().manual_seed(2)
+    lo, hi = v.min(0).values - 0.3, v.max(0).values + 0.3
+    pts = torch.cat([_near_points(v, f, 40000, 0.01, seed=3), lo + (hi - lo) * torch.rand(40000, 3, generator=g)])
+    w = MeshField(v, f, sign="winding")(pts[None], with_semantics=False).sdf[0]
+    h = MeshField(v, f, sign="hybrid")(pts[None], with_semantics=False).sdf[0]
+    clear = w.abs() > 1e-5
+    assert torch.equal(torch.sign(w)[clear], torch.sign(h)[clear])
+
+
 def _tetrahedron():
     v = torch.tensor([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=torch.float64) * 0.3
     f = torch.tensor([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])

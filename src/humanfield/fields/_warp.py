@@ -200,15 +200,16 @@ _LOADED: set = set()
 def _launch(name: str, **kwargs) -> None:
     """wp.launch of kernel ``name``; its first launch runs under a lock, because warp loads a
     module lazily on first launch and that is not thread-safe (MeshField runs chunks in a
-    thread pool: two threads loading at once fail with a KeyError inside warp)."""
+    thread pool: two threads loading at once fail with a KeyError inside warp). The kernels are
+    first defined under the lock too: two threads defining them at once register two versions
+    of each in one module, and a launch then finds a kernel the loaded module never hashed."""
     wp = warp()
-    kernel = kernels()[name]
     key = (name, kwargs.get("device"))
     if key in _LOADED:
-        wp.launch(kernel, **kwargs)
+        wp.launch(kernels()[name], **kwargs)
         return
     with _LOAD_LOCK:
-        wp.launch(kernel, **kwargs)
+        wp.launch(kernels()[name], **kwargs)
         _LOADED.add(key)
 
 
@@ -299,9 +300,15 @@ class PseudoNormals:
     per corner edge (3F,: sum of the two faces' normals), angle-weighted vertex normals (V,),
     and the flags (F,) int32 of faces whose sign needs the winding number. Warp arrays."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, neighbours: np.ndarray, uncertain: np.ndarray, device: str):
+    def __init__(
+        self, vertices: np.ndarray, faces: np.ndarray, neighbours: np.ndarray, uncertain: np.ndarray, device: str, sharp: float = 0.0
+    ):
         """``uncertain``: (F,) bool, the faces signed by the winding number instead; for a mesh
-        with a hole's rim, also every point farther than two mean edge lengths."""
+        with a hole's rim, also every point farther than two mean edge lengths. ``sharp``: also
+        flag the faces at a vertex or edge whose pseudo-normal is shorter than this fraction of
+        its weights (a fin or spike, e.g. of a marching-cubes scan: there the normals of its
+        sides nearly cancel, and a float32 closest point on the wrong side of the feature
+        flips the sign)."""
         wp = warp()
         v = vertices.astype(np.float64)
         tri = v[faces]
@@ -310,12 +317,21 @@ class PseudoNormals:
         across = np.where(neighbours >= 0, neighbours, np.arange(len(faces))[:, None])
         edge_n = n[:, None, :] + n[across]
         vert_n = np.zeros_like(v)
+        weight = np.zeros(len(v))
         for k in range(3):
             a = tri[:, (k + 1) % 3] - tri[:, k]
             b = tri[:, (k + 2) % 3] - tri[:, k]
             cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
-            np.add.at(vert_n, faces[:, k], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * n)
-        flags = uncertain
+            angle = np.arccos(np.clip(cos, -1.0, 1.0))
+            np.add.at(vert_n, faces[:, k], angle[:, None] * n)
+            np.add.at(weight, faces[:, k], angle)
+        flags = uncertain.copy()
+        if sharp > 0:
+            thin_vertex = np.linalg.norm(vert_n, axis=1) < sharp * weight
+            thin_edge = np.linalg.norm(edge_n, axis=-1) < 2.0 * sharp
+            flags |= thin_vertex[faces].any(axis=1) | thin_edge.any(axis=1)
+            thin_edge &= neighbours >= 0
+            flags[neighbours[thin_edge]] = True
         edges = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=-1)
         self.near = float("inf") if (neighbours >= 0).all() else 2.0 * float(edges.mean())
 

@@ -165,7 +165,8 @@ class MeshField(Field):
                 )
             else:
                 flags = np.zeros(len(self._f_np), dtype=bool)
-            self._tables[key] = PseudoNormals(self._v_np[b], self._f_np, self._neighbours, flags, self._dev)
+            sharp = 0.3 if mode == "hybrid" else 0.0
+            self._tables[key] = PseudoNormals(self._v_np[b], self._f_np, self._neighbours, flags, self._dev, sharp=sharp)
             if mode == "normal":
                 self._tables[key].near = float("inf")  # the pseudo-normal only, as asked
         return self._tables[key]

@@ -171,7 +171,9 @@ def fit_residual(
     lo, hi = v.amin(0) - 0.1, v.amax(0) + 0.1
     space = lo + (hi - lo) * torch.rand(config.space_samples, 3, generator=g, dtype=torch.float64)
     x = torch.cat([near, space]).float()
-    scan_field = MeshField(scan_vertices.float(), scan_faces, sign="winding")
+    # The hybrid sign is the winding number's (holes, self-intersections and the fins of
+    # marching-cubes scans included; tests/test_fields.py) at a fraction of its cost.
+    scan_field = MeshField(scan_vertices.float(), scan_faces, sign="hybrid")
     with torch.no_grad():
         target = scan_field(x[None], with_semantics=False).sdf[0].float()
         s = body(x[None].to(body.bounds.dtype), with_semantics=True)
