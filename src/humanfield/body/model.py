@@ -119,7 +119,9 @@ class AnnyBody(BodyModel):
         named ``name`` (default "anny-local"). Every variant has the same mesh and skeleton."""
         import warp
 
-        warp.config.quiet = True  # anny initialises warp; keep its banner off the console
+        from humanfield.fields._warp import quiet_warp
+
+        quiet_warp(warp)  # anny initialises warp; keep its banner off the console
         import anny
         import anny.paths
 

@@ -17,9 +17,17 @@ def warp():
     os.environ.setdefault("WARP_CACHE_PATH", str(_kernel_cache()))
     import warp as wp
 
-    wp.config.quiet = True
+    quiet_warp(wp)
     wp.init()
     return wp
+
+
+def quiet_warp(wp) -> None:
+    """Keep warp's banner, module-load lines and its no-CUDA-driver warning off the console
+    (``config.quiet`` until warp 1.x, ``config.log_level`` since; errors still print)."""
+    wp.config.quiet = True
+    if hasattr(wp.config, "log_level"):
+        wp.config.log_level = getattr(wp, "LOG_ERROR", 40)
 
 
 def _kernel_cache():
