@@ -110,8 +110,9 @@ def esv(predictions: torch.Tensor) -> torch.Tensor:
     Returns:
         mean over subjects and parameters of the standard deviation across the K views
         (population std). 0 means the prediction is independent of the view (disentangled).
-    Note: this is our operational reading of ImpHMR's ESV; check it against the paper's text
-    before comparing numbers with the paper.
+    ImpHMR's ESV is this with D = the shape coefficients (the mean over them of their standard
+    deviation over the viewing directions, then over subjects): for Anny, the 6 phenotypes.
+    The seed does not say population or sample deviation; this is the population one.
     """
     if predictions.ndim != 3 or predictions.shape[1] < 2:
         raise ValueError("predictions must have shape (S, K >= 2, D)")

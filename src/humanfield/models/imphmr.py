@@ -1,0 +1,358 @@
+"""ImpHMR on Anny: one photo's detector outputs to body parameters through a neural feature field.
+
+The network (ImpHMR, Cho et al. 2023; see docs/imphmr.md for every change from the paper):
+
+* **Input**, what a real photo also yields: the detector's person mask and its 33 BlazePose
+  landmarks as Gaussian heatmaps, in a square crop around the person (:func:`crop_inputs`),
+  ``input_size`` pixels across. No RGB: the paper's ResNet-50 on RGB is replaced by a small
+  convolutional encoder trained from scratch on synthetic people.
+* **Encoder g** with CBAM's spatial attention A: z_fg = sum(A * features) / sum(A), then a
+  linear layer to ``latent``.
+* **Feature field h** (GIRAFFE's object field): an MLP of a point x (10 octaves of positional
+  encoding) and a ray direction r (4 octaves), conditioned on z_fg, returning a density sigma
+  and a feature. Its space is the canonical cube [-1, 1]^3 of the crop: x right, y down, z away
+  from the camera, like the camera's own axes.
+* **Volume rendering**: orthographic rays through a ``rays`` x ``rays`` grid (4 x 4 in the paper),
+  ``samples`` midpoint samples each (32), from a viewing direction phi: the camera turned by phi
+  about the y axis around the cube's centre (phi = 0: the photo's camera).
+* **Regressor R** (SPIN/HMR's iterative error feedback, 3 iterations) from the feature map to the
+  body in that view: the root orientation in the view's camera axes and 25 joints (the pose
+  prior's 23 and the pelvis bones; 6D rotations), the 6 phenotypes, and a weak-perspective camera (s, tx, ty) in the crop's
+  normalised coordinates (u = s (X + tx), v = s (Y + ty), root-centred X, Y in metres).
+* **Geometric guidance**: 5 transposed convolutions + BN + ReLU from the seen view's feature map
+  to a 128 x 128 silhouette logit.
+* **Baseline-PTN** (``field="ptn"``): a 4 x 4 x 4 feature volume from z_fg, turned by phi and
+  max-projected along the view, instead of the field.
+
+Unseen views: for phi != 0 the prediction should be the body turned by -phi about the camera's
+y axis (:func:`turn_orientation`): pose, shape and the turned orientation agree with phi = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+
+from humanfield.models.pose_prior import PRIOR_JOINTS, sixd_to_rotmat
+
+KEYPOINTS = 33
+# The pose prior's 23 joints and the two pelvis bones the mocap also drives (without them the
+# true parameters miss the true landmarks by up to 8 cm; the toes left at rest cost < 1 cm).
+POSE_JOINTS = PRIOR_JOINTS + ("pelvis.L", "pelvis.R")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpHMRConfig:
+    """Network sizes (the shipped checkpoint records the ones it was trained with).
+
+    ``feature`` is the rendered feature's width (2048 in the paper; sized for the CPU)."""
+
+    input_size: int = 64
+    heatmap_sigma: float = 1.5
+    channels: tuple[int, ...] = (32, 64, 128, 256)
+    latent: int = 256
+    field_width: int = 128
+    field_layers: int = 4
+    feature: int = 64
+    x_octaves: int = 10
+    r_octaves: int = 4
+    rays: int = 4
+    samples: int = 32
+    iterations: int = 3
+    head_width: int = 512
+    field: str = "field"  # "field" (ImpHMR) or "ptn" (Baseline-PTN)
+    silhouette_size: int = 128
+
+    def __post_init__(self) -> None:
+        if self.field not in ("field", "ptn"):
+            raise ValueError("field must be 'field' (ImpHMR) or 'ptn' (Baseline-PTN)")
+        if self.input_size % (2 ** len(self.channels)):
+            raise ValueError("input_size must be divisible by 2 ** len(channels)")
+
+
+PARAM_SIZES = {"orient": 6, "pose": 6 * len(POSE_JOINTS), "shape": 6, "cam": 3}
+NUM_PARAMS = sum(PARAM_SIZES.values())
+
+
+# ---------------------------------------------------------------------- pure functions
+def positional_encoding(x: torch.Tensor, octaves: int) -> torch.Tensor:
+    """NeRF's encoding: (..., D) -> (..., D (1 + 2 octaves)) = [x, sin(2^k pi x), cos(2^k pi x)]
+    for k = 0 .. octaves - 1, grouped by function then octave. Differentiable."""
+    if octaves == 0:
+        return x
+    freq = (2.0 ** torch.arange(octaves, dtype=x.dtype, device=x.device)) * math.pi  # (O,)
+    ang = x[..., None, :] * freq[:, None]  # (..., O, D)
+    return torch.cat([x, torch.sin(ang).flatten(-2), torch.cos(ang).flatten(-2)], dim=-1)
+
+
+def composite(sigma: torch.Tensor, features: torch.Tensor, delta: torch.Tensor | float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Volume rendering by quadrature along rays.
+
+    Args:
+        sigma: (..., S) densities at S samples; features: (..., S, C); delta: sample spacing.
+    Returns:
+        feature (..., C) = sum_i T_i alpha_i f_i with alpha_i = 1 - exp(-sigma_i delta_i) and
+        T_i = prod_{j<i} (1 - alpha_j); and the transmittance left after the ray (..., ).
+    """
+    alpha = 1.0 - torch.exp(-sigma * delta)
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], dim=-1), dim=-1)
+    w = alpha * trans[..., :-1]
+    return (w[..., None] * features).sum(-2), trans[..., -1]
+
+
+def yaw_matrix(phi: torch.Tensor) -> torch.Tensor:
+    """(B,) radians -> (B, 3, 3) rotation about the y axis (camera axes: y down)."""
+    c, s = torch.cos(phi), torch.sin(phi)
+    z, o = torch.zeros_like(phi), torch.ones_like(phi)
+    return torch.stack([torch.stack([c, z, s], -1), torch.stack([z, o, z], -1), torch.stack([-s, z, c], -1)], -2)
+
+
+def view_rays(phi: torch.Tensor, rays: int, samples: int) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Orthographic rays of the virtual camera turned by phi about y around the cube's centre.
+
+    Returns points (B, rays*rays, samples, 3) at the samples' midpoints, unit directions
+    (B, rays*rays, 3) and the sample spacing (the cube is [-1, 1]^3)."""
+    B = phi.shape[0]
+    g = (torch.arange(rays, dtype=phi.dtype, device=phi.device) + 0.5) / rays * 2 - 1
+    t = (torch.arange(samples, dtype=phi.dtype, device=phi.device) + 0.5) / samples * 2 - 1
+    v, u = torch.meshgrid(g, g, indexing="ij")
+    local = torch.stack([u[..., None].expand(-1, -1, samples), v[..., None].expand(-1, -1, samples), t.expand(rays, rays, samples)], -1)
+    local = local.reshape(1, rays * rays, samples, 3)
+    R = yaw_matrix(phi)  # virtual camera axes -> canonical
+    pts = local @ R.transpose(1, 2)[:, None]
+    dirs = R[:, :, 2][:, None].expand(B, rays * rays, 3)
+    return pts, dirs, 2.0 / samples
+
+
+def turn_orientation(R_root: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """The root orientation (B, 3, 3) in camera axes seen by the camera turned by phi about y:
+    R_y(phi)^T R_root (the virtual camera's axes are R_y(phi) in the photo camera's)."""
+    return yaw_matrix(phi).transpose(1, 2) @ R_root
+
+
+def rotmat_to_6d(R: torch.Tensor) -> torch.Tensor:
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def split_params(x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """(B, NUM_PARAMS) -> orient (B, 3, 3), pose (B, J, 3, 3), shape (B, 6) (the phenotypes:
+    the sigmoid of their slots), cam (B, 3)."""
+    B = x.shape[0]
+    o, p, s = PARAM_SIZES["orient"], PARAM_SIZES["pose"], PARAM_SIZES["shape"]
+    return {
+        "orient": sixd_to_rotmat(x[:, :o]),
+        "pose": sixd_to_rotmat(x[:, o : o + p].reshape(B, len(POSE_JOINTS), 6)),
+        "shape": torch.sigmoid(x[:, o + p : o + p + s]),  # phenotypes stay in (0, 1), gradients flow
+        "cam": x[:, o + p + s :],
+    }
+
+
+# ---------------------------------------------------------------------- the crop
+def crop_box(mask: torch.Tensor, keypoints: torch.Tensor, confidence: torch.Tensor, margin: float = 1.2, min_confidence: float = 0.3) -> torch.Tensor:
+    """(B, 3) square crops (centre u, centre v, side) in pixels around each person: the box of
+    the mask's pixels and the confident keypoints, its longer side times ``margin``.
+
+    mask: (B, H, W) bool; keypoints: (B, K, 2) pixels; confidence: (B, K)."""
+    B, H, W = mask.shape
+    boxes = []
+    for b in range(B):
+        ys, xs = torch.nonzero(mask[b], as_tuple=True)
+        kp = keypoints[b][confidence[b] >= min_confidence]
+        u = torch.cat([xs.float(), kp[:, 0]])
+        v = torch.cat([ys.float(), kp[:, 1]])
+        if u.numel() == 0:
+            boxes.append(torch.tensor([W / 2, H / 2, float(max(W, H))]))
+            continue
+        lo_u, hi_u, lo_v, hi_v = u.min(), u.max(), v.min(), v.max()
+        side = margin * torch.maximum(hi_u - lo_u, hi_v - lo_v).clamp_min(8.0)
+        boxes.append(torch.stack([(lo_u + hi_u) / 2, (lo_v + hi_v) / 2, side]))
+    return torch.stack(boxes).float()
+
+
+def to_crop(uv: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """(B, K, 2) pixels -> the crop's normalised coordinates in [-1, 1] (B, K, 2)."""
+    return (uv - box[:, None, :2]) / (box[:, None, 2:3] / 2)
+
+
+def crop_inputs(mask: torch.Tensor, keypoints: torch.Tensor, confidence: torch.Tensor, box: torch.Tensor, size: int, sigma: float = 1.5,
+                min_confidence: float = 0.3) -> torch.Tensor:  # fmt: skip
+    """The network's input (B, 1 + 33, size, size): the mask resampled into the crop (bilinear)
+    and one Gaussian heatmap per landmark (``sigma`` crop pixels; empty under
+    ``min_confidence``)."""
+    B, H, W = mask.shape
+    # grid_sample coordinates: pixel centres at -1 + (2 i + 1) / W (align_corners=False).
+    lin = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2 - 1
+    gv, gu = torch.meshgrid(lin, lin, indexing="ij")
+    u = box[:, None, None, 0] + gu[None] * box[:, None, None, 2] / 2  # pixels
+    v = box[:, None, None, 1] + gv[None] * box[:, None, None, 2] / 2
+    grid = torch.stack([(2 * u + 1) / W - 1, (2 * v + 1) / H - 1], -1)
+    m = torch.nn.functional.grid_sample(mask[:, None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    kc = (to_crop(keypoints, box) + 1) / 2 * size - 0.5  # crop pixels
+    c = torch.arange(size, dtype=torch.float32) 
+    gx = torch.exp(-((c[None, None] - kc[..., 0:1]) ** 2) / (2 * sigma**2))
+    gy = torch.exp(-((c[None, None] - kc[..., 1:2]) ** 2) / (2 * sigma**2))
+    hm = gy[..., :, None] * gx[..., None, :] * (confidence >= min_confidence)[..., None, None].float()
+    return torch.cat([m, hm], 1)
+
+
+# ---------------------------------------------------------------------- the network
+class SpatialAttention(nn.Module):
+    """CBAM's spatial attention: sigmoid(conv7x7([mean_c, max_c]))."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, 7, padding=3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.conv(torch.cat([x.mean(1, keepdim=True), x.amax(1, keepdim=True)], 1)))
+
+
+class Encoder(nn.Module):
+    """(B, 34, S, S) -> z_fg (B, latent) and the attention map (B, 1, S/2^L, S/2^L)."""
+
+    def __init__(self, cfg: ImpHMRConfig) -> None:
+        super().__init__()
+        layers, c_in = [], 1 + KEYPOINTS
+        for c in cfg.channels:
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+                       nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]  # fmt: skip
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.attention = SpatialAttention()
+        self.out = nn.Linear(c_in, cfg.latent)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.convs(x)
+        a = self.attention(f)
+        pooled = (a * f).sum((2, 3)) / a.sum((2, 3)).clamp_min(1e-6)
+        return self.out(pooled), a
+
+
+class FeatureField(nn.Module):
+    """h(gamma(x), gamma(r); z) -> density (softplus) and feature. The first layer's z part is
+    computed once per example (concatenation = the sum of two linear maps)."""
+
+    def __init__(self, cfg: ImpHMRConfig) -> None:
+        super().__init__()
+        dx, dr, w = 3 * (1 + 2 * cfg.x_octaves), 3 * (1 + 2 * cfg.r_octaves), cfg.field_width
+        self.cfg = cfg
+        self.inp_x = nn.Linear(dx, w)
+        self.inp_z = nn.Linear(cfg.latent, w, bias=False)
+        self.hidden = nn.ModuleList([nn.Linear(w, w) for _ in range(cfg.field_layers - 1)])
+        self.sigma = nn.Linear(w, 1)
+        self.feat = nn.Linear(w + dr, cfg.feature)
+
+    def forward(self, pts: torch.Tensor, dirs: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """pts (B, R, S, 3), dirs (B, R, 3), z (B, L) -> sigma (B, R, S), features (B, R, S, C)."""
+        cfg = self.cfg
+        h = self.inp_x(positional_encoding(pts, cfg.x_octaves)) + self.inp_z(z)[:, None, None]
+        h = torch.relu(h)
+        for lin in self.hidden:
+            h = torch.relu(lin(h))
+        sigma = torch.nn.functional.softplus(self.sigma(h)[..., 0])
+        r = positional_encoding(dirs, cfg.r_octaves)[:, :, None].expand(-1, -1, pts.shape[2], -1)
+        return sigma, self.feat(torch.cat([h, r], -1))
+
+
+class FeatureVolume(nn.Module):
+    """Baseline-PTN: z -> a (C, 4, 4, 4) volume; a view turns it by phi (trilinear resampling,
+    the perspective transformer's role) and max-projects it along the viewing direction."""
+
+    def __init__(self, cfg: ImpHMRConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        n = cfg.rays
+        self.lin = nn.Linear(cfg.latent, cfg.feature * n**3)
+
+    def forward(self, z: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        cfg, n, B = self.cfg, self.cfg.rays, z.shape[0]
+        vol = self.lin(z).reshape(B, cfg.feature, n, n, n)  # (B, C, D=z, H=y, W=x)
+        R = yaw_matrix(phi)
+        theta = torch.cat([R, torch.zeros(B, 3, 1, dtype=z.dtype)], 2)  # view axes -> canonical (x, y, z)
+        grid = torch.nn.functional.affine_grid(theta, (B, cfg.feature, n, n, n), align_corners=False)
+        turned = torch.nn.functional.grid_sample(vol, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return turned.amax(2).permute(0, 2, 3, 1).reshape(B, n * n, cfg.feature)
+
+
+class Silhouette(nn.Module):
+    """5 x (ConvTranspose k4 s2 + BN + ReLU), the last without BN/ReLU: (B, C, 4, 4) -> (B, 1, 128, 128)."""
+
+    def __init__(self, cfg: ImpHMRConfig) -> None:
+        super().__init__()
+        chans = [cfg.feature, 64, 32, 32, 16, 1]
+        layers = []
+        for i in range(5):
+            layers.append(nn.ConvTranspose2d(chans[i], chans[i + 1], 4, stride=2, padding=1))
+            if i < 4:
+                layers += [nn.BatchNorm2d(chans[i + 1]), nn.ReLU(inplace=True)]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
+        return self.net(fmap)
+
+
+class ImpHMR(nn.Module):
+    """The regressor (see the module doc). ``forward(x, phis)`` renders each viewing direction
+    and regresses it; ``mean_params`` (NUM_PARAMS,) is the IEF start (the training data's mean)."""
+
+    def __init__(self, cfg: ImpHMRConfig = ImpHMRConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.field = FeatureField(cfg) if cfg.field == "field" else FeatureVolume(cfg)
+        fdim = cfg.rays * cfg.rays * cfg.feature
+        self.ief = nn.Sequential(
+            nn.Linear(fdim + NUM_PARAMS, cfg.head_width), nn.ReLU(inplace=True), nn.Dropout(0.2),
+            nn.Linear(cfg.head_width, cfg.head_width), nn.ReLU(inplace=True), nn.Dropout(0.2),
+            nn.Linear(cfg.head_width, NUM_PARAMS),
+        )  # fmt: skip
+        nn.init.xavier_uniform_(self.ief[-1].weight, gain=0.01)
+        nn.init.zeros_(self.ief[-1].bias)
+        self.silhouette = Silhouette(cfg)
+        self.register_buffer("mean_params", default_mean_params())
+
+    def render(self, z: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        """Feature maps (B, rays*rays, C) of the views phi (B,)."""
+        cfg = self.cfg
+        if cfg.field == "ptn":
+            return self.field(z, phi)
+        pts, dirs, delta = view_rays(phi, cfg.rays, cfg.samples)
+        sigma, feats = self.field(pts, dirs, z)
+        fmap, _ = composite(sigma, feats, delta)
+        return fmap
+
+    def regress(self, fmap: torch.Tensor) -> torch.Tensor:
+        """IEF: (B, R, C) feature map -> (B, NUM_PARAMS) after ``iterations`` refinements."""
+        flat = fmap.flatten(1)
+        x = self.mean_params.expand(flat.shape[0], -1)
+        for _ in range(self.cfg.iterations):
+            x = x + self.ief(torch.cat([flat, x], 1))
+        return x
+
+    def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False) -> dict:
+        """x: (B, 34, S, S) inputs; phis: viewing directions, each (B,) radians (default: the
+        seen view only). Returns {"params": [(B, NUM_PARAMS) per view], "z", "attention",
+        "silhouette": (B, 1, 128, 128) logits of the first view (when asked)}."""
+        z, att = self.encoder(x)
+        phis = [torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)] if phis is None else phis
+        out, first = [], None
+        for phi in phis:
+            fmap = self.render(z, phi)
+            first = fmap if first is None else first
+            out.append(self.regress(fmap))
+        res = {"params": out, "z": z, "attention": att}
+        if silhouette:
+            n = self.cfg.rays
+            res["silhouette"] = self.silhouette(first.transpose(1, 2).reshape(x.shape[0], self.cfg.feature, n, n))
+        return res
+
+
+def default_mean_params() -> torch.Tensor:
+    """The IEF start before the data's mean is known: upright, facing the camera (the body's
+    Z up to -y, its front -Y to -z), rest pose, mean shape, the person filling the crop."""
+    R0 = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # columns: body X, Y, Z in camera axes
+    pose = rotmat_to_6d(torch.eye(3)).repeat(len(POSE_JOINTS))
+    return torch.cat([rotmat_to_6d(R0), pose, torch.zeros(6), torch.tensor([1.1, 0.0, 0.0])])  # shape logits 0: 0.5

@@ -1,0 +1,444 @@
+"""Training data and the training loop of the ImpHMR regressor (:mod:`humanfield.models.imphmr`).
+
+Data: the training-data engine's synthetic people (real CMU poses of the training subjects,
+population shapes, half of them dressed, phone-like cameras with truncation) with the
+detector-like landmarks (calibrated noise, dropouts, left-right swaps) and the person mask,
+cropped as a photo is (:func:`~humanfield.models.imphmr.crop_box`). Each shard holds the crop's
+mask (uint8), the landmarks in crop coordinates and their confidence, and the truth: the root
+orientation in camera axes, the 23 regressed joints' rotations, the phenotypes, the true
+landmarks in crop coordinates with their visibility, and the true 3D landmarks in camera axes
+about the hips' midpoint. Validation shards come from the held-out subjects ("val").
+
+Losses (the paper's weights as the start, see docs/imphmr.md): 2D landmarks through the
+weak-perspective camera (300), 3D landmarks about the hips (300), rotation matrices of the root
+and joints (60), phenotypes standardised by the population's spread (0.06), silhouette BCE (30);
+and for an unseen view phi' drawn per example, the turned root, the pose, the shape and the
+turned 3D landmarks with the same weights (``unseen``: their share).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Callable
+
+import torch
+
+from humanfield.models.imphmr import (
+    POSE_JOINTS,
+    ImpHMR,
+    ImpHMRConfig,
+    crop_box,
+    crop_inputs,
+    split_params,
+    to_crop,
+    turn_orientation,
+    yaw_matrix,
+)
+
+HIPS = (23, 24)  # BlazePose left_hip, right_hip
+SHAPE_STD = 0.2  # phenotypes' spread over the population (0..1 scale), for the shape loss
+TERMS = ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpHMRTrainConfig:
+    """Data and optimisation options (the shipped run records its own)."""
+
+    train_examples: int = 40_000
+    val_examples: int = 1_000
+    shard: int = 1024
+    image: int = 128
+    data_seed: int = 0
+    batch: int = 32
+    iterations: int = 12_000
+    lr: float = 3e-4
+    lr_final: float = 0.1
+    lambda_2d: float = 300.0
+    lambda_3d: float = 300.0
+    lambda_pose: float = 60.0
+    lambda_shape: float = 0.06
+    lambda_silhouette: float = 30.0
+    unseen: float = 0.5
+    checkpoint_every: int = 500
+    log_every: int = 50
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpHMRRun:
+    model: ImpHMRConfig = ImpHMRConfig()
+    train: ImpHMRTrainConfig = ImpHMRTrainConfig()
+
+    def to_dict(self) -> dict:
+        m = dataclasses.asdict(self.model)
+        m["channels"] = list(m["channels"])
+        return {"model": m, "train": self.train.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ImpHMRRun":
+        m = dict(d.get("model", {}))
+        if "channels" in m:
+            m["channels"] = tuple(m["channels"])
+        return cls(ImpHMRConfig(**m), ImpHMRTrainConfig(**d.get("train", {})))
+
+
+# ---------------------------------------------------------------------- data
+def examples_from_batch(model, batch: dict[str, torch.Tensor], landmarks, size: int) -> dict[str, torch.Tensor]:
+    """Crop and truth tensors (see the module doc) from one engine batch (outputs mask and
+    keypoints)."""
+    from humanfield.body.params import BodyParams
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+
+    mask, kp, conf = batch["mask"], batch["keypoints"], batch["keypoint_confidence"]
+    box = crop_box(mask, kp, conf)
+    x = crop_inputs(mask, kp, conf, box, size)
+    R = batch["R"]
+    orient = R @ rotvec_to_rotmat(batch["global_orient"])
+    names = model.joint_names
+    idx = [names.index(n) for n in POSE_JOINTS]
+    pose = rotvec_to_rotmat(batch["body_pose"][:, idx])
+    with torch.no_grad():
+        p = BodyParams(batch["global_orient"], batch["body_pose"], batch["transl"], batch["shape"])
+        lm = landmarks(model(p))  # world
+    lm_c = lm @ R.transpose(1, 2) + batch["t"][:, None]
+    lm_c = lm_c - lm_c[:, list(HIPS)].mean(1, keepdim=True)
+    kt = to_crop(batch["keypoints_true"], box)
+    vis = batch["keypoints_visible"] & (kt.abs() <= 1).all(-1)
+    return {
+        "mask": (x[:, 0] * 255).round().to(torch.uint8),
+        "keypoints": to_crop(kp, box).float(),
+        "confidence": conf.float(),
+        "orient": orient.float(),
+        "pose": pose.float(),
+        "shape": batch["shape"].float(),
+        "kp2d": kt.float(),
+        "visible": vis,
+        "kp3d": lm_c.float(),
+        "box": box,
+    }
+
+
+def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: int, progress: Callable[[str, float], None] | None = None) -> dict[str, list[pathlib.Path]]:
+    """Write (or reuse) the training and validation shards; returns their paths per split."""
+    from safetensors.torch import load_file, save_file
+
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.io import atomic_path
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    landmarks = default_landmarks(model)
+    paths: dict[str, list[pathlib.Path]] = {}
+    for split, count, seed in (("train", cfg.train_examples, cfg.data_seed), ("val", cfg.val_examples, cfg.data_seed + 1)):
+        eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=("mask", "keypoints"), batch_size=32, split=split), seed=seed)
+        paths[split] = []
+        shards = math.ceil(count / cfg.shard)
+        for s in range(shards):
+            path = out / f"{split}-{seed}-{size}-{cfg.image}-j{len(POSE_JOINTS)}-{s:04d}.safetensors"
+            paths[split].append(path)
+            if path.is_file():
+                try:
+                    load_file(str(path))
+                    continue
+                except Exception:  # a shard cut short by an interrupted run: make it again
+                    path.unlink()
+            n = min(cfg.shard, count - s * cfg.shard)
+            parts, first = [], s * cfg.shard // 32
+            for b in range(math.ceil(n / 32)):
+                parts.append(examples_from_batch(model, eng.batch(first + b), landmarks, size))
+            shard = {k: torch.cat([p[k] for p in parts])[:n].contiguous() for k in parts[0]}
+            with atomic_path(path) as tmp:
+                save_file(shard, str(tmp), metadata={"split": split, "seed": str(seed), "size": str(size)})
+            if progress:
+                progress(f"{split} data", (s + 1) / shards)
+    return paths
+
+
+def load(paths: list[pathlib.Path]) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    parts = [load_file(str(p)) for p in paths]
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def inputs(data: dict[str, torch.Tensor], size: int, sigma: float = 1.5) -> torch.Tensor:
+    """(B, 34, size, size) network inputs from stored crops (heatmaps drawn here)."""
+    B = data["mask"].shape[0]
+    kc = (data["keypoints"] + 1) / 2 * size - 0.5
+    c = torch.arange(size, dtype=torch.float32)
+    gx = torch.exp(-((c[None, None] - kc[..., 0:1]) ** 2) / (2 * sigma**2))
+    gy = torch.exp(-((c[None, None] - kc[..., 1:2]) ** 2) / (2 * sigma**2))
+    hm = gy[..., :, None] * gx[..., None, :] * (data["confidence"] >= 0.3)[..., None, None].float()
+    return torch.cat([data["mask"].float()[:, None] / 255, hm], 1).reshape(B, 34, size, size)
+
+
+# ---------------------------------------------------------------------- the body of a prediction
+class BodyHead:
+    """Predicted parameters -> root-centred 3D landmarks (camera axes) and their 2D projection
+    in the crop, through Anny (the 23 joints set, the others at rest). Differentiable."""
+
+    def __init__(self, model) -> None:
+        from humanfield.body.regressor import default_landmarks
+
+        self.model = model
+        self.regressor = default_landmarks(model)
+        self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
+
+    def body_params(self, p: dict[str, torch.Tensor]):
+        from humanfield.body.params import BodyParams
+        from humanfield.geometry.rotations import rotmat_to_rotvec
+
+        B = p["shape"].shape[0]
+        pose = torch.zeros(B, self.model.num_joints, 3, dtype=p["shape"].dtype)
+        pose = pose.index_copy(1, self.index, rotmat_to_rotvec(p["pose"]))
+        return BodyParams(rotmat_to_rotvec(p["orient"]), pose, torch.zeros(B, 3, dtype=pose.dtype), p["shape"])
+
+    def landmarks(self, p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        lm = self.model.landmarks(self.body_params(p), regressor=self.regressor).float()
+        lm = lm - lm[:, list(HIPS)].mean(1, keepdim=True)
+        s, t = p["cam"][:, 0:1], p["cam"][:, 1:3]
+        uv = s[:, None] * (lm[..., :2] + t[:, None])
+        return lm, uv
+
+
+def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, g: torch.Generator) -> dict[str, torch.Tensor]:
+    """The loss terms (unweighted means) of one batch."""
+    size = net.cfg.input_size
+    x = inputs(batch, size, net.cfg.heatmap_sigma)
+    B = x.shape[0]
+    phi = (torch.rand(B, generator=g) * 2 - 1) * math.pi
+    out = net(x, [torch.zeros(B), phi], silhouette=True)
+    seen, unseen = split_params(out["params"][0]), split_params(out["params"][1])
+    lm, uv = head.landmarks(seen)
+    vis = batch["visible"].float()
+    terms = {
+        "kp2d": (((uv - batch["kp2d"]) ** 2).sum(-1) * vis).sum() / vis.sum().clamp_min(1),
+        "kp3d": ((lm - batch["kp3d"]) ** 2).sum(-1).mean(),
+        "pose": ((seen["orient"] - batch["orient"]) ** 2).sum((1, 2)).mean() + ((seen["pose"] - batch["pose"]) ** 2).sum((2, 3)).mean(1).mean(),
+        "shape": (((seen["shape"] - batch["shape"]) / SHAPE_STD) ** 2).sum(-1).mean(),
+    }
+    sil = torch.nn.functional.adaptive_avg_pool2d(out["silhouette"], size)[:, 0]
+    terms["silhouette"] = torch.nn.functional.binary_cross_entropy_with_logits(sil, batch["mask"].float() / 255)
+    # The unseen view: the body turned by -phi, same pose and shape.
+    R_turn = turn_orientation(batch["orient"], phi)
+    lm_u, _ = head.landmarks(unseen)
+    kp3d_u = batch["kp3d"] @ yaw_matrix(phi)  # R_y(phi)^T applied to row vectors
+    terms["unseen"] = (
+        cfg.lambda_pose * (((unseen["orient"] - R_turn) ** 2).sum((1, 2)).mean() + ((unseen["pose"] - batch["pose"]) ** 2).sum((2, 3)).mean(1).mean())
+        + cfg.lambda_shape * (((unseen["shape"] - batch["shape"]) / SHAPE_STD) ** 2).sum(-1).mean()
+        + cfg.lambda_3d * ((lm_u - kp3d_u) ** 2).sum(-1).mean()
+    )
+    return terms
+
+
+def total(terms: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig) -> torch.Tensor:
+    return (
+        cfg.lambda_2d * terms["kp2d"] + cfg.lambda_3d * terms["kp3d"] + cfg.lambda_pose * terms["pose"]
+        + cfg.lambda_shape * terms["shape"] + cfg.lambda_silhouette * terms["silhouette"] + cfg.unseen * terms["unseen"]
+    )  # fmt: skip
+
+
+def mean_params(data: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The IEF start: the training data's mean root orientation and pose (projected back to
+    rotations), mean shape and mean camera (from the 2D-3D landmark fit of each example)."""
+    from humanfield.models.imphmr import rotmat_to_6d
+
+    def mean_rot(R):
+        U, _, Vh = torch.linalg.svd(R.mean(0))
+        M = U @ Vh
+        if torch.det(M) < 0:
+            U[:, -1] = -U[:, -1]
+            M = U @ Vh
+        return M
+
+    orient = mean_rot(data["orient"])
+    pose = torch.stack([mean_rot(data["pose"][:, j]) for j in range(data["pose"].shape[1])])
+    # s, t from least squares of kp2d ~ s (X + t) over visible landmarks, per example.
+    X, u, w = data["kp3d"][..., :2], data["kp2d"], data["visible"].float()[..., None]
+    n = w.sum(1).clamp_min(1)
+    mx, mu = (X * w).sum(1) / n, (u * w).sum(1) / n
+    s = ((X - mx[:, None]) * (u - mu[:, None]) * w).sum((1, 2)) / (((X - mx[:, None]) ** 2) * w).sum((1, 2)).clamp_min(1e-9)
+    t = mu / s[:, None].clamp_min(1e-3) - mx
+    cam = torch.cat([s.median().reshape(1), t.median(0).values])
+    shape = torch.logit(data["shape"].mean(0).clamp(1e-3, 1 - 1e-3))
+    return torch.cat([rotmat_to_6d(orient), rotmat_to_6d(pose).reshape(-1), shape, cam]).float()
+
+
+# ---------------------------------------------------------------------- checkpoints and the loop
+def save_network(path: pathlib.Path, net: ImpHMR, meta: dict) -> None:
+    from safetensors.torch import save_file
+
+    from humanfield.io import atomic_path
+
+    tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+    m = {"format": "humanfield.imphmr/1", "config": json.dumps(ImpHMRRun(net.cfg).to_dict()["model"])}
+    m.update({k: str(v) for k, v in meta.items()})
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=m)
+
+
+def load_network(path: str | pathlib.Path) -> tuple[ImpHMR, dict]:
+    """An :class:`ImpHMR` and the metadata from a :func:`save_network` file."""
+    from safetensors import safe_open
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no ImpHMR checkpoint there")
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("format") != "humanfield.imphmr/1":
+        raise ValueError(f"{path}: not an ImpHMR checkpoint (format {meta.get('format')!r})")
+    cfg = ImpHMRRun.from_dict({"model": json.loads(meta["config"])}).model
+    net = ImpHMR(cfg)
+    net.load_state_dict(tensors)
+    return net.eval(), meta
+
+
+def _save_state(path: pathlib.Path, net: ImpHMR, opt: torch.optim.Optimizer, step: int, run: ImpHMRRun) -> None:
+    from safetensors.torch import save_file
+
+    from humanfield.io import atomic_path
+
+    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+    sd = opt.state_dict()
+    for i, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().contiguous().cpu()
+    meta = {"step": str(step), "run": json.dumps(run.to_dict()), "param_groups": json.dumps(sd["param_groups"])}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def _load_state(path: pathlib.Path, net: ImpHMR, opt: torch.optim.Optimizer) -> int:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, i, name = k.split(".", 2)
+            state.setdefault(int(i), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return int(meta["step"])
+
+
+def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, batch: int = 64) -> dict[str, float]:
+    """Mean loss terms over ``data`` (eval mode, fixed unseen views)."""
+    was = net.training
+    net.eval()
+    g = torch.Generator().manual_seed(12345)
+    acc = {k: 0.0 for k in TERMS}
+    n = data["mask"].shape[0]
+    with torch.no_grad():
+        for s in range(0, n, batch):
+            b = {k: v[s : s + batch] for k, v in data.items()}
+            t = loss_terms(net, head, b, cfg, g)
+            for k in TERMS:
+                acc[k] += float(t[k]) * b["mask"].shape[0]
+    net.train(was)
+    return {k: v / n for k, v in acc.items()}
+
+
+def train(
+    model,
+    run: ImpHMRRun,
+    out_dir: str | pathlib.Path,
+    data_dir: str | pathlib.Path,
+    iterations: int | None = None,
+    max_seconds: float | None = None,
+    on_log: Callable[[dict], None] | None = None,
+    on_data: Callable[[str, float], None] | None = None,
+) -> pathlib.Path:
+    """Train (or resume) the regressor; returns the path of ``model.safetensors``.
+
+    ``out_dir``: ``config.json`` (a resumed run must match), ``last.safetensors`` (resumable
+    state), ``model.safetensors`` (the network, with its provenance), ``log.jsonl``. Runs with
+    torchrun as data-parallel processes (gloo/nccl): each takes its share of every batch."""
+    from humanfield.models.train import _average_gradients, _dist_setup
+
+    cfg = run.train
+    rank, world, dev = _dist_setup("cpu")
+    if cfg.batch % world:
+        raise ValueError(f"batch {cfg.batch} is not divisible by {world} processes")
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        if json.loads(cfg_path.read_text()) != json.loads(json.dumps(run.to_dict())):
+            raise ValueError(f"{cfg_path}: this run was started with another configuration; use a new --out")
+    elif rank == 0:
+        cfg_path.write_text(json.dumps(run.to_dict(), indent=2))
+    t_data = time.perf_counter()
+    paths = generate(model, data_dir, cfg, run.model.input_size, progress=on_data if rank == 0 else None)
+    data_seconds = time.perf_counter() - t_data
+    data, val = load(paths["train"]), load(paths["val"])
+    n = data["mask"].shape[0]
+    torch.manual_seed(cfg.seed)
+    net = ImpHMR(run.model)
+    net.mean_params.copy_(mean_params(data))
+    head = BodyHead(model)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    step = 0
+    last = out / "last.safetensors"
+    if last.is_file():
+        step = _load_state(last, net, opt)
+    stop = min(iterations or cfg.iterations, cfg.iterations)
+    t0 = time.perf_counter()
+    log = (out / "log.jsonl").open("a") if rank == 0 else None
+    acc, acc_n = {k: 0.0 for k in TERMS}, 0
+    net.train()
+    try:
+        while step < stop:
+            lr = cfg.lr * (cfg.lr_final ** (step / cfg.iterations))
+            for group in opt.param_groups:
+                group["lr"] = lr
+            g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+            idx = torch.randint(n, (cfg.batch,), generator=g)[rank::world]
+            batch = {k: v[idx] for k, v in data.items()}
+            terms = loss_terms(net, head, batch, cfg, g)
+            loss = total(terms, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if world > 1:
+                _average_gradients(net, world)
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+            opt.step()
+            step += 1
+            for k in TERMS:
+                acc[k] += float(terms[k].detach())
+            acc_n += 1
+            done = step >= stop or (max_seconds is not None and time.perf_counter() - t0 > max_seconds)
+            if rank == 0 and (step % cfg.log_every == 0 or done):
+                rec = {"step": step, "lr": lr, "seconds": time.perf_counter() - t0, **{k: acc[k] / acc_n for k in TERMS}}
+                if step % (cfg.log_every * 10) == 0 or done:
+                    rec["val"] = evaluate_loss(net, head, val, cfg)
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                if on_log:
+                    on_log(rec)
+                acc, acc_n = {k: 0.0 for k in TERMS}, 0
+            if rank == 0 and (step % cfg.checkpoint_every == 0 or done):
+                _save_state(last, net, opt, step, run)
+                meta = {"step": step, "run": json.dumps(run.to_dict()), "train_seconds": round(time.perf_counter() - t0, 1),
+                        "data_seconds": round(data_seconds, 1), "train_subjects": "pose set 'train' split", "val_subjects": "pose set 'val' split",
+                        "threads": torch.get_num_threads(), "world": world, "host_cpus": os.cpu_count()}  # fmt: skip
+                save_network(out / "model.safetensors", net, meta)
+            if done:
+                break
+    finally:
+        if log:
+            log.close()
+    return out / "model.safetensors"

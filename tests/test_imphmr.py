@@ -1,0 +1,132 @@
+import math
+
+import pytest
+import torch
+
+from humanfield.models.imphmr import (
+    NUM_PARAMS,
+    ImpHMR,
+    ImpHMRConfig,
+    composite,
+    crop_box,
+    crop_inputs,
+    positional_encoding,
+    split_params,
+    to_crop,
+    turn_orientation,
+    view_rays,
+    yaw_matrix,
+)
+
+
+def test_positional_encoding_hand_computed():
+    x = torch.tensor([[0.25, -0.5]])
+    got = positional_encoding(x, 2)[0]
+    s, c = math.sin, math.cos
+    p = math.pi
+    want = [0.25, -0.5, s(p * 0.25), s(-p * 0.5), s(2 * p * 0.25), s(-2 * p * 0.5), c(p * 0.25), c(-p * 0.5), c(2 * p * 0.25), c(-2 * p * 0.5)]
+    assert torch.allclose(got, torch.tensor(want), atol=1e-6)
+    assert positional_encoding(torch.zeros(4, 7, 3), 10).shape == (4, 7, 63)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.7, -2.0])
+def test_volume_rendering_of_a_sphere_of_known_density(phi):
+    # The central ray of any view crosses the sphere (radius rho, density s0 inside) over
+    # [t0, t1] = [-rho, rho]: transmittance exp(-2 rho s0); with feature 1 the expected feature
+    # is 1 - that; with feature t (depth along the ray), (t0 + 1/s0) - exp(-s0 (t1 - t0)) (t1 + 1/s0).
+    rho, s0, n = 0.6, 3.0, 4000
+    pts, dirs, delta = view_rays(torch.tensor([phi], dtype=torch.float64), 1, n)
+    assert torch.allclose(dirs[0, 0], yaw_matrix(torch.tensor([phi], dtype=torch.float64))[0, :, 2])
+    inside = pts.norm(dim=-1) < rho
+    sigma = s0 * inside.double()
+    t = (pts * dirs[:, :, None]).sum(-1)
+    feats = torch.stack([torch.ones_like(t), t], -1)
+    f, trans = composite(sigma, feats, delta)
+    assert abs(float(trans) - math.exp(-2 * rho * s0)) < 2e-3
+    assert abs(float(f[0, 0, 0]) - (1 - math.exp(-2 * rho * s0))) < 2e-3
+    t0, t1 = -rho, rho
+    want = (t0 + 1 / s0) - math.exp(-s0 * (t1 - t0)) * (t1 + 1 / s0)
+    assert abs(float(f[0, 0, 1]) - want) < 2e-3
+
+
+def test_view_rays_turn_with_the_view_and_orientations_follow():
+    phi = torch.tensor([0.0, 1.1])
+    pts, _, _ = view_rays(phi, 4, 8)
+    R = yaw_matrix(phi[1:])
+    assert torch.allclose(pts[1], pts[0] @ R[0].T, atol=1e-6)
+    # A body turned with the camera looks unchanged: turning its orientation by phi and then
+    # seeing it from the camera turned by phi gives the original orientation back.
+    R_root = yaw_matrix(torch.tensor([0.3])) @ yaw_matrix(torch.tensor([0.0]))
+    turned_body = yaw_matrix(phi[1:]) @ R_root
+    assert torch.allclose(turn_orientation(turned_body, phi[1:]), R_root, atol=1e-6)
+
+
+def test_feature_volume_at_the_seen_view_is_the_max_over_depth():
+    cfg = ImpHMRConfig(field="ptn")
+    net = ImpHMR(cfg).eval()
+    z = torch.randn(2, cfg.latent)
+    n = cfg.rays
+    vol = net.field.lin(z).reshape(2, cfg.feature, n, n, n)
+    want = vol.amax(2).permute(0, 2, 3, 1).reshape(2, n * n, cfg.feature)
+    got = net.render(z, torch.zeros(2))
+    assert torch.allclose(got, want, atol=1e-5)
+    # A half turn sees the volume from behind: the max over depth is unchanged, x is mirrored.
+    back = net.render(z, torch.full((2,), math.pi)).reshape(2, n, n, cfg.feature)
+    assert torch.allclose(back, want.reshape(2, n, n, cfg.feature).flip(2), atol=1e-4)
+
+
+def test_crop_inputs_put_the_mask_and_heatmaps_where_the_box_says():
+    H, W = 100, 80
+    mask = torch.zeros(1, H, W, dtype=torch.bool)
+    mask[0, 20:80, 30:50] = True  # 60 tall, 20 wide: centre (39.5, 49.5)
+    kp = torch.full((1, 33, 2), 40.0)
+    kp[0, 0] = torch.tensor([39.5, 20.0])  # top of the mask
+    conf = torch.zeros(1, 33)
+    conf[0, 0] = 1.0
+    box = crop_box(mask, kp, conf, margin=1.0)
+    assert torch.allclose(box[0], torch.tensor([39.5, 49.5, 59.0]))
+    x = crop_inputs(mask, kp, conf, box, 64)
+    assert x.shape == (1, 34, 64, 64)
+    # The mask fills the crop's height and a third of its width, centred.
+    cols = x[0, 0].sum(0) > 32
+    assert 19 <= int(cols.sum()) <= 24 and cols[31] and cols[32]
+    # The one confident keypoint's heatmap peaks at its crop position; the others are empty.
+    want = (to_crop(kp[:, :1], box)[0, 0] + 1) / 2 * 64 - 0.5
+    peak = torch.nonzero(x[0, 1] == x[0, 1].max())[0]
+    assert abs(int(peak[1]) - float(want[0])) <= 0.5 and abs(int(peak[0]) - float(want[1])) <= 0.5
+    assert x[0, 2:].abs().max() == 0
+
+
+@pytest.mark.parametrize("field", ["field", "ptn"])
+def test_network_shapes_and_start(field):
+    net = ImpHMR(ImpHMRConfig(field=field)).eval()
+    x = torch.randn(3, 34, 64, 64)
+    out = net(x, [torch.zeros(3), torch.full((3,), 0.5)], silhouette=True)
+    assert len(out["params"]) == 2 and out["params"][0].shape == (3, NUM_PARAMS)
+    assert out["silhouette"].shape == (3, 1, 128, 128)
+    p = split_params(out["params"][0])
+    assert p["orient"].shape == (3, 3, 3) and p["pose"].shape == (3, 25, 3, 3) and p["shape"].shape == (3, 6)
+    eye = torch.eye(3).expand(3, 3, 3)
+    assert torch.allclose(p["orient"] @ p["orient"].transpose(1, 2), eye, atol=1e-5)
+
+
+def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
+    from humanfield.models.imphmr_train import BodyHead, ImpHMRRun, ImpHMRTrainConfig, load, load_network, train
+
+    # The seen view only: the unseen-view term (random turns) needs far more than 200 steps.
+    cfg = ImpHMRTrainConfig(train_examples=8, val_examples=8, shard=8, batch=8, iterations=200, lr=3e-3, lr_final=1.0, log_every=40,
+                            checkpoint_every=100, unseen=0.0)  # fmt: skip
+    run = ImpHMRRun(ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=256), cfg)
+    logs = []
+    train(body_model, run, tmp_path / "run", tmp_path / "data", iterations=1, on_log=logs.append)
+    # The true parameters reach the true landmarks (the crop's and the truth's conventions agree).
+    data = load(sorted((tmp_path / "data").glob("train-*.safetensors")))
+    head = BodyHead(body_model)
+    lm, _ = head.landmarks({"orient": data["orient"], "pose": data["pose"], "shape": data["shape"], "cam": torch.ones(8, 3)})
+    assert float((lm - data["kp3d"]).norm(dim=-1).mean()) < 0.01
+    path = train(body_model, run, tmp_path / "run", tmp_path / "data", on_log=logs.append)  # resumes at step 1
+    net, meta = load_network(path)
+    assert meta["step"] == "200" and [r["step"] for r in logs] == [1, 40, 80, 120, 160, 200]
+    first, last = logs[1], logs[-1]
+    assert last["kp3d"] < 0.6 * first["kp3d"] and last["pose"] < 0.4 * first["pose"], (first, last)
+    assert last["silhouette"] < 0.8 * first["silhouette"]
