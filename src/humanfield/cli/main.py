@@ -575,8 +575,10 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     if args.what == "pose-prior":
         return _train_pose_prior(args)
+    if args.what == "imphmr":
+        return _train_imphmr(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr)")
     run = RunConfig.load(args.config) if args.config else RunConfig()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -600,6 +602,45 @@ def cmd_train(args: argparse.Namespace) -> None:
             load_body_model(), run, args.out, data_dir, device=args.device, iterations=args.iterations,
             max_seconds=args.max_minutes * 60 if args.max_minutes else None, on_log=on_log, on_data=on_data,
             snapshot_every=args.snapshot_every,
+        )
+    print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
+
+
+def _train_imphmr(args: argparse.Namespace) -> None:
+    """humanfield train imphmr: the regressor on the engine's synthetic people (resumable)."""
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.imphmr_train import ImpHMRRun, train
+    from humanfield.paths import cache_dir
+
+    run = ImpHMRRun()
+    if args.config:
+        try:
+            run = ImpHMRRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    with Progress(*cols, redirect_stdout=False) as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        stop = min(args.iterations or run.train.iterations, run.train.iterations)
+        train_task = bar.add_task("training", total=stop, terms="")
+
+        def on_log(rec: dict) -> None:
+            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen"))
+            bar.update(train_task, completed=rec["step"], terms=terms)
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, iterations=args.iterations, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
         )
     print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
@@ -673,8 +714,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses)")
-    p.add_argument("what", choices=["imghum", "pose-prior"])
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, in progress)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr"])
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
     p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")

@@ -190,12 +190,17 @@ def crop_inputs(mask: torch.Tensor, keypoints: torch.Tensor, confidence: torch.T
     v = box[:, None, None, 1] + gv[None] * box[:, None, None, 2] / 2
     grid = torch.stack([(2 * u + 1) / W - 1, (2 * v + 1) / H - 1], -1)
     m = torch.nn.functional.grid_sample(mask[:, None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    kc = (to_crop(keypoints, box) + 1) / 2 * size - 0.5  # crop pixels
-    c = torch.arange(size, dtype=torch.float32) 
+    return torch.cat([m, crop_heatmaps(to_crop(keypoints, box), confidence, size, sigma, min_confidence)], 1)
+
+
+def crop_heatmaps(keypoints: torch.Tensor, confidence: torch.Tensor, size: int, sigma: float = 1.5, min_confidence: float = 0.3) -> torch.Tensor:
+    """(B, K, size, size) Gaussian heatmaps (peak 1, ``sigma`` crop pixels) of (B, K, 2)
+    keypoints in the crop's normalised coordinates; empty under ``min_confidence``."""
+    kc = (keypoints + 1) / 2 * size - 0.5  # crop pixels
+    c = torch.arange(size, dtype=torch.float32)
     gx = torch.exp(-((c[None, None] - kc[..., 0:1]) ** 2) / (2 * sigma**2))
     gy = torch.exp(-((c[None, None] - kc[..., 1:2]) ** 2) / (2 * sigma**2))
-    hm = gy[..., :, None] * gx[..., None, :] * (confidence >= min_confidence)[..., None, None].float()
-    return torch.cat([m, hm], 1)
+    return gy[..., :, None] * gx[..., None, :] * (confidence >= min_confidence)[..., None, None].float()
 
 
 # ---------------------------------------------------------------------- the network
@@ -313,6 +318,14 @@ class ImpHMR(nn.Module):
         nn.init.zeros_(self.ief[-1].bias)
         self.silhouette = Silhouette(cfg)
         self.register_buffer("mean_params", default_mean_params())
+
+    def metadata(self) -> dict[str, str]:
+        """The checkpoint header: format and network configuration."""
+        import json
+
+        cfg = dataclasses.asdict(self.cfg)
+        cfg["channels"] = list(cfg["channels"])
+        return {"format": "humanfield.imphmr/1", "config": json.dumps(cfg)}
 
     def render(self, z: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
         """Feature maps (B, rays*rays, C) of the views phi (B,)."""

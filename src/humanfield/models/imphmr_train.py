@@ -33,6 +33,7 @@ from humanfield.models.imphmr import (
     ImpHMR,
     ImpHMRConfig,
     crop_box,
+    crop_heatmaps,
     crop_inputs,
     split_params,
     to_crop,
@@ -47,7 +48,9 @@ TERMS = ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen")
 
 @dataclasses.dataclass(frozen=True)
 class ImpHMRTrainConfig:
-    """Data and optimisation options (the shipped run records its own)."""
+    """Data and optimisation options (the shipped run records its own). ``unseen_ramp``: the
+    unseen-view term's weight goes from 0 to ``unseen`` between these fractions of the run (on
+    8 examples it slowed the seen view's fit twofold from the start)."""
 
     train_examples: int = 40_000
     val_examples: int = 1_000
@@ -64,6 +67,7 @@ class ImpHMRTrainConfig:
     lambda_shape: float = 0.06
     lambda_silhouette: float = 30.0
     unseen: float = 0.5
+    unseen_ramp: tuple[float, float] = (0.1, 0.3)
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -78,16 +82,18 @@ class ImpHMRRun:
     train: ImpHMRTrainConfig = ImpHMRTrainConfig()
 
     def to_dict(self) -> dict:
-        m = dataclasses.asdict(self.model)
-        m["channels"] = list(m["channels"])
-        return {"model": m, "train": self.train.to_dict()}
+        m, t = dataclasses.asdict(self.model), self.train.to_dict()
+        m["channels"], t["unseen_ramp"] = list(m["channels"]), list(t["unseen_ramp"])
+        return {"model": m, "train": t}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImpHMRRun":
-        m = dict(d.get("model", {}))
+        m, t = dict(d.get("model", {})), dict(d.get("train", {}))
         if "channels" in m:
             m["channels"] = tuple(m["channels"])
-        return cls(ImpHMRConfig(**m), ImpHMRTrainConfig(**d.get("train", {})))
+        if "unseen_ramp" in t:
+            t["unseen_ramp"] = tuple(t["unseen_ramp"])
+        return cls(ImpHMRConfig(**m), ImpHMRTrainConfig(**t))
 
 
 # ---------------------------------------------------------------------- data
@@ -172,13 +178,8 @@ def load(paths: list[pathlib.Path]) -> dict[str, torch.Tensor]:
 
 def inputs(data: dict[str, torch.Tensor], size: int, sigma: float = 1.5) -> torch.Tensor:
     """(B, 34, size, size) network inputs from stored crops (heatmaps drawn here)."""
-    B = data["mask"].shape[0]
-    kc = (data["keypoints"] + 1) / 2 * size - 0.5
-    c = torch.arange(size, dtype=torch.float32)
-    gx = torch.exp(-((c[None, None] - kc[..., 0:1]) ** 2) / (2 * sigma**2))
-    gy = torch.exp(-((c[None, None] - kc[..., 1:2]) ** 2) / (2 * sigma**2))
-    hm = gy[..., :, None] * gx[..., None, :] * (data["confidence"] >= 0.3)[..., None, None].float()
-    return torch.cat([data["mask"].float()[:, None] / 255, hm], 1).reshape(B, 34, size, size)
+    hm = crop_heatmaps(data["keypoints"], data["confidence"], size, sigma)
+    return torch.cat([data["mask"].float()[:, None] / 255, hm], 1)
 
 
 # ---------------------------------------------------------------------- the body of a prediction
@@ -240,10 +241,18 @@ def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg:
     return terms
 
 
-def total(terms: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig) -> torch.Tensor:
+def unseen_weight(cfg: ImpHMRTrainConfig, step: int | None) -> float:
+    """The unseen-view term's weight at ``step`` (None: the full weight)."""
+    if step is None:
+        return cfg.unseen
+    a, b = (f * cfg.iterations for f in cfg.unseen_ramp)
+    return cfg.unseen * min(1.0, max(0.0, (step - a) / max(b - a, 1e-9)))
+
+
+def total(terms: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, step: int | None = None) -> torch.Tensor:
     return (
         cfg.lambda_2d * terms["kp2d"] + cfg.lambda_3d * terms["kp3d"] + cfg.lambda_pose * terms["pose"]
-        + cfg.lambda_shape * terms["shape"] + cfg.lambda_silhouette * terms["silhouette"] + cfg.unseen * terms["unseen"]
+        + cfg.lambda_shape * terms["shape"] + cfg.lambda_silhouette * terms["silhouette"] + unseen_weight(cfg, step) * terms["unseen"]
     )  # fmt: skip
 
 
@@ -280,7 +289,7 @@ def save_network(path: pathlib.Path, net: ImpHMR, meta: dict) -> None:
     from humanfield.io import atomic_path
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
-    m = {"format": "humanfield.imphmr/1", "config": json.dumps(ImpHMRRun(net.cfg).to_dict()["model"])}
+    m = net.metadata()
     m.update({k: str(v) for k, v in meta.items()})
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=m)
@@ -302,37 +311,6 @@ def load_network(path: str | pathlib.Path) -> tuple[ImpHMR, dict]:
     net = ImpHMR(cfg)
     net.load_state_dict(tensors)
     return net.eval(), meta
-
-
-def _save_state(path: pathlib.Path, net: ImpHMR, opt: torch.optim.Optimizer, step: int, run: ImpHMRRun) -> None:
-    from safetensors.torch import save_file
-
-    from humanfield.io import atomic_path
-
-    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
-    sd = opt.state_dict()
-    for i, st in sd["state"].items():
-        for k, v in st.items():
-            tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().contiguous().cpu()
-    meta = {"step": str(step), "run": json.dumps(run.to_dict()), "param_groups": json.dumps(sd["param_groups"])}
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
-
-
-def _load_state(path: pathlib.Path, net: ImpHMR, opt: torch.optim.Optimizer) -> int:
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    state: dict[int, dict] = {}
-    for k, v in tensors.items():
-        if k.startswith("optim."):
-            _, i, name = k.split(".", 2)
-            state.setdefault(int(i), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return int(meta["step"])
 
 
 def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, batch: int = 64) -> dict[str, float]:
@@ -367,7 +345,7 @@ def train(
     ``out_dir``: ``config.json`` (a resumed run must match), ``last.safetensors`` (resumable
     state), ``model.safetensors`` (the network, with its provenance), ``log.jsonl``. Runs with
     torchrun as data-parallel processes (gloo/nccl): each takes its share of every batch."""
-    from humanfield.models.train import _average_gradients, _dist_setup
+    from humanfield.models.train import _average_gradients, _dist_setup, load_state, save_state
 
     cfg = run.train
     rank, world, dev = _dist_setup("cpu")
@@ -394,7 +372,7 @@ def train(
     step = 0
     last = out / "last.safetensors"
     if last.is_file():
-        step = _load_state(last, net, opt)
+        step = load_state(last, net, opt)
     stop = min(iterations or cfg.iterations, cfg.iterations)
     t0 = time.perf_counter()
     log = (out / "log.jsonl").open("a") if rank == 0 else None
@@ -409,7 +387,7 @@ def train(
             idx = torch.randint(n, (cfg.batch,), generator=g)[rank::world]
             batch = {k: v[idx] for k, v in data.items()}
             terms = loss_terms(net, head, batch, cfg, g)
-            loss = total(terms, cfg)
+            loss = total(terms, cfg, step)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if world > 1:
@@ -431,7 +409,7 @@ def train(
                     on_log(rec)
                 acc, acc_n = {k: 0.0 for k in TERMS}, 0
             if rank == 0 and (step % cfg.checkpoint_every == 0 or done):
-                _save_state(last, net, opt, step, run)
+                save_state(last, net, opt, step, run)
                 meta = {"step": step, "run": json.dumps(run.to_dict()), "train_seconds": round(time.perf_counter() - t0, 1),
                         "data_seconds": round(data_seconds, 1), "train_subjects": "pose set 'train' split", "val_subjects": "pose set 'val' split",
                         "threads": torch.get_num_threads(), "world": world, "host_cpus": os.cpu_count()}  # fmt: skip
