@@ -130,3 +130,95 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     first, last = logs[1], logs[-1]
     assert last["kp3d"] < 0.6 * first["kp3d"] and last["pose"] < 0.4 * first["pose"], (first, last)
     assert last["silhouette"] < 0.8 * first["silhouette"]
+
+
+def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
+    # A network stub that returns the truth (root in camera axes, pose, shape, and the weak-
+    # perspective camera fitted to the true landmarks in the crop): the placed body must land
+    # on the person in the photo, at the true depth.
+    from humanfield.body import BodyParams
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.geometry.camera import Camera
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+    from humanfield.models.imphmr import Regressor, rotmat_to_6d
+    from humanfield.observe.photo import Observation2D
+    from humanfield.render.raster import rasterize
+
+    cam = Camera.photo(400, 600, 700.0)
+    truth = BodyParams(torch.tensor([[0.0, 0.0, 0.4]]), torch.zeros(1, body_model.num_joints, 3), torch.tensor([[0.3, 4.0, -0.9]]),
+                       torch.full((1, 6), 0.5))  # fmt: skip
+    with torch.no_grad():
+        out = body_model(truth)
+    lm = default_landmarks(body_model)(out).float()
+    uv, _ = cam.project(lm)
+    mask = rasterize(out.vertices.float(), body_model.faces, cam, attributes=False).mask[0]
+    obs = Observation2D(uv[0].numpy(), torch.ones(33).numpy(), list(BLAZEPOSE33_NAMES), mask.numpy().astype("float32"), None,
+                        (0, 0, 400, 600), [(0, 0, 400, 600)], 0, (400, 600), "test")  # fmt: skip
+    net = ImpHMR(ImpHMRConfig()).eval()
+    reg = Regressor(body_model, net)
+    _, box = reg.inputs([obs])
+    R = cam.R[0].float()
+    orient = R @ rotvec_to_rotmat(truth.global_orient)[0]
+    pc = cam.world_to_camera(lm)[0]
+    X = (pc - 0.5 * (pc[23] + pc[24]))[:, :2]
+    u = to_crop(uv, box)[0]
+    mx, mu = X.mean(0), u.mean(0)
+    s = float(((X - mx) * (u - mu)).sum() / ((X - mx) ** 2).sum())
+    t = mu / s - mx
+    pose = rotmat_to_6d(torch.eye(3)).repeat(len(reg.index))
+    x = torch.cat([rotmat_to_6d(orient), pose, torch.zeros(6), torch.tensor([s, float(t[0]), float(t[1])])])[None]
+
+    class Stub(torch.nn.Module):
+        cfg = net.cfg
+
+        def forward(self, inp):
+            return {"params": [x.expand(inp.shape[0], -1)]}
+
+    reg.net = Stub()
+    (body,), timing = reg.predict([obs], [cam])
+    with torch.no_grad():
+        got = default_landmarks(body_model)(body_model(body)).float()
+    guv, _ = cam.project(got)
+    height_px = float(uv[0, :, 1].max() - uv[0, :, 1].min())
+    assert float((guv - uv).norm(dim=-1).mean()) < 0.03 * height_px
+    depth_true = float(cam.world_to_camera(lm)[0, 23:25, 2].mean())
+    depth_got = float(cam.world_to_camera(got)[0, 23:25, 2].mean())
+    assert abs(depth_got / depth_true - 1) < 0.05
+    assert torch.allclose(rotvec_to_rotmat(body.global_orient), rotvec_to_rotmat(truth.global_orient), atol=1e-4)
+    assert set(timing) == {"crop_ms", "network_ms", "place_ms"}
+
+
+def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
+    import json
+    import pathlib
+
+    import numpy as np
+    from PIL import Image
+
+    from humanfield.cli.main import main
+    from humanfield.models.imphmr_train import save_network
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    ryota = root / "examples" / "ryota.png"
+    coco = root.parent / "shared" / "testdata" / "photos" / "coco1.png"
+    ckpt = tmp_path / "net.safetensors"
+    torch.manual_seed(0)
+    save_network(ckpt, ImpHMR(ImpHMRConfig(channels=(8, 8, 8, 8), latent=16, field_width=16, feature=8, head_width=32)), {"step": 0})
+    out = tmp_path / "o"
+    photos = [str(ryota)] + ([str(coco)] if coco.is_file() else [])
+    assert main(["regress", *photos, "--out", str(out), "--checkpoint", str(ckpt)]) == 0
+    for p in photos:
+        d = out / pathlib.Path(p).stem if len(photos) > 1 else out
+        assert sorted(f.name for f in d.iterdir()) == ["body.ply", "overlay.png", "params.json", "report.json"]
+        params = json.loads((d / "params.json").read_text())
+        assert set(params) == {"body", "camera"} and len(params["body"]["shape"][0]) == 6
+        rep = json.loads((d / "report.json").read_text())
+        assert rep["network_ms_batch"] > 0 and rep["photos_in_batch"] == len(photos)
+    blank = tmp_path / "blank.png"
+    Image.fromarray(np.full((200, 200, 3), 90, np.uint8)).save(blank)
+    out2 = tmp_path / "o2"
+    assert main(["regress", str(ryota), str(blank), "--out", str(out2), "--checkpoint", str(ckpt)]) == 2
+    assert not out2.exists()
+    assert main(["regress", str(ryota), "--out", str(out2), "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
+    assert not out2.exists()

@@ -506,6 +506,92 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     )
 
 
+def cmd_regress(args: argparse.Namespace) -> None:
+    """humanfield regress PHOTO...: the learned regressor alone (ImpHMR), the batch in one pass."""
+    import json
+    import pathlib
+    import time
+
+    from humanfield.body import load_body_model
+    from humanfield.fit.photo import photo_camera
+    from humanfield.fit.reconstruct import _resize_rgb, render_camera
+    from humanfield.io import body_mesh, save_image, save_json, save_mesh
+    from humanfield.models.imphmr import Regressor, default_checkpoint
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photo
+
+    if args.fov is not None and not 1.0 <= args.fov <= 170.0:
+        raise UserError(f"--fov {args.fov} must lie between 1 and 170 degrees")
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+    if not ckpt.is_file():
+        raise UserError(f"no regressor checkpoint at {ckpt} (train one: humanfield train imphmr --out RUN)")
+    stems = [pathlib.Path(p).stem for p in args.photos]
+    if len(set(stems)) != len(stems):
+        raise UserError("two photos share a file name; their output folders would collide")
+    t0 = time.perf_counter()
+    model = load_body_model()
+    reg = Regressor.load(model, ckpt)
+    t_load = time.perf_counter() - t0
+    detector = MediapipeDetector()
+    photos, obs, cams, sources, t_detect = [], [], [], [], []
+    for path in args.photos:
+        photo = load_photo(path)
+        t = time.perf_counter()
+        try:
+            obs.append(observe_photo(photo, detector))
+        except NoPersonError as exc:
+            raise UserError(f"{path}: {exc}") from None
+        t_detect.append(time.perf_counter() - t)
+        cam, src = photo_camera(photo, args.fov, args.focal)
+        photos.append(photo)
+        cams.append(cam)
+        sources.append(src)
+    t = time.perf_counter()
+    bodies, timing = reg.predict(obs, cams)
+    t_regress = time.perf_counter() - t
+    from humanfield.fields import MeshField
+    from humanfield.render import render
+    from humanfield.render.images import overlay, shaded_picture
+
+    with _output_dir(args.out) as tmp:
+        for i, (photo, body, cam) in enumerate(zip(photos, bodies, cams)):
+            d = tmp if len(photos) == 1 else tmp / stems[i]
+            d.mkdir(parents=True, exist_ok=True)
+            output = model(body)
+            save_json({"body": body.to_dict(), "camera": {**cam.to_dict(), "focal_source": sources[i]}}, d / "params.json")
+            save_mesh(body_mesh(output), d / "body.ply")
+            rcam = render_camera(cam)
+            res = render(MeshField.from_body(output), rcam)
+            save_image(overlay(_resize_rgb(photo.rgb, rcam.width, rcam.height), shaded_picture(res), res.hit[0].numpy()), d / "overlay.png")
+            mask = obs[i].mask
+            iou = None
+            if mask is not None:
+                hit = _resize_mask(res.hit[0].numpy(), mask.shape)
+                m = mask > 0.5
+                iou = float((hit & m).sum() / max((hit | m).sum(), 1))
+            report = {
+                "checkpoint": {"path": str(ckpt), "step": reg.meta.get("step")},
+                "seconds": {"load_model": round(t_load, 3), "detect": round(t_detect[i], 3), "regress_batch": round(t_regress, 3)},
+                "network_ms_batch": round(timing["network_ms"], 2), "photos_in_batch": len(photos),
+                "mask_iou_vs_detector": None if iou is None else round(iou, 4),
+                "person": obs[i].report(),
+            }  # fmt: skip
+            save_json(json.loads(json.dumps(report, default=float)), d / "report.json")
+    total = time.perf_counter() - t0
+    print(f"wrote {args.out}/: {len(photos)} photo{'s' if len(photos) > 1 else ''}, network {timing['network_ms']:.1f} ms for the batch, {total:.1f} s in all")
+
+
+def _resize_mask(hit, shape):
+    import numpy as np
+    from PIL import Image
+
+    if hit.shape == tuple(shape):
+        return hit
+    return np.asarray(Image.fromarray(hit.astype(np.uint8) * 255).resize((shape[1], shape[0]), Image.NEAREST)) > 127
+
+
 def _shape_arg(text: str | None, model):
     """--shape: a JSON object of phenotypes ({"height": 0.8}) or a list of S values; None: mean."""
     import json
@@ -765,6 +851,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="proportions: also fit limb lengths, shoulder and hip width, torso length (the anny-proportions model)")
     p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("regress", help="photos to bodies with the learned regressor alone (ImpHMR; no fitting), in one batch")
+    p.add_argument("photos", nargs="+", help="image files (one person each; the largest is taken)")
+    p.add_argument("--out", required=True, help="directory for params.json, body.ply, overlay.png, report.json (one folder per photo when several)")
+    p.add_argument("--checkpoint", help="an ImpHMR model.safetensors (default: the shipped one)")
+    p.add_argument("--fov", type=float, help="camera field of view across the longer side (degrees); default EXIF or 55")
+    p.add_argument("--focal", type=float, help="focal length in pixels")
+    p.set_defaults(func=cmd_regress)
 
     p = sub.add_parser("sample", help="draw plausible random bodies and write their meshes")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bodies)")

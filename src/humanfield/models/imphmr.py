@@ -369,3 +369,85 @@ def default_mean_params() -> torch.Tensor:
     R0 = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # columns: body X, Y, Z in camera axes
     pose = rotmat_to_6d(torch.eye(3)).repeat(len(POSE_JOINTS))
     return torch.cat([rotmat_to_6d(R0), pose, torch.zeros(6), torch.tensor([1.1, 0.0, 0.0])])  # shape logits 0: 0.5
+
+
+# ---------------------------------------------------------------------- inference
+def default_checkpoint():
+    import pathlib
+
+    return pathlib.Path(__file__).resolve().parent / "data" / "imphmr.safetensors"
+
+
+class Regressor:
+    """A trained network as a function from detector outputs to bodies in a photo's camera.
+
+    ``predict(observations, cameras)`` crops each person as in training, runs the network once
+    for the batch, and places each body in its camera's world frame: the root orientation from
+    camera axes to the world, and the hips' midpoint at the depth the weak-perspective scale
+    implies for the camera's focal length (Z = 2 f / (s * crop side)) under the pixel the
+    camera's (tx, ty) point at."""
+
+    def __init__(self, model, net: ImpHMR, meta: dict | None = None) -> None:
+        from humanfield.body.regressor import default_landmarks
+
+        self.model, self.net, self.meta = model, net.eval(), meta or {}
+        self.landmarks = default_landmarks(model)
+        self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
+
+    @classmethod
+    def load(cls, model, path=None) -> "Regressor":
+        from humanfield.models.imphmr_train import load_network
+
+        net, meta = load_network(path or default_checkpoint())
+        return cls(model, net, meta)
+
+    def inputs(self, observations) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 34, S, S) network inputs and (B, 3) crop boxes of Observation2D's (BlazePose-33)."""
+        from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+
+        xs, boxes = [], []
+        for obs in observations:
+            order = [obs.names.index(n) for n in BLAZEPOSE33_NAMES]
+            kp = torch.as_tensor(obs.keypoints[order], dtype=torch.float32)[None]
+            conf = torch.as_tensor(obs.confidence[order], dtype=torch.float32)[None]
+            w, h = obs.image_size
+            mask = torch.zeros(1, h, w, dtype=torch.bool) if obs.mask is None else torch.as_tensor(obs.mask > 0.5)[None]
+            box = crop_box(mask, kp, conf)
+            xs.append(crop_inputs(mask, kp, conf, box, self.net.cfg.input_size, self.net.cfg.heatmap_sigma))
+            boxes.append(box)
+        return torch.cat(xs), torch.cat(boxes)
+
+    def predict(self, observations, cameras) -> tuple[list, dict]:
+        """Bodies (BodyParams, one per observation, in the world of its camera) and timings
+        ({"network_ms", "place_ms"}). ``cameras``: one :class:`Camera` per observation."""
+        import time
+
+        from humanfield.body.params import BodyParams
+        from humanfield.geometry.rotations import rotmat_to_rotvec
+
+        t0 = time.perf_counter()
+        x, boxes = self.inputs(observations)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            p = split_params(self.net(x)["params"][0])
+        t2 = time.perf_counter()
+        bodies = []
+        for i, cam in enumerate(cameras):
+            R, t = cam.R[0].float(), cam.t[0].float()
+            pose = torch.zeros(1, self.model.num_joints, 3)
+            pose[0, self.index] = rotmat_to_rotvec(p["pose"][i])
+            orient = rotmat_to_rotvec(R.T @ p["orient"][i])[None]
+            params = BodyParams(orient, pose, torch.zeros(1, 3), p["shape"][i : i + 1].clamp(0, 1))
+            with torch.no_grad():
+                lm = self.landmarks(self.model(params)).float()[0]
+            hips = 0.5 * (lm[23] + lm[24])
+            s, tx, ty = (float(v) for v in p["cam"][i])
+            u0, v0, side = (float(v) for v in boxes[i])
+            fx, fy = float(cam.fx[0]), float(cam.fy[0])
+            z = 2.0 * fx / max(s * side, 1e-6)
+            u, v = u0 + s * tx * side / 2, v0 + s * ty * side / 2
+            P = torch.tensor([(u - float(cam.cx[0])) * z / fx, (v - float(cam.cy[0])) * z / fy, z])
+            world = R.T @ (P - t)
+            bodies.append(BodyParams(orient, pose, (world - hips)[None], params.shape))
+        t3 = time.perf_counter()
+        return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t2 - t1), "place_ms": 1000 * (t3 - t2)}

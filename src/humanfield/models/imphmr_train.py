@@ -330,6 +330,44 @@ def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cf
     return {k: v / n for k, v in acc.items()}
 
 
+def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], batch: int = 64, esv_subjects: int = 0, esv_views: int = 360) -> dict[str, float]:
+    """The seen view's accuracy on ``data`` (validation shards: held-out subjects): 3D landmark
+    errors in mm (PA-MPJPE over the 33 landmarks, and about the hips' midpoint), the root's
+    angle error in degrees, the phenotypes' mean absolute error, the 2D error in crop units;
+    with ``esv_subjects``, ESV over the phenotypes from ``esv_views`` rendered directions."""
+    from humanfield.metrics import esv, pa_mpjpe
+
+    net.eval()
+    n = data["mask"].shape[0]
+    rows = {"pa_mpjpe_mm": [], "mpjpe_hips_mm": [], "orient_deg": [], "shape_mae": [], "kp2d": []}
+    with torch.no_grad():
+        for s in range(0, n, batch):
+            b = {k: v[s : s + batch] for k, v in data.items()}
+            p = split_params(net(inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma))["params"][0])
+            lm, uv = head.landmarks(p)
+            for i in range(lm.shape[0]):
+                rows["pa_mpjpe_mm"].append(1000 * float(pa_mpjpe(lm[i].double(), b["kp3d"][i].double())))
+            rows["mpjpe_hips_mm"] += (1000 * (lm - b["kp3d"]).norm(dim=-1).mean(1)).tolist()
+            cos = ((p["orient"] * b["orient"]).sum((1, 2)) - 1) / 2
+            rows["orient_deg"] += torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).tolist()
+            rows["shape_mae"] += (p["shape"] - b["shape"]).abs().mean(1).tolist()
+            vis = b["visible"].float()
+            rows["kp2d"] += ((uv - b["kp2d"]).norm(dim=-1) * vis).sum(1).div(vis.sum(1).clamp_min(1)).tolist()
+    res = {k: float(torch.tensor(v).mean()) for k, v in rows.items()}
+    res["median_pa_mpjpe_mm"] = float(torch.tensor(rows["pa_mpjpe_mm"]).median())
+    if esv_subjects:
+        b = {k: v[:esv_subjects] for k, v in data.items()}
+        x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
+        with torch.no_grad():
+            z, _ = net.encoder(x)
+            shapes = []
+            for k in range(esv_views):
+                phi = torch.full((x.shape[0],), 2 * math.pi * k / esv_views)
+                shapes.append(split_params(net.regress(net.render(z, phi)))["shape"])
+        res["esv"] = float(esv(torch.stack(shapes, 1)))
+    return res
+
+
 def train(
     model,
     run: ImpHMRRun,
