@@ -222,3 +222,23 @@ def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
     assert not out2.exists()
     assert main(["regress", str(ryota), "--out", str(out2), "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
     assert not out2.exists()
+
+
+def test_reconstruct_starts_from_the_regressor(tmp_path):
+    import json
+    import pathlib
+
+    from humanfield.cli.main import main
+    from humanfield.models.imphmr_train import save_network
+
+    ryota = pathlib.Path(__file__).resolve().parents[1] / "examples" / "ryota.png"
+    ckpt = tmp_path / "net.safetensors"
+    torch.manual_seed(0)
+    save_network(ckpt, ImpHMR(ImpHMRConfig(channels=(8, 8, 8, 8), latent=16, field_width=16, feature=8, head_width=32)), {"step": 0})
+    out = tmp_path / "r"
+    args = ["reconstruct", str(ryota), "--out", str(out), "--no-dressed", "--no-hands", "--init", "regress", "--checkpoint", str(ckpt)]
+    assert main(args) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["fit"]["init"]["used"] in ("regressor", "starts") and "regress" in rep["seconds"]
+    assert rep["fit"]["keypoint_error_px"]["max_confident_over_height"] < 0.05
+    assert main(args[:-1] + [str(tmp_path / "missing.safetensors")]) == 2

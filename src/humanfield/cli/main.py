@@ -484,9 +484,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     out = pathlib.Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")
+    if args.init == "regress":
+        from humanfield.models.imphmr import default_checkpoint
+
+        ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+        if not ckpt.is_file():
+            raise UserError(f"--init regress: no regressor checkpoint at {ckpt} (train one: humanfield train imphmr --out RUN)")
+        if args.shape_space != "phenotypes":
+            raise UserError("--init regress works with --shape-space phenotypes (the regressor predicts Anny's six phenotypes)")
     photo = load_photo(args.photo)
     config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
-                              shape_space=args.shape_space)
+                              shape_space=args.shape_space, init=args.init, regressor=args.checkpoint)
     try:
         with _progress() as progress:
             rec = reconstruct(photo, config=config, progress=progress, pose_prior=_pose_prior(args.pose_prior))
@@ -850,6 +858,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "proportions"],
                    help="proportions: also fit limb lengths, shoulder and hip width, torso length (the anny-proportions model)")
     p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
+    p.add_argument("--init", default="fit", choices=["fit", "regress"],
+                   help="the fit's start: fit (facing and seated starts) or regress (the learned regressor's body, the starts as a fallback)")
+    p.add_argument("--checkpoint", help="with --init regress: an ImpHMR model.safetensors (default: the shipped one)")
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("regress", help="photos to bodies with the learned regressor alone (ImpHMR; no fitting), in one batch")

@@ -280,8 +280,35 @@ def fit_photo(
     landmarks: Callable | None = None,
     progress: Progress | None = None,
     pose_prior: PosePrior | None = None,
+    init: BodyParams | None = None,
 ) -> PhotoFit:
     """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
+
+    ``init``: a start (batch 1, e.g. the learned regressor's body placed in this camera) that
+    replaces the facing and seated starts; when its refined fit still leaves a confident
+    keypoint farther than ``config.retry_above`` of the person's size, the usual starts are fitted
+    too and the lower loss is kept (``report["init"]`` says which won).
+    """
+    if init is None:
+        return _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, None)
+    fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init)
+    first = fit.report["starts_refined"][0]
+    fit.report["init"] = {"used": "regressor", "worst_keypoint_over_size": first["worst_keypoint_over_size"], "fallback": False}
+    if first["worst_keypoint_over_size"] <= config.retry_above:
+        return fit
+    alt = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, None)
+    best_alt = min(r["loss"] for r in alt.report["starts_refined"])
+    if best_alt < first["loss"]:
+        alt.report["init"] = {"used": "starts", "regressor_loss": first["loss"], "fallback": True}
+        alt.report["seconds"]["total"] += fit.report["seconds"]["total"]
+        return alt
+    fit.report["init"]["fallback"] = True
+    fit.report["seconds"]["total"] += alt.report["seconds"]["total"]
+    return fit
+
+
+def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init) -> PhotoFit:
+    """:func:`fit_photo` from the built-in starts, or from ``init`` alone.
 
     The stages run on the shared solver (:mod:`humanfield.fit.solver`) with the terms of
     :data:`PHOTO_TERMS`.
@@ -335,20 +362,26 @@ def fit_photo(
         centre_px = torch.tensor([(u0 + u1) / 2, (v0 + v1) / 2])
     centre = cam.unproject(centre_px.reshape(1, 1, 2), torch.tensor([[depth]]))[0, 0]
 
-    # The starts: standing from several facing directions, and seated ones.
-    yaws = list(config.yaws) + list(config.seated_yaws)
-    labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
+    # The starts: standing from several facing directions, and seated ones (or the given one).
     latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)
-    b = len(yaws)
-    pose0 = torch.zeros(b, model.num_joints, 3)
-    if config.seated_yaws:
-        pose0[len(config.yaws) :] = seated_pose(model) * torch.zeros(model.num_joints, 1).index_fill(0, torch.tensor(prior.free), 1.0)
-    orient0 = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws])
-    hyp = Hypotheses(model, orient0, centre.float().reshape(1, 3).repeat(b, 1), pose0, torch.full((b, model.num_shape), 0.5),
-                     free=prior.free, prior=prior if latent else None, labels=labels)  # fmt: skip
+    if init is not None:
+        labels = ["regressor"]
+        hyp = Hypotheses(model, init.global_orient.float(), init.transl.float(), init.body_pose.float(), init.shape.float(),
+                         free=prior.free, prior=prior if latent else None, labels=labels)  # fmt: skip
+    else:
+        yaws = list(config.yaws) + list(config.seated_yaws)
+        labels = [f"standing {y:g}" for y in config.yaws] + [f"seated {y:g}" for y in config.seated_yaws]
+        b = len(yaws)
+        pose0 = torch.zeros(b, model.num_joints, 3)
+        if config.seated_yaws:
+            pose0[len(config.yaws) :] = seated_pose(model) * torch.zeros(model.num_joints, 1).index_fill(0, torch.tensor(prior.free), 1.0)
+        orient0 = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws])
+        hyp = Hypotheses(model, orient0, centre.float().reshape(1, 3).repeat(b, 1), pose0, torch.full((b, model.num_shape), 0.5),
+                         free=prior.free, prior=prior if latent else None, labels=labels)  # fmt: skip
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
-        lm0 = landmarks(model(hyp.params()))
-        hyp.transl += centre - 0.25 * sum(lm0[:, i] for i in TORSO)
+        if init is None:
+            lm0 = landmarks(model(hyp.params()))
+            hyp.transl += centre - 0.25 * sum(lm0[:, i] for i in TORSO)
         p0 = hyp.params()
         rest_lm = landmarks(model(BodyParams(torch.zeros_like(p0.global_orient), p0.body_pose, torch.zeros_like(p0.transl), p0.shape, p0.model)))
     wt = torch.zeros_like(w)

@@ -38,6 +38,10 @@ class ReconstructConfig:
             "anny-proportions" body model). Used when no ``model`` is given.
         hands: look for the hands near the wrists and fit the fingers to them
             (:mod:`humanfield.observe.hands`, :mod:`humanfield.fit.hands`).
+        init: "fit" (the fitter's facing and seated starts) or "regress" (the learned ImpHMR
+            regressor's body as the start, the usual starts as a fallback: see
+            :func:`~humanfield.fit.photo.fit_photo`); ``regressor``: its checkpoint (default:
+            the shipped one).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
     """
@@ -49,6 +53,8 @@ class ReconstructConfig:
     dressed: bool = True
     hands: bool = True
     shape_space: str = "phenotypes"
+    init: str = "fit"
+    regressor: str | None = None
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
     fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
@@ -137,8 +143,17 @@ def reconstruct(
     camera, focal_source = photo_camera(photo, config.fov, config.focal)
     fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
     landmarks = landmarks or default_landmarks(model)
+    init = None
+    if config.init == "regress":
+        from humanfield.models.imphmr import Regressor
+
+        t = time.perf_counter()
+        if model.name != "anny":
+            raise ValueError("the regressor start needs the 'anny' body model (--shape-space phenotypes)")
+        (init,), _ = Regressor.load(model, config.regressor).predict([obs], [camera])
+        seconds["regress"] = time.perf_counter() - t
     t = time.perf_counter()
-    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior)
+    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init)
     seconds["fit"] = time.perf_counter() - t
     camera = fit.camera  # levelled: a camera tilt may have replaced the body's lean
     for k, v in fit.report["seconds"].items():
