@@ -120,6 +120,55 @@ def case_signs(seeds: int) -> dict:
     return res
 
 
+def case_imphmr_speed(photos: int = 50) -> dict:
+    """ImpHMR timings: the network from its input to body parameters at batch 1 (frames per
+    second, median of 50 runs after 5) for feature maps of 1, 2, 4 and 6 rays a side (the
+    seed's speed table; timing needs no trained weights), Baseline-PTN at 4; and ``regress``
+    end to end on ``photos`` renders (detector included, the model loaded once)."""
+    import dataclasses
+
+    import numpy as np
+
+    from humanfield.models.imphmr import ImpHMR, ImpHMRConfig, default_checkpoint
+
+    torch.manual_seed(0)
+    res: dict = {"case": f"imphmr-speed-{photos}", "threads": torch.get_num_threads()}
+    base = ImpHMRConfig()
+    x = torch.randn(1, 34, base.input_size, base.input_size)
+    for field, rays in (("field", 1), ("field", 2), ("field", 4), ("field", 6), ("ptn", 4)):
+        net = ImpHMR(dataclasses.replace(base, rays=rays, field=field)).eval()
+        with torch.no_grad():
+            for _ in range(5):
+                net(x)
+            ts = []
+            for _ in range(50):
+                t = time.perf_counter()
+                net(x)
+                ts.append(time.perf_counter() - t)
+        res[f"{field}_rays{rays}_fps"] = 1.0 / float(np.median(ts))
+    if default_checkpoint().is_file() and photos:
+        from humanfield.body import load_body_model
+        from humanfield.data.synthetic import make_photo
+        from humanfield.fit.photo import photo_camera
+        from humanfield.models.imphmr import Regressor
+        from humanfield.observe.photo import MediapipeDetector, Photo, observe_photo
+
+        model = load_body_model()
+        reg = Regressor.load(model)
+        det = MediapipeDetector()
+        imgs = [make_photo(model, 500 + i, poses="mocap", split="test").rgb for i in range(photos)]
+        t = time.perf_counter()
+        obs = [observe_photo(Photo(im), det) for im in imgs]
+        t_det = time.perf_counter() - t
+        cams = [photo_camera((im.shape[1], im.shape[0]), fov=55.0)[0] for im in imgs]
+        t = time.perf_counter()
+        _, timing = reg.predict(obs, cams)
+        t_reg = time.perf_counter() - t
+        res.update(photos=photos, detect_s=t_det, regress_s=t_reg, network_ms_batch=timing["network_ms"],
+                   photos_per_second_end_to_end=photos / (t_det + t_reg), photos_per_second_without_detector=photos / t_reg)
+    return res
+
+
 def case_body(batch: int) -> dict:
     from humanfield.body import load_body_model, sample_bodies
 
@@ -466,7 +515,7 @@ def _hand_rows(rec) -> dict:
             for s in ("left", "right")}  # fmt: skip
 
 
-def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "phenotypes") -> dict:
+def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "phenotypes", init: str = "fit") -> dict:
     """Photo reconstruction. ``real``: ryota.png against its hand-made mask (body and dressed
     IoU), every labelled person of photos_coco (PCK@0.1 of the box, keypoints labelled
     visible, the person picked by its box), seconds per photo. ``synthetic``: ``count``
@@ -475,7 +524,10 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
     and PVE beside them. ``mocap``: the same on renders of people in held-out (test-subject)
     mocap poses with population shapes. ``prior``: the fit's pose prior, "hand" or "learned".
     ``shape``: "phenotypes" or "proportions" (the anny-proportions body model; e.g.
-    ``photo:real:0:hand:proportions``)."""
+    ``photo:real:0:hand:proportions``). ``init``: "fit" (the fitter's starts) or "regress" (the
+    ImpHMR regressor's start, checkpoint $HUMANFIELD_IMPHMR or the shipped one; the renders'
+    rows then also hold the regressor alone: ``reg_*``)."""
+    import os
     import numpy as np
     from PIL import Image
 
@@ -485,13 +537,19 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
 
     model = load_body_model("anny-proportions" if shape == "proportions" else "anny")
     det = MediapipeDetector()
+    reg = None
+    ckpt = os.environ.get("HUMANFIELD_IMPHMR")
+    if init == "regress":
+        from humanfield.models.imphmr import Regressor
+
+        reg = Regressor.load(model, ckpt)
     if kind == "real":
         rows = []
         photo = load_photo(TESTDATA / "photos" / "ryota.png")
         gt = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png"))
         gt = (gt[..., 0] if gt.ndim == 3 else gt) > 127
         t = time.perf_counter()
-        rec = reconstruct(photo, model, det)
+        rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt))
         ryota = {
             "seconds": time.perf_counter() - t,
             "stage_seconds": rec.report["seconds"],
@@ -513,7 +571,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             photo = load_photo(TESTDATA / "photos_coco" / files[ann["image_id"]])
             t = time.perf_counter()
             try:
-                rec = reconstruct(photo, model, det, ReconstructConfig(bbox=(x, y, x + w, y + h)))
+                rec = reconstruct(photo, model, det, ReconstructConfig(bbox=(x, y, x + w, y + h), init=init, regressor=ckpt))
             except NoPersonError:
                 rows.append({"image": files[ann["image_id"]], "bbox": ann["bbox"], "found": False})
                 continue
@@ -534,7 +592,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
         for name in ("coco1.png", "coco2.png", "coco3.png", "coco4.png", "random.jpg", "pexels-anete-lusina-4793258.jpg"):
             photo = load_photo(TESTDATA / "photos" / name)
             t = time.perf_counter()
-            rec = reconstruct(photo, model, det)
+            rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt))
             others.append({
                 "image": name, "seconds": time.perf_counter() - t, "size": [photo.width, photo.height],
                 "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
@@ -550,7 +608,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "hands_fitted": len(fitted), "hands_of_people": 2 * (1 + found + len(others)),
             "hand_error_over_size_mean": float(np.mean(fitted)) if fitted else None,
             "hand_error_over_size_max": float(np.max(fitted)) if fitted else None,
-            "case": "photo-real" + ("" if shape == "phenotypes" else f"-{shape}"), "seconds": float(np.median(secs)), "ryota": ryota,
+            "case": "photo-real" + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"), "seconds": float(np.median(secs)), "ryota": ryota,
             "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
             "coco": rows, "other_photos": others,
         }
@@ -576,7 +634,17 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             rows.append({"seed": seed, "found": False})
             continue
         cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)
-        fit = fit_photo(model, obs, cam, landmarks=lm, pose_prior=pose_prior)
+        start, reg_row = None, {}
+        if reg is not None:
+            (start,), timing = reg.predict([obs], [cam])
+            with torch.no_grad():
+                ro = model(start)
+            rj = cam.world_to_camera(ro.keypoints["coco17"].float())[0].double()
+            tj0 = sp.camera.world_to_camera(sp.coco17[None].float())[0].double()
+            rp, tp = 0.5 * (rj[11] + rj[12]), 0.5 * (tj0[11] + tj0[12])
+            reg_row = {"reg_pa_mpjpe_mm": 1000 * float(pa_mpjpe(rj, tj0)), "reg_mpjpe_pelvis_mm": 1000 * float(((rj - rp) - (tj0 - tp)).norm(dim=-1).mean()),
+                       "reg_network_ms": timing["network_ms"], "reg_depth_m": float(rj[:, 2].mean())}  # fmt: skip
+        fit = fit_photo(model, obs, cam, landmarks=lm, pose_prior=pose_prior, init=start)
         secs = time.perf_counter() - t
         with torch.no_grad():
             out = model(fit.params)
@@ -595,7 +663,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "pve_pelvis_mm": 1000 * float(((pv - pel_p) - (tv - pel_t)).norm(dim=-1).mean()),
             "height_ratio": float(out.vertices[0, :, 2].max() - out.vertices[0, :, 2].min()) / h_true,
             "keypoint_error_over_height_max": fit.report["keypoint_error_px"]["max_confident_over_height"],
-            "depth_true_m": float(tj[:, 2].mean()), "depth_fit_m": float(pj[:, 2].mean()),
+            "depth_true_m": float(tj[:, 2].mean()), "depth_fit_m": float(pj[:, 2].mean()), **reg_row,
+            "init": (fit.report.get("init") or {}).get("used", "starts"),
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     ok = [r for r in rows if r["found"]]
@@ -603,8 +672,12 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
     def stat(k, f):
         return float(f([r[k] for r in ok])) if ok else None
 
-    res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}") + ("" if shape == "phenotypes" else f"-{shape}"), "prior": prior, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}
-    for k in ("pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"):
+    res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}") + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"),
+           "prior": prior, "init": init, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}  # fmt: skip
+    keys = ["pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"] + (["reg_pa_mpjpe_mm", "reg_mpjpe_pelvis_mm", "reg_network_ms"] if reg else [])
+    if reg:
+        res["regressor_start_kept"] = sum(1 for r in ok if r["init"] == "regressor")
+    for k in keys:
         res[f"mean_{k}"] = stat(k, np.mean)
         res[f"median_{k}"] = stat(k, np.median)
         res[f"max_{k}"] = stat(k, np.max)
@@ -648,11 +721,12 @@ def main() -> None:
             "extract": lambda m, r, poses="uniform": case_extract(m, int(r), poses),
             "meshfield": lambda n: case_meshfield(int(n)),
             "signs": lambda n=6: case_signs(int(n)),
+            "imphmr-speed": lambda n=50: case_imphmr_speed(int(n)),
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),
             "fit": lambda k, n, poses="uniform", prior="hand": case_fit(k, int(n), poses, prior),
-            "photo": lambda k, n=20, prior="hand", shape="phenotypes": case_photo(k, int(n), prior, shape),
+            "photo": lambda k, n=20, prior="hand", shape="phenotypes", init="fit": case_photo(k, int(n), prior, shape, init),
             "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
         }[name]
         print(json.dumps(fn(*rest)))
