@@ -242,3 +242,38 @@ def test_reconstruct_starts_from_the_regressor(tmp_path):
     assert rep["fit"]["init"]["used"] in ("regressor", "starts") and "regress" in rep["seconds"]
     assert rep["fit"]["keypoint_error_px"]["max_confident_over_height"] < 0.05
     assert main(args[:-1] + [str(tmp_path / "missing.safetensors")]) == 2
+
+
+def test_heatmap_keypoints_read_back_the_crop_positions():
+    from humanfield.models.imphmr import crop_heatmaps, heatmap_keypoints
+
+    kp = torch.tensor([[[0.1, -0.3], [-0.5, 0.6], [0.0, 0.0]]])
+    conf = torch.tensor([[1.0, 1.0, 0.0]])
+    got = heatmap_keypoints(crop_heatmaps(kp, conf, 64))
+    assert torch.allclose(got[0, :2, :2], kp[0, :2], atol=2e-3)
+    assert got[0, :, 2].tolist() == [1.0, 1.0, 0.0] and got[0, 2].abs().max() == 0
+
+
+def test_the_shipped_checkpoint_turns_its_prediction_with_the_view(body_model):
+    # Seen from the camera turned by phi, the shipped network's body is its seen-view body
+    # turned by -phi: the root turns (by about phi, not 0), pose and shape stay.
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.models.imphmr import default_checkpoint
+    from humanfield.models.imphmr_train import examples_from_batch, inputs, load_network
+
+    net, meta = load_network(default_checkpoint())
+    eng = TrainingDataEngine(body_model, EngineConfig(outputs=("mask", "keypoints"), batch_size=8, split="test"), seed=5)
+    data = examples_from_batch(body_model, eng.batch(0), default_landmarks(body_model), net.cfg.input_size)
+    x = inputs(data, net.cfg.input_size)
+
+    def angle(a, b):
+        return torch.rad2deg(torch.arccos((((a * b).sum((1, 2)) - 1) / 2).clamp(-1, 1)))
+
+    for phi in (0.8, -2.0):
+        with torch.no_grad():
+            seen, turned = (split_params(p) for p in net(x, [torch.zeros(8), torch.full((8,), phi)])["params"])
+        want = turn_orientation(seen["orient"], torch.full((8,), phi))
+        assert float(angle(turned["orient"], want).mean()) < 0.35 * math.degrees(abs(phi)), phi
+        assert float((turned["shape"] - seen["shape"]).abs().mean()) < 0.05
+        assert float(((turned["pose"] - seen["pose"]) ** 2).sum((2, 3)).mean()) < 0.3

@@ -65,6 +65,7 @@ class ImpHMRConfig:
     head_width: int = 512
     field: str = "field"  # "field" (ImpHMR) or "ptn" (Baseline-PTN)
     silhouette_size: int = 128
+    keypoint_vector: bool = False  # tried: no gain at 400 steps on the 40k set (val PA-MPJPE 189.7 vs 190.2 mm)
 
     def __post_init__(self) -> None:
         if self.field not in ("field", "ptn"):
@@ -215,8 +216,24 @@ class SpatialAttention(nn.Module):
         return torch.sigmoid(self.conv(torch.cat([x.mean(1, keepdim=True), x.amax(1, keepdim=True)], 1)))
 
 
+def heatmap_keypoints(hm: torch.Tensor) -> torch.Tensor:
+    """(B, K, S, S) heatmaps -> (B, K, 3): the soft-argmax (u, v) in the crop's [-1, 1]
+    coordinates and 1 where the map holds a landmark (peak > 0.5), all 0 where it is empty."""
+    S = hm.shape[-1]
+    c = (torch.arange(S, dtype=hm.dtype, device=hm.device) + 0.5) / S * 2 - 1
+    mass = hm.sum((2, 3)).clamp_min(1e-6)
+    u = (hm.sum(2) * c).sum(-1) / mass
+    v = (hm.sum(3) * c).sum(-1) / mass
+    seen = (hm.amax((2, 3)) > 0.5).to(hm.dtype)
+    return torch.stack([u * seen, v * seen, seen], -1)
+
+
 class Encoder(nn.Module):
-    """(B, 34, S, S) -> z_fg (B, latent) and the attention map (B, 1, S/2^L, S/2^L)."""
+    """(B, 34, S, S) -> z_fg (B, latent) and the attention map (B, 1, S/2^L, S/2^L).
+
+    With ``keypoint_vector`` the landmarks' soft-argmax positions (the same heatmaps, read
+    out) join the attention-pooled features through a small MLP before the latent: a lifting
+    path, since the convolutions alone learn the 2D-to-3D step slowly from scratch."""
 
     def __init__(self, cfg: ImpHMRConfig) -> None:
         super().__init__()
@@ -227,12 +244,17 @@ class Encoder(nn.Module):
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.attention = SpatialAttention()
-        self.out = nn.Linear(c_in, cfg.latent)
+        self.kp = None
+        if cfg.keypoint_vector:
+            self.kp = nn.Sequential(nn.Linear(3 * KEYPOINTS, 256), nn.ReLU(inplace=True), nn.Linear(256, 256), nn.ReLU(inplace=True))
+        self.out = nn.Linear(c_in + (256 if cfg.keypoint_vector else 0), cfg.latent)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f = self.convs(x)
         a = self.attention(f)
         pooled = (a * f).sum((2, 3)) / a.sum((2, 3)).clamp_min(1e-6)
+        if self.kp is not None:
+            pooled = torch.cat([pooled, self.kp(heatmap_keypoints(x[:, 1:]).flatten(1))], 1)
         return self.out(pooled), a
 
 
