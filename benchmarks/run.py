@@ -151,16 +151,23 @@ def case_imphmr_speed(photos: int = 50) -> dict:
         from humanfield.data.synthetic import make_photo
         from humanfield.fit.photo import photo_camera
         from humanfield.models.imphmr import Regressor
-        from humanfield.observe.photo import MediapipeDetector, Photo, observe_photo
+        from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, observe_photo
 
         model = load_body_model()
         reg = Regressor.load(model)
         det = MediapipeDetector()
         imgs = [make_photo(model, 500 + i, poses="mocap", split="test").rgb for i in range(photos)]
         t = time.perf_counter()
-        obs = [observe_photo(Photo(im), det) for im in imgs]
+        obs, kept = [], []
+        for im in imgs:
+            try:
+                obs.append(observe_photo(Photo(im), det))
+                kept.append(im)
+            except NoPersonError:  # counted: the detector found nobody
+                pass
         t_det = time.perf_counter() - t
-        cams = [photo_camera((im.shape[1], im.shape[0]), fov=55.0)[0] for im in imgs]
+        cams = [photo_camera((im.shape[1], im.shape[0]), fov=55.0)[0] for im in kept]
+        res["photos_without_a_person"] = photos - len(kept)
         t = time.perf_counter()
         _, timing = reg.predict(obs, cams)
         t_reg = time.perf_counter() - t
