@@ -153,26 +153,35 @@ def case_imphmr_speed(photos: int = 50) -> dict:
         from humanfield.models.imphmr import Regressor
         from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, observe_photo
 
+        from humanfield.metrics import pa_mpjpe
+
         model = load_body_model()
-        reg = Regressor.load(model)
-        det = MediapipeDetector()
-        imgs = [make_photo(model, 500 + i, poses="mocap", split="test").rgb for i in range(photos)]
-        t = time.perf_counter()
-        obs, kept = [], []
-        for im in imgs:
-            try:
-                obs.append(observe_photo(Photo(im), det))
-                kept.append(im)
-            except NoPersonError:  # counted: the detector found nobody
-                pass
-        t_det = time.perf_counter() - t
-        cams = [photo_camera((im.shape[1], im.shape[0]), fov=55.0)[0] for im in kept]
-        res["photos_without_a_person"] = photos - len(kept)
-        t = time.perf_counter()
-        _, timing = reg.predict(obs, cams)
-        t_reg = time.perf_counter() - t
-        res.update(photos=photos, detect_s=t_det, regress_s=t_reg, network_ms_batch=timing["network_ms"],
-                   photos_per_second_end_to_end=photos / (t_det + t_reg), photos_per_second_without_detector=photos / t_reg)
+        reg = Regressor.load(model, __import__("os").environ.get("HUMANFIELD_IMPHMR"))
+        sps = [make_photo(model, 500 + i, poses="mocap", split="test") for i in range(photos)]
+        # "full": the default detector (the mirrored second pass, up to 4 people); "quick":
+        # regress --quick (one pass, the first person found).
+        for mode, det, people in (("full", MediapipeDetector(), 4), ("quick", MediapipeDetector(flip=False), 1)):
+            t = time.perf_counter()
+            obs, kept = [], []
+            for sp in sps:
+                try:
+                    obs.append(observe_photo(Photo(sp.rgb), det, max_people=people))
+                    kept.append(sp)
+                except NoPersonError:  # counted: the detector found nobody
+                    pass
+            t_det = time.perf_counter() - t
+            cams = [photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)[0] for sp in kept]
+            t = time.perf_counter()
+            bodies, timing = reg.predict(obs, cams)
+            t_reg = time.perf_counter() - t
+            errs = []
+            with torch.no_grad():
+                for sp, body, cam in zip(kept, bodies, cams):
+                    rj = cam.world_to_camera(model(body).keypoints["coco17"].float())[0].double()
+                    errs.append(1000 * float(pa_mpjpe(rj, sp.camera.world_to_camera(sp.coco17[None].float())[0].double())))
+            res[mode] = {"photos": photos, "photos_without_a_person": photos - len(kept), "detect_s": t_det, "regress_s": t_reg,
+                         "network_ms_batch": timing["network_ms"], "photos_per_second_end_to_end": photos / (t_det + t_reg),
+                         "photos_per_second_without_detector": photos / t_reg, "regressor_pa_mpjpe_mm_mean": float(np.mean(errs))}  # fmt: skip
     return res
 
 
@@ -514,6 +523,44 @@ def _coco_pck(rec, ann: dict, threshold: float = 0.1) -> tuple[int, int, list[fl
     return ok, n, errs
 
 
+def _resized(hit, shape):
+    """A boolean mask resized (nearest) to ``shape`` (H, W)."""
+    import numpy as np
+    from PIL import Image
+
+    hit = np.asarray(hit, bool)
+    if hit.shape == tuple(shape):
+        return hit
+    return np.asarray(Image.fromarray(hit.astype(np.uint8) * 255).resize((shape[1], shape[0]), Image.NEAREST)) > 127
+
+
+def _coco_mask(ann: dict, height: int, width: int):
+    """The annotation's hand-drawn polygons as an (H, W) boolean mask."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    img = Image.new("L", (width, height), 0)
+    draw = ImageDraw.Draw(img)
+    for poly in ann["segmentation"] if isinstance(ann["segmentation"], list) else []:
+        draw.polygon([(poly[i], poly[i + 1]) for i in range(0, len(poly) - 1, 2)], fill=255)
+    return np.asarray(img) > 127
+
+
+def _regressor_hit(reg, model, photo, obs):
+    """The regressor's body alone (no fitting) rendered over the photo: (H, W) bool."""
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import photo_camera
+    from humanfield.fit.reconstruct import render_camera
+    from humanfield.render import render
+
+    cam, _ = photo_camera(photo)
+    (body,), _ = reg.predict([obs], [cam])
+    with torch.no_grad():
+        out = model(body)
+    res = render(MeshField.from_body(out), render_camera(cam), with_semantics=False)
+    return _resized(res.hit[0].numpy(), (photo.height, photo.width))
+
+
 def _hand_rows(rec) -> dict:
     """Per side of a reconstruction: whether a hand was found and fitted, and the fitted
     hand's landmark error (relative to its wrist) over the hand's size in pixels."""
@@ -566,6 +613,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
             "hands": _hand_rows(rec),
         }
+        if reg is not None:
+            ryota["regressor_alone_iou_vs_hand_mask"] = mask_iou(_regressor_hit(reg, model, photo, rec.observation), gt)
         print(json.dumps({"ryota": ryota}), file=sys.stderr, flush=True)
         coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
         files = {im["id"]: im["file_name"] for im in coco["images"]}
@@ -593,6 +642,10 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
                 "body_iou_vs_detector": rec.report["mask_iou_vs_detector"]["body"],
                 "hands": _hand_rows(rec),
             }
+            gt_c = _coco_mask(ann, photo.height, photo.width)
+            row["body_iou_vs_coco_mask"] = mask_iou(_resized(rec.body_hit, gt_c.shape), gt_c)
+            if reg is not None:
+                row["regressor_alone_iou_vs_coco_mask"] = mask_iou(_regressor_hit(reg, model, photo, rec.observation), gt_c)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
         others = []
@@ -617,6 +670,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "hand_error_over_size_max": float(np.max(fitted)) if fitted else None,
             "case": "photo-real" + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"), "seconds": float(np.median(secs)), "ryota": ryota,
             "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
+            "coco_body_iou_vs_coco_mask_mean": float(np.mean([r["body_iou_vs_coco_mask"] for r in rows if r.get("found")])) if found else None,
+            "coco_regressor_alone_iou_vs_coco_mask_mean": float(np.mean([r["regressor_alone_iou_vs_coco_mask"] for r in rows if r.get("found")])) if found and reg else None,
             "coco": rows, "other_photos": others,
         }
     from humanfield.data.synthetic import make_photo
@@ -693,6 +748,92 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
     return res
 
 
+def case_esv(subjects: int = 4, views: int = 12) -> dict:
+    """ESV (the mean over the 6 phenotypes of their std over viewing directions), two ways, on
+    ``subjects`` people in held-out (test-subject) mocap poses with population shapes:
+
+    - photo views (every method): the person photographed from ``views`` directions around
+      them (make_photo's ``turn``), each photo through the detector and then each regressor
+      alone, and the fit-only pipeline (fit_photo from its usual starts);
+    - rendered views (the networks only, the seed's definition): the feature field (or PTN
+      volume) of the first photo rendered from 360 directions, each regressed.
+
+    Regressors: $HUMANFIELD_ESV_NETS, comma-separated name=checkpoint (default: the shipped
+    ImpHMR). A constant shape has ESV 0, so each row also holds the phenotypes' mean absolute
+    error against the truth."""
+    import math
+    import os
+
+    import numpy as np
+
+    from humanfield.body import load_body_model
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import fit_photo, photo_camera
+    from humanfield.metrics import esv
+    from humanfield.models.imphmr import Regressor, default_checkpoint, split_params
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, observe_photo
+
+    model = load_body_model()
+    det = MediapipeDetector()
+    lm = default_landmarks(model)
+    spec = os.environ.get("HUMANFIELD_ESV_NETS") or f"imphmr={default_checkpoint()}"
+    regs = {}
+    for item in spec.split(","):
+        name, path = item.split("=", 1)
+        regs[name] = Regressor.load(model, path)
+    methods = list(regs) + ["fit-only"]
+    photo_shapes = {m: [] for m in methods}
+    rendered = {m: [] for m in regs}
+    truth, per_subject = [], []
+    t0 = time.perf_counter()
+    for seed in range(600, 600 + subjects):
+        got = {m: [] for m in methods}
+        rend = {}
+        for k in range(views):
+            sp = make_photo(model, seed, poses="mocap", split="test", turn=2 * math.pi * k / views)
+            try:
+                obs = observe_photo(Photo(sp.rgb), det)
+            except NoPersonError:
+                continue
+            cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)
+            for name, reg in regs.items():
+                (body,), _ = reg.predict([obs], [cam])
+                got[name].append(body.shape[0].float())
+                if name not in rend:  # the subject's first photo, rendered from 360 directions
+                    x, _ = reg.inputs([obs])
+                    with torch.no_grad():
+                        z, _ = reg.net.encoder(x)
+                        phi = 2 * math.pi * torch.arange(360) / 360
+                        rend[name] = split_params(reg.net.regress(reg.net.render(z.expand(360, -1), phi)))["shape"]
+            fit = fit_photo(model, obs, cam, landmarks=lm)
+            got["fit-only"].append(fit.params.shape[0].detach().float())
+        if min(len(v) for v in got.values()) < 2:
+            continue
+        truth.append(sp.params.shape[0].float())
+        for name in regs:
+            rendered[name].append(rend[name])
+        row = {"seed": seed, "views_found": len(got["fit-only"])}
+        for m in methods:
+            S = torch.stack(got[m])
+            photo_shapes[m].append(S)
+            row[f"{m}_esv"] = float(esv(S[None]))
+            row[f"{m}_shape_mae"] = float((S - truth[-1]).abs().mean())
+        for name in regs:
+            row[f"{name}_rendered_esv"] = float(esv(rend[name][None]))
+        per_subject.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    res = {"case": f"esv-{subjects}-{views}", "seconds": time.perf_counter() - t0, "subjects": len(truth), "views": views,
+           "networks": {k: str(v) for k, v in (i.split("=", 1) for i in spec.split(","))}}  # fmt: skip
+    for m in methods:
+        res[f"photo_esv_{m}"] = float(np.mean([float(esv(S[None])) for S in photo_shapes[m]])) if photo_shapes[m] else None
+        res[f"shape_mae_{m}"] = float(np.mean([float((S - t).abs().mean()) for S, t in zip(photo_shapes[m], truth)])) if truth else None
+    for m in regs:
+        res[f"rendered_esv_{m}"] = float(esv(torch.stack(rendered[m]))) if truth else None
+    res["per_subject"] = per_subject
+    return res
+
+
 def case_imghum(bodies: int, resolution: int = 256) -> dict:
     """The shipped imGHUM checkpoint on held-out bodies (full report: results/imghum_eval.json)."""
     from humanfield.models.evaluate import evaluate_imghum
@@ -735,6 +876,7 @@ def main() -> None:
             "fit": lambda k, n, poses="uniform", prior="hand": case_fit(k, int(n), poses, prior),
             "photo": lambda k, n=20, prior="hand", shape="phenotypes", init="fit": case_photo(k, int(n), prior, shape, init),
             "imghum": lambda n=100, r=256: case_imghum(int(n), int(r)),
+            "esv": lambda s=4, v=12: case_esv(int(s), int(v)),
         }[name]
         print(json.dumps(fn(*rest)))
         return

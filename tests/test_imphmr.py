@@ -4,12 +4,16 @@ import pytest
 import torch
 
 from humanfield.models.imphmr import (
+    MIRROR_LANDMARKS,
     NUM_PARAMS,
     ImpHMR,
     ImpHMRConfig,
     composite,
     crop_box,
     crop_inputs,
+    mirror_inputs,
+    mirror_prediction,
+    average_predictions,
     positional_encoding,
     split_params,
     to_crop,
@@ -97,6 +101,50 @@ def test_crop_inputs_put_the_mask_and_heatmaps_where_the_box_says():
     assert x[0, 2:].abs().max() == 0
 
 
+def test_mirrored_inputs_are_the_inputs_of_the_flipped_photo():
+    g = torch.Generator().manual_seed(3)
+    H, W = 90, 70
+    mask = torch.zeros(1, H, W, dtype=torch.bool)
+    mask[0, 10:85, 12:40] = True
+    mask[0, 30:50, 40:60] = True  # an arm out to one side: not symmetric
+    kp = torch.rand(1, 33, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
+    conf = (torch.rand(1, 33, generator=g) > 0.3).float()
+    box = crop_box(mask, kp, conf)
+    x = crop_inputs(mask, kp, conf, box, 32)
+    # The photo flipped: pixel column j -> W - 1 - j, and left and right landmarks swap names.
+    kp_f = kp[:, MIRROR_LANDMARKS] * torch.tensor([-1.0, 1.0]) + torch.tensor([W - 1.0, 0.0])
+    conf_f = conf[:, MIRROR_LANDMARKS]
+    box_f = box * torch.tensor([-1.0, 1.0, 1.0]) + torch.tensor([W - 1.0, 0.0, 0.0])
+    x_f = crop_inputs(mask.flip(-1), kp_f, conf_f, box_f, 32)
+    assert torch.allclose(mirror_inputs(x), x_f, atol=1e-5)
+    assert not torch.allclose(x, x_f, atol=1e-2)
+
+
+def test_mirroring_a_prediction_mirrors_the_body_and_averaging_keeps_rotations(body_model):
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+    from humanfield.models.imphmr_train import BodyHead
+
+    g = torch.Generator().manual_seed(4)
+    B = 3
+    p = {"orient": rotvec_to_rotmat(torch.randn(B, 3, generator=g)), "pose": rotvec_to_rotmat(0.4 * torch.randn(B, 25, 3, generator=g)),
+         "shape": torch.rand(B, 6, generator=g), "cam": torch.tensor([[1.2, 0.1, -0.05]]).repeat(B, 1)}  # fmt: skip
+    head = BodyHead(body_model)
+    lm, uv = head.landmarks(p)
+    lm_m, uv_m = head.landmarks(mirror_prediction(p))
+    # Anny's mesh is symmetric to a few mm (its rest pose: 1.5 mm mean, 3.9 mm at most), so
+    # is the mirror; a wrong sign on any rotation axis would be off by decimetres.
+    err = (lm_m - lm[:, MIRROR_LANDMARKS] * torch.tensor([-1.0, 1.0, 1.0])).norm(dim=-1)
+    assert float(err.mean()) < 5e-3 and float(err.max()) < 2e-2
+    err_uv = (uv_m - uv[:, MIRROR_LANDMARKS] * torch.tensor([-1.0, 1.0])).norm(dim=-1)
+    assert float(err_uv.mean()) < 1.2 * 5e-3  # uv = s (xy + t), s = 1.2
+    # The mean of a prediction with itself is itself; of two turns about one axis, the half-way turn.
+    same = average_predictions(p, p)
+    assert torch.allclose(same["pose"], p["pose"], atol=1e-5) and torch.allclose(same["orient"], p["orient"], atol=1e-5)
+    a = {**p, "orient": rotvec_to_rotmat(torch.tensor([[0.0, 0.2, 0.0]]).repeat(B, 1))}
+    b = {**p, "orient": rotvec_to_rotmat(torch.tensor([[0.0, 0.8, 0.0]]).repeat(B, 1))}
+    assert torch.allclose(average_predictions(a, b)["orient"], rotvec_to_rotmat(torch.tensor([[0.0, 0.5, 0.0]]).repeat(B, 1)), atol=1e-5)
+
+
 @pytest.mark.parametrize("field", ["field", "ptn"])
 def test_network_shapes_and_start(field):
     net = ImpHMR(ImpHMRConfig(field=field)).eval()
@@ -111,11 +159,12 @@ def test_network_shapes_and_start(field):
 
 
 def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
-    from humanfield.models.imphmr_train import BodyHead, ImpHMRRun, ImpHMRTrainConfig, load, load_network, train
+    from humanfield.models.imphmr_train import BodyHead, ImpHMRRun, ImpHMRTrainConfig, load, load_network, mirror_examples, train
 
-    # The seen view only: the unseen-view term (random turns) needs far more than 200 steps.
+    # The seen view only, unmirrored: the unseen-view term (random turns) and mirrored copies
+    # need far more than 200 steps.
     cfg = ImpHMRTrainConfig(train_examples=8, val_examples=8, shard=8, batch=8, iterations=200, lr=3e-3, lr_final=1.0, log_every=40,
-                            checkpoint_every=100, unseen=0.0)  # fmt: skip
+                            checkpoint_every=100, unseen=0.0, mirror=0.0)  # fmt: skip
     run = ImpHMRRun(ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=256), cfg)
     logs = []
     train(body_model, run, tmp_path / "run", tmp_path / "data", iterations=1, on_log=logs.append)
@@ -124,6 +173,11 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     head = BodyHead(body_model)
     lm, _ = head.landmarks({"orient": data["orient"], "pose": data["pose"], "shape": data["shape"], "cam": torch.ones(8, 3)})
     assert float((lm - data["kp3d"]).norm(dim=-1).mean()) < 0.01
+    # So do the mirrored examples' (the augmentation is exact: the body itself checks it).
+    m = mirror_examples(data)
+    lm_m, _ = head.landmarks({"orient": m["orient"], "pose": m["pose"], "shape": m["shape"], "cam": torch.ones(8, 3)})
+    assert float((lm_m - m["kp3d"]).norm(dim=-1).mean()) < 0.01
+    assert float((lm_m - lm[:, MIRROR_LANDMARKS] * torch.tensor([-1.0, 1.0, 1.0])).norm(dim=-1).mean()) < 5e-3
     path = train(body_model, run, tmp_path / "run", tmp_path / "data", on_log=logs.append)  # resumes at step 1
     net, meta = load_network(path)
     assert meta["step"] == "200" and [r["step"] for r in logs] == [1, 40, 80, 120, 160, 200]

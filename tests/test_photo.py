@@ -270,6 +270,21 @@ def test_shipped_regressor_is_calibrated(body_model):
     assert lm.shape == (33, 3) and float((lm - own).norm(dim=-1).max()) < 0.1
 
 
+def test_a_turned_photo_shows_the_same_person_from_another_side(body_model):
+    """make_photo(turn=a): the same pose and shape, the body turned by a about the vertical (its
+    centre kept in front of the camera), so the 3D landmarks relative to the body's centre are
+    the unturned ones rotated by Rz(a)."""
+    from humanfield.data.synthetic import make_photo
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+
+    a, b = make_photo(body_model, 505, size=64, poses="mocap"), make_photo(body_model, 505, size=64, poses="mocap", turn=math.pi / 2)
+    assert torch.equal(a.params.body_pose, b.params.body_pose) and torch.equal(a.params.shape, b.params.shape)
+    Rz = rotvec_to_rotmat(torch.tensor([0.0, 0.0, math.pi / 2], dtype=a.vertices.dtype))
+    ca, cb = a.coco17 - a.vertices.mean(0), b.coco17 - b.vertices.mean(0)
+    assert float((ca @ Rz.T - cb).norm(dim=-1).max()) < 1e-3  # float32 rotation vectors
+    assert float((ca - cb).norm(dim=-1).max()) > 0.05  # it did turn
+
+
 # ------------------------------------------------------------------------------ fitting
 def test_fit_a_render_of_a_random_body(body_model, detector):
     from humanfield.body.regressor import default_landmarks

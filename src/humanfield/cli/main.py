@@ -542,13 +542,14 @@ def cmd_regress(args: argparse.Namespace) -> None:
     model = load_body_model()
     reg = Regressor.load(model, ckpt)
     t_load = time.perf_counter() - t0
-    detector = MediapipeDetector()
+    # --quick: one detector pass per photo (no mirrored second pass, the first person found).
+    detector = MediapipeDetector(flip=not args.quick)
     photos, obs, cams, sources, t_detect = [], [], [], [], []
     for path in args.photos:
         photo = load_photo(path)
         t = time.perf_counter()
         try:
-            obs.append(observe_photo(photo, detector))
+            obs.append(observe_photo(photo, detector, max_people=1 if args.quick else 4))
         except NoPersonError as exc:
             raise UserError(f"{path}: {exc}") from None
         t_detect.append(time.perf_counter() - t)
@@ -790,8 +791,10 @@ def cmd_eval(args: argparse.Namespace) -> None:
             print(f"{s} subjects ({r['poses']} poses): AUC vs uniform sampler {r['auc_vs_uniform_sampler']:.4f}, "
                   f"encode-decode MPJPE {m['mean']:.1f} mm mean, {m['p95']:.1f} mm p95")
         return
+    if args.what == "imphmr":
+        return _eval_imphmr(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr)")
     if args.bodies < 1:
         raise UserError("--bodies must be at least 1")
     if not 16 <= args.resolution <= 1024:
@@ -802,6 +805,36 @@ def cmd_eval(args: argparse.Namespace) -> None:
         save_json(report, args.report)
     for line in summary_lines(report):
         print(line)
+
+
+def _eval_imphmr(args: argparse.Namespace) -> None:
+    """humanfield eval imphmr: the regressor on the validation shards (held-out mocap subjects)."""
+    import pathlib
+
+    from humanfield.body import load_body_model
+    from humanfield.io import save_json
+    from humanfield.models.imphmr import default_checkpoint
+    from humanfield.models.imphmr_train import BodyHead, evaluate_regressor, load, load_network
+    from humanfield.paths import cache_dir
+
+    ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+    if not ckpt.is_file():
+        raise UserError(f"no regressor checkpoint at {ckpt}")
+    net, meta = load_network(ckpt)
+    data = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
+    paths = sorted(data.glob(f"val-*-{net.cfg.input_size}-*.safetensors"))
+    if not paths:
+        raise UserError(f"no validation shards in {data} (humanfield train imphmr makes them; --data DIR)")
+    model = load_body_model()
+    report = {}
+    for flip in (False, True) if args.flip else (False,):
+        r = evaluate_regressor(net, BodyHead(model), load(paths), esv_subjects=args.esv_subjects, flip=flip)
+        report["flip" if flip else "plain"] = r
+        print(f"{'mirror-averaged' if flip else 'plain'}: PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm (median {r['median_pa_mpjpe_mm']:.1f}), "
+              f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
+              f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else ""))  # fmt: skip
+    if args.report:
+        save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -820,8 +853,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshot-every", type=int, help="also keep snapshots/model-STEP.safetensors every N steps (learning curves)")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a learned model (imghum: IoU, Chamfer, NC, semantics on held-out bodies; pose-prior: AUC and MPJPE on held-out subjects)")
-    p.add_argument("what", choices=["imghum", "pose-prior"])
+    p = sub.add_parser("eval", help="evaluate a learned model (imghum: IoU, Chamfer, NC, semantics on held-out bodies; pose-prior: AUC and MPJPE on held-out subjects; imphmr: 3D errors on held-out subjects' renders)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr"])
+    p.add_argument("--data", help="imphmr: the training-data cache holding the validation shards (default: $HUMANFIELD_CACHE_DIR/imphmr_data)")
+    p.add_argument("--flip", action="store_true", help="imphmr: also evaluate the mirror-averaged prediction")
+    p.add_argument("--esv-subjects", type=int, default=0, help="imphmr: ESV over the phenotypes from 360 rendered views of this many examples")
     p.add_argument("--checkpoint", help="model.safetensors / pose_prior.safetensors (default: the shipped checkpoint)")
     p.add_argument("--bodies", type=int, default=100)
     p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
@@ -867,6 +903,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("photos", nargs="+", help="image files (one person each; the largest is taken)")
     p.add_argument("--out", required=True, help="directory for params.json, body.ply, overlay.png, report.json (one folder per photo when several)")
     p.add_argument("--checkpoint", help="an ImpHMR model.safetensors (default: the shipped one)")
+    p.add_argument("--quick", action="store_true",
+                   help="one detector pass per photo (no mirrored second pass; the most prominent person only): about 4x faster detection, noisier landmarks")
     p.add_argument("--fov", type=float, help="camera field of view across the longer side (degrees); default EXIF or 55")
     p.add_argument("--focal", type=float, help="focal length in pixels")
     p.set_defaults(func=cmd_regress)

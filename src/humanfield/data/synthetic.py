@@ -253,14 +253,15 @@ class SyntheticPhoto:
 
 def make_photo(
     model, seed: int, size: int = 512, fov: float = 55.0, yaw_range: float = math.pi / 2, pose_scale: float = 0.6,
-    poses: str = "uniform", split: str = "test",
+    poses: str = "uniform", split: str = "test", turn: float = 0.0,
 ) -> SyntheticPhoto:
     """Render body ``seed`` (yaw within +-``yaw_range``) 2.5-4 m in front of a ``fov``-degree
     camera, framed in the image, in one of four skin tones and backgrounds.
 
     ``poses``: "uniform" (the hand-set sampler at ``pose_scale``, its phenotypes) or "mocap"
     (a real pose of the pose set's ``split`` and a person from Anny's population model; see
-    :func:`humanfield.data.poses.sample_people`)."""
+    :func:`humanfield.data.poses.sample_people`). ``turn``: radians added to the person's yaw
+    (about the vertical), the rest of the photo kept: the same person seen from another side."""
     from humanfield.body.sampler import SamplerConfig
     from humanfield.geometry.camera import Camera
     from humanfield.render import render
@@ -273,6 +274,12 @@ def make_photo(
         from humanfield.data.poses import sample_people
 
         params = sample_people(model, 1, seed=seed, poses=poses, split=split, yaw_range=yaw_range)
+    if turn:
+        from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+        Rz = rotvec_to_rotmat(torch.tensor([[0.0, 0.0, float(turn)]], dtype=params.global_orient.dtype))
+        go = rotmat_to_rotvec(Rz @ rotvec_to_rotmat(params.global_orient))
+        params = BodyParams(go, params.body_pose, params.transl, params.shape, params.model)
     cam = Camera.photo(size, size, Camera.focal_from_fov(fov, size))
     depth = 2.5 + 1.5 * float(torch.rand(1, generator=g))
     off = (torch.rand(2, generator=g) - 0.5) * 0.1 * depth

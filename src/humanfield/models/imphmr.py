@@ -74,6 +74,74 @@ class ImpHMRConfig:
             raise ValueError("input_size must be divisible by 2 ** len(channels)")
 
 
+def _swap_side(name: str) -> str:
+    if name.endswith(".L"):
+        return name[:-2] + ".R"
+    if name.endswith(".R"):
+        return name[:-2] + ".L"
+    return name.replace("left", "@").replace("right", "left").replace("@", "right")
+
+
+def _landmark_mirror() -> list[int]:
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+
+    return [BLAZEPOSE33_NAMES.index(_swap_side(n)) for n in BLAZEPOSE33_NAMES]
+
+
+# Left-right mirror images: the index of each landmark's / regressed joint's other side.
+MIRROR_LANDMARKS = _landmark_mirror()
+MIRROR_JOINTS = [POSE_JOINTS.index(_swap_side(n)) for n in POSE_JOINTS]
+
+
+def mirror_rotations(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> M R M with M = diag(-1, 1, 1): a rotation seen in a mirror x -> -x. For
+    Anny's symmetric skeleton this holds for the root in camera axes and for every joint's
+    local rotation (its rotation vector (x, y, z) becomes (x, -y, -z)). Differentiable."""
+    m = R.new_tensor([-1.0, 1.0, 1.0])
+    return R * m[:, None] * m[None, :]
+
+
+def mirror_prediction(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The parameters of :func:`split_params` for the mirror image (x -> -x) of the person:
+    root and joints mirrored (left and right joints swapped), the phenotypes kept, the camera's
+    tx negated."""
+    cam = p["cam"] * p["cam"].new_tensor([1.0, -1.0, 1.0])
+    return {"orient": mirror_rotations(p["orient"]), "pose": mirror_rotations(p["pose"][:, MIRROR_JOINTS]), "shape": p["shape"], "cam": cam}
+
+
+def mirror_inputs(x: torch.Tensor) -> torch.Tensor:
+    """(B, 1 + 33, S, S) network inputs of the horizontally flipped crop: the mask flipped,
+    each landmark's heatmap flipped into its other side's channel. Exact: crop pixel i and
+    S - 1 - i sit at u and -u."""
+    order = [0] + [1 + k for k in MIRROR_LANDMARKS]
+    return x[:, order].flip(-1)
+
+
+def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False) -> dict[str, torch.Tensor]:
+    """The seen view's parameters (:func:`split_params`) for inputs ``x`` (B, 34, S, S), no
+    gradient. ``flip``: averaged with the un-mirrored prediction for the mirrored crop."""
+    with torch.no_grad():
+        if not flip:
+            return split_params(net(x)["params"][0])
+        both = split_params(net(torch.cat([x, mirror_inputs(x)]))["params"][0])
+        B = x.shape[0]
+        a = {k: v[:B] for k, v in both.items()}
+        return average_predictions(a, mirror_prediction({k: v[B:] for k, v in both.items()}))
+
+
+def average_predictions(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The mean of two predictions: rotations by the chordal mean (the nearest rotation to the
+    mean matrix, by SVD), phenotypes and camera by the arithmetic mean."""
+
+    def rot_mean(R1, R2):
+        U, _, Vh = torch.linalg.svd((R1 + R2) / 2)
+        d = torch.det(U @ Vh)
+        U = torch.cat([U[..., :2], U[..., 2:] * d[..., None, None]], -1)
+        return U @ Vh
+
+    return {"orient": rot_mean(a["orient"], b["orient"]), "pose": rot_mean(a["pose"], b["pose"]), "shape": (a["shape"] + b["shape"]) / 2, "cam": (a["cam"] + b["cam"]) / 2}
+
+
 PARAM_SIZES = {"orient": 6, "pose": 6 * len(POSE_JOINTS), "shape": 6, "cam": 3}
 NUM_PARAMS = sum(PARAM_SIZES.values())
 
@@ -409,19 +477,25 @@ class Regressor:
     implies for the camera's focal length (Z = 2 f / (s * crop side)) under the pixel the
     camera's (tx, ty) point at."""
 
-    def __init__(self, model, net: ImpHMR, meta: dict | None = None) -> None:
+    def __init__(self, model, net: ImpHMR, meta: dict | None = None, flip: bool = False) -> None:
         from humanfield.body.regressor import default_landmarks
 
-        self.model, self.net, self.meta = model, net.eval(), meta or {}
+        self.model, self.net, self.meta, self.flip = model, net.eval(), meta or {}, flip
         self.landmarks = default_landmarks(model)
         self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
 
     @classmethod
-    def load(cls, model, path=None) -> "Regressor":
+    def load(cls, model, path=None, flip: bool = False) -> "Regressor":
+        """``flip``: also run the mirror image of each crop and average the two predictions
+        (twice the network time)."""
         from humanfield.models.imphmr_train import load_network
 
         net, meta = load_network(path or default_checkpoint())
-        return cls(model, net, meta)
+        return cls(model, net, meta, flip)
+
+    def network(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The seen view's parameters (:func:`split_params`) of inputs ``x`` (no gradient)."""
+        return predict_params(self.net, x, self.flip)
 
     def inputs(self, observations) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 34, S, S) network inputs and (B, 3) crop boxes of Observation2D's (BlazePose-33)."""
@@ -450,8 +524,7 @@ class Regressor:
         t0 = time.perf_counter()
         x, boxes = self.inputs(observations)
         t1 = time.perf_counter()
-        with torch.no_grad():
-            p = split_params(self.net(x)["params"][0])
+        p = self.network(x)
         t2 = time.perf_counter()
         bodies = []
         for i, cam in enumerate(cameras):

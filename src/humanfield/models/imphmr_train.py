@@ -35,6 +35,10 @@ from humanfield.models.imphmr import (
     crop_box,
     crop_heatmaps,
     crop_inputs,
+    mirror_rotations,
+    predict_params,
+    MIRROR_JOINTS,
+    MIRROR_LANDMARKS,
     split_params,
     to_crop,
     turn_orientation,
@@ -68,6 +72,8 @@ class ImpHMRTrainConfig:
     lambda_silhouette: float = 30.0
     unseen: float = 0.5
     unseen_ramp: tuple[float, float] = (0.1, 0.3)
+    mirror: float = 0.5  # share of each batch flipped left-right (exact, see mirror_examples)
+    init: str = ""  # a network (save_network file) to start from instead of random weights
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -167,6 +173,36 @@ def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: i
             if progress:
                 progress(f"{split} data", (s + 1) / shards)
     return paths
+
+
+def mirror_examples(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Stored examples of the left-right mirror image of each person (the crop flipped
+    horizontally, x -> -x in camera axes): landmarks mirrored and their sides swapped, the root
+    and joint rotations mirrored (:func:`~humanfield.models.imphmr.mirror_rotations`), the
+    phenotypes kept. Exact for Anny's symmetric skeleton (tested through the body)."""
+    L = MIRROR_LANDMARKS
+    flip2, flip3 = torch.tensor([-1.0, 1.0]), torch.tensor([-1.0, 1.0, 1.0])
+    out = dict(b)
+    out["mask"] = b["mask"].flip(-1)
+    out["keypoints"] = b["keypoints"][:, L] * flip2
+    out["confidence"] = b["confidence"][:, L]
+    out["kp2d"] = b["kp2d"][:, L] * flip2
+    out["visible"] = b["visible"][:, L]
+    out["kp3d"] = b["kp3d"][:, L] * flip3
+    out["orient"] = mirror_rotations(b["orient"])
+    out["pose"] = mirror_rotations(b["pose"][:, MIRROR_JOINTS])
+    return out
+
+
+def mirror_some(b: dict[str, torch.Tensor], share: float, g: torch.Generator) -> dict[str, torch.Tensor]:
+    """``b`` with a random ``share`` of its examples replaced by their mirror images."""
+    if share <= 0:
+        return b
+    flip = torch.rand(b["mask"].shape[0], generator=g) < share
+    if not flip.any():
+        return b
+    m = mirror_examples(b)
+    return {k: torch.where(flip.view(-1, *([1] * (v.dim() - 1))), m[k], v) if k in m and v.dim() > 0 else v for k, v in b.items()}
 
 
 def load(paths: list[pathlib.Path]) -> dict[str, torch.Tensor]:
@@ -330,20 +366,23 @@ def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cf
     return {k: v / n for k, v in acc.items()}
 
 
-def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], batch: int = 64, esv_subjects: int = 0, esv_views: int = 360) -> dict[str, float]:
+def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], batch: int = 64, esv_subjects: int = 0, esv_views: int = 360,
+                       flip: bool = False) -> dict[str, float]:  # fmt: skip
     """The seen view's accuracy on ``data`` (validation shards: held-out subjects): 3D landmark
     errors in mm (PA-MPJPE over the 33 landmarks, and about the hips' midpoint), the root's
     angle error in degrees, the phenotypes' mean absolute error, the 2D error in crop units;
-    with ``esv_subjects``, ESV over the phenotypes from ``esv_views`` rendered directions."""
+    with ``esv_subjects``, ESV over the phenotypes from ``esv_views`` rendered directions.
+    ``flip``: the mirror-averaged prediction (:func:`~humanfield.models.imphmr.predict_params`)."""
     from humanfield.metrics import esv, pa_mpjpe
 
     net.eval()
     n = data["mask"].shape[0]
     rows = {"pa_mpjpe_mm": [], "mpjpe_hips_mm": [], "orient_deg": [], "shape_mae": [], "kp2d": []}
+    per = []
     with torch.no_grad():
         for s in range(0, n, batch):
             b = {k: v[s : s + batch] for k, v in data.items()}
-            p = split_params(net(inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma))["params"][0])
+            p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), flip)
             lm, uv = head.landmarks(p)
             for i in range(lm.shape[0]):
                 rows["pa_mpjpe_mm"].append(1000 * float(pa_mpjpe(lm[i].double(), b["kp3d"][i].double())))
@@ -351,10 +390,14 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
             cos = ((p["orient"] * b["orient"]).sum((1, 2)) - 1) / 2
             rows["orient_deg"] += torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).tolist()
             rows["shape_mae"] += (p["shape"] - b["shape"]).abs().mean(1).tolist()
+            per.append((p["shape"] - b["shape"]).abs())
             vis = b["visible"].float()
             rows["kp2d"] += ((uv - b["kp2d"]).norm(dim=-1) * vis).sum(1).div(vis.sum(1).clamp_min(1)).tolist()
     res = {k: float(torch.tensor(v).mean()) for k, v in rows.items()}
     res["median_pa_mpjpe_mm"] = float(torch.tensor(rows["pa_mpjpe_mm"]).median())
+    res["shape_mae_by_phenotype"] = [round(float(v), 4) for v in torch.cat(per).mean(0)]
+    # What always answering the data's mean phenotypes would give, for comparison.
+    res["shape_mae_of_mean"] = float((data["shape"] - data["shape"].mean(0)).abs().mean())
     if esv_subjects:
         b = {k: v[:esv_subjects] for k, v in data.items()}
         x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
@@ -403,8 +446,14 @@ def train(
     data, val = load(paths["train"]), load(paths["val"])
     n = data["mask"].shape[0]
     torch.manual_seed(cfg.seed)
-    net = ImpHMR(run.model)
-    net.mean_params.copy_(mean_params(data))
+    if cfg.init:  # fine-tune: the start network's weights (its IEF start included)
+        net, _ = load_network(cfg.init)
+        if dataclasses.asdict(net.cfg) != dataclasses.asdict(run.model):
+            raise ValueError(f"init {cfg.init}: its network configuration differs from this run's model section")
+        net = net.train()
+    else:
+        net = ImpHMR(run.model)
+        net.mean_params.copy_(mean_params(data))
     head = BodyHead(model)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step = 0
@@ -423,7 +472,7 @@ def train(
                 group["lr"] = lr
             g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
             idx = torch.randint(n, (cfg.batch,), generator=g)[rank::world]
-            batch = {k: v[idx] for k, v in data.items()}
+            batch = mirror_some({k: v[idx] for k, v in data.items()}, cfg.mirror, g)
             terms = loss_terms(net, head, batch, cfg, g)
             loss = total(terms, cfg, step)
             opt.zero_grad(set_to_none=True)
