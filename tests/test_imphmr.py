@@ -184,6 +184,18 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     first, last = logs[1], logs[-1]
     assert last["kp3d"] < 0.6 * first["kp3d"] and last["pose"] < 0.4 * first["pose"], (first, last)
     assert last["silhouette"] < 0.8 * first["silhouette"]
+    # humanfield eval imphmr on the run's validation shard, plain and mirror-averaged.
+    import json
+
+    from humanfield.cli.main import main
+
+    rep = tmp_path / "eval.json"
+    assert main(["eval", "imphmr", "--checkpoint", str(path), "--data", str(tmp_path / "data"), "--flip", "--report", str(rep)]) == 0
+    r = json.loads(rep.read_text())
+    val = load(sorted((tmp_path / "data").glob("val-*.safetensors")))
+    assert r["plain"]["shape_mae_of_mean"] == pytest.approx(float((val["shape"] - val["shape"].mean(0)).abs().mean()), rel=1e-5)
+    assert r["flip"]["pa_mpjpe_mm"] > 0 and r["flip"]["pa_mpjpe_mm"] != r["plain"]["pa_mpjpe_mm"]
+    assert main(["eval", "imphmr", "--checkpoint", str(path), "--data", str(tmp_path / "nothing")]) == 2
 
 
 def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):

@@ -809,6 +809,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 def _eval_imphmr(args: argparse.Namespace) -> None:
     """humanfield eval imphmr: the regressor on the validation shards (held-out mocap subjects)."""
+    import json
     import pathlib
 
     from humanfield.body import load_body_model
@@ -822,10 +823,17 @@ def _eval_imphmr(args: argparse.Namespace) -> None:
         raise UserError(f"no regressor checkpoint at {ckpt}")
     net, meta = load_network(ckpt)
     data = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
+    model = load_body_model()
     paths = sorted(data.glob(f"val-*-{net.cfg.input_size}-*.safetensors"))
     if not paths:
-        raise UserError(f"no validation shards in {data} (humanfield train imphmr makes them; --data DIR)")
-    model = load_body_model()
+        if args.data:
+            raise UserError(f"no validation shards in {data} (humanfield train imphmr makes them)")
+        # Make the checkpoint's own validation set (held-out subjects, its data seed + 1).
+        from humanfield.models.imphmr_train import ImpHMRRun, generate
+
+        run = ImpHMRRun.from_dict(json.loads(meta["run"])) if "run" in meta else ImpHMRRun()
+        print(f"making {run.train.val_examples} validation examples of the held-out subjects in {data} (once)")
+        paths = generate(model, data, run.train, net.cfg.input_size, splits=("val",))["val"]
     report = {}
     for flip in (False, True) if args.flip else (False,):
         r = evaluate_regressor(net, BodyHead(model), load(paths), esv_subjects=args.esv_subjects, flip=flip)
@@ -841,7 +849,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, in progress)")
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable)")
     p.add_argument("what", choices=["imghum", "pose-prior", "imphmr"])
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")

@@ -138,8 +138,10 @@ def examples_from_batch(model, batch: dict[str, torch.Tensor], landmarks, size: 
     }
 
 
-def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: int, progress: Callable[[str, float], None] | None = None) -> dict[str, list[pathlib.Path]]:
-    """Write (or reuse) the training and validation shards; returns their paths per split."""
+def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: int, progress: Callable[[str, float], None] | None = None,
+             splits: tuple[str, ...] = ("train", "val")) -> dict[str, list[pathlib.Path]]:  # fmt: skip
+    """Write (or reuse) the training and validation shards of ``splits``; returns their paths
+    per split."""
     from safetensors.torch import load_file, save_file
 
     from humanfield.body.regressor import default_landmarks
@@ -151,6 +153,8 @@ def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: i
     landmarks = default_landmarks(model)
     paths: dict[str, list[pathlib.Path]] = {}
     for split, count, seed in (("train", cfg.train_examples, cfg.data_seed), ("val", cfg.val_examples, cfg.data_seed + 1)):
+        if split not in splits:
+            continue
         eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=("mask", "keypoints"), batch_size=32, split=split), seed=seed)
         paths[split] = []
         shards = math.ceil(count / cfg.shard)
