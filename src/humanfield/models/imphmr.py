@@ -74,23 +74,15 @@ class ImpHMRConfig:
             raise ValueError("input_size must be divisible by 2 ** len(channels)")
 
 
-def _swap_side(name: str) -> str:
-    if name.endswith(".L"):
-        return name[:-2] + ".R"
-    if name.endswith(".R"):
-        return name[:-2] + ".L"
-    return name.replace("left", "@").replace("right", "left").replace("@", "right")
+def _mirrors() -> tuple[list[int], list[int]]:
+    from humanfield.data.mocap import _swap_side
+    from humanfield.observe.photo import _MIRROR
 
-
-def _landmark_mirror() -> list[int]:
-    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
-
-    return [BLAZEPOSE33_NAMES.index(_swap_side(n)) for n in BLAZEPOSE33_NAMES]
+    return list(_MIRROR), [POSE_JOINTS.index(_swap_side(n)) for n in POSE_JOINTS]
 
 
 # Left-right mirror images: the index of each landmark's / regressed joint's other side.
-MIRROR_LANDMARKS = _landmark_mirror()
-MIRROR_JOINTS = [POSE_JOINTS.index(_swap_side(n)) for n in POSE_JOINTS]
+MIRROR_LANDMARKS, MIRROR_JOINTS = _mirrors()
 
 
 def mirror_rotations(R: torch.Tensor) -> torch.Tensor:
