@@ -162,13 +162,17 @@ def test_silhouette_fitting_recovers_translation_and_elbow_bend(body_model):
     with torch.no_grad():
         target_out = body_model(params_of(true_t, true_bend))
     cams = Camera.framing(MeshField.from_body(target_out).bounds, torch.tensor([0.0, 90.0]), 0.0, 30.0, 64, 64)
-    target = soft_silhouette(MeshField.from_body(target_out), cams).detach()
+    # The soft band must span pixels: at 64 px a pixel is ~3 cm, and the paper's eta = 5000
+    # (b = 0.5 at 1.4 cm) makes the loss jagged at the pixel scale, so that from 0.4 even the
+    # exact (unrolled) gradient points away from the truth. eta = 300 puts b = 0.5 at 5.8 cm.
+    eta = 300.0
+    target = soft_silhouette(MeshField.from_body(target_out), cams, eta=eta).detach()
     transl = torch.zeros(1, 3, requires_grad=True)
     bend = torch.tensor(0.4, requires_grad=True)
     opt = torch.optim.Adam([{"params": [transl], "lr": 0.004}, {"params": [bend], "lr": 0.05}])
     for _ in range(80):
         opt.zero_grad()
-        b = soft_silhouette(MeshField.from_body(body_model(params_of(transl, bend))), cams)
+        b = soft_silhouette(MeshField.from_body(body_model(params_of(transl, bend))), cams, eta=eta)
         ((b - target) ** 2).sum().backward()
         opt.step()
     assert float((transl.detach() - true_t).norm()) < 0.003, transl
