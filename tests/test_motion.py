@@ -262,6 +262,30 @@ def test_sample_people_stand_on_the_ground_and_vary(body_model):
         sample_people(body_model, 1, poses="nope")
 
 
+def test_limb_mixing_takes_whole_limbs_from_real_frames(body_model):
+    from humanfield.data.poses import limb_groups, load_pose_set, mocap_poses
+
+    ps = load_pose_set("train")
+    groups = limb_groups(ps.driven, ps.joint_names)
+    sided = {ps.joint_names.index(n) for n in ps.driven if n.endswith((".L", ".R"))}
+    flat = torch.cat(list(groups.values())).tolist()
+    assert sorted(flat) == sorted(sided) and len(flat) == len(set(flat))  # a partition of the sided joints
+    assert ps.joint_names.index("lowerarm01.L") in groups["arm.L"].tolist()
+    assert ps.joint_names.index("foot.R") in groups["leg.R"].tolist()
+    plain = mocap_poses(body_model, 16, seed=3, pose_set=ps)
+    assert all(torch.equal(a, b) for a, b in zip(plain, mocap_poses(body_model, 16, seed=3, pose_set=ps, limb_mix=0.0)))
+    _, pose, pick = mocap_poses(body_model, 16, seed=3, pose_set=ps, mirror_prob=0.0, limb_mix=1.0)
+    rest = [i for i in ps.driven_index().tolist() if i not in sided]
+    assert torch.equal(pose[:, rest], ps.body_pose[pick][:, rest])  # the trunk is the picked frame's
+    moved = 0
+    for k, joints in groups.items():
+        for b in range(16):
+            match = (ps.body_pose[:, joints] - pose[b, joints]).abs().amax((1, 2)) < 1e-6
+            assert match.any(), (k, b)  # a whole limb of one real frame, not a blend
+            moved += int(not match[pick[b]])
+    assert moved > 0.8 * 16 * len(groups)  # and (nearly always) another frame's
+
+
 def test_rasterizer_matches_the_ray_caster_and_parity_matches_winding_numbers(posed_output):
     from humanfield.fields import MeshField
     from humanfield.render import render

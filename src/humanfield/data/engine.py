@@ -88,6 +88,8 @@ class EngineConfig:
         batch_size: examples per batch (the engine's unit of work).
         split: pose-set subjects ("train"; "val"/"test" for evaluation sets).
         perturb: Gaussian noise (radians) on the driven joints.
+        limb_mix: probability that each limb comes from another random frame
+            (:func:`~humanfield.data.poses.mocap_poses`).
         dressed: probability that a person is dressed.
         detector_noise: "mediapipe" (calibrated statistics) or "none" (true landmarks).
         heatmap_stride, heatmap_sigma: heatmaps at (height/stride, width/stride), Gaussian of
@@ -104,6 +106,7 @@ class EngineConfig:
     batch_size: int = 16
     split: str = "train"
     perturb: float = 0.03
+    limb_mix: float = 0.0
     dressed: float = 0.5
     detector_noise: str = "mediapipe"
     heatmap_stride: int = 4
@@ -221,7 +224,7 @@ class TrainingDataEngine:
 
         B = self.config.batch_size
         shape = population_shapes(self.model, B, seed=seed)
-        orient, pose, _ = mocap_poses(self.model, B, seed=seed + 1, pose_set=self.pose_set, perturb=self.config.perturb)
+        orient, pose, _ = mocap_poses(self.model, B, seed=seed + 1, pose_set=self.pose_set, perturb=self.config.perturb, limb_mix=self.config.limb_mix)
         dressed = torch.rand(B, generator=g) < self.config.dressed
         pick = torch.randint(len(OUTFITS), (B,), generator=g)
         outfits = [OUTFITS[int(k)] if d else None for k, d in zip(pick, dressed)]

@@ -197,13 +197,17 @@ def mocap_poses(
     perturb: float = 0.0,
     yaw_range: float = np.pi,
     pose_set: PoseSet | None = None,
+    limb_mix: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Random frames of the pose set: (global_orient (B,3), body_pose (B,J,3), frame index (B,)).
 
     The heading is replaced by a uniform yaw in [-yaw_range, yaw_range] about the vertical
     (the root's tilt is kept: a bending or lying person stays so); ``perturb`` adds Gaussian
     noise (radians, per rotation-vector component) to the driven joints; half the frames are
-    mirrored (``mirror_prob``).
+    mirrored (``mirror_prob``). With ``limb_mix`` > 0 each limb (:func:`limb_groups`) is, with
+    that probability and independently of the others, taken from another random frame: new
+    combinations of the same real limb motions, for learned models to generalise beyond the
+    few subjects' whole-body poses. The random draws for ``limb_mix`` = 0 are unchanged.
     """
     from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
@@ -216,6 +220,18 @@ def mocap_poses(
     p = BodyParams(ps.global_orient[pick], ps.body_pose[pick].clone(), torch.zeros(count, 3), torch.full((count, model.num_shape), 0.5), model.name)
     p = mirror(p, ps.joint_names, flip)
     pose = p.body_pose
+    if limb_mix > 0:
+        groups = limb_groups(ps.driven, ps.joint_names)
+        donor = torch.randint(len(ps), (count, len(groups)), generator=g)
+        take = torch.rand(count, len(groups), generator=g) < limb_mix
+        dflip = torch.rand(count, len(groups), generator=g) < mirror_prob
+        for k, joints in enumerate(groups.values()):
+            rows = torch.nonzero(take[:, k]).flatten()
+            if rows.numel():
+                d = BodyParams(ps.global_orient[donor[rows, k]], ps.body_pose[donor[rows, k]].clone(), torch.zeros(len(rows), 3),
+                               torch.full((len(rows), model.num_shape), 0.5), model.name)  # fmt: skip
+                d = mirror(d, ps.joint_names, dflip[rows, k])
+                pose[rows[:, None], joints[None]] = d.body_pose[:, joints]
     if perturb > 0:
         di = ps.driven_index()
         pose[:, di] = pose[:, di] + noise
@@ -227,6 +243,19 @@ def mocap_poses(
     z = torch.zeros(count)
     turn = rotvec_to_rotmat(torch.stack([z, z, yaw - heading], dim=1))
     return rotmat_to_rotvec(turn @ R), pose, pick
+
+
+def limb_groups(driven: list[str], joint_names: list[str]) -> dict[str, torch.Tensor]:
+    """The driven joints of each limb, as indices into ``joint_names``: {"arm.L", "arm.R",
+    "leg.L", "leg.R"} (a leg: the pelvis side, thigh, shin, foot and toes; an arm: every other
+    joint of that side, from the clavicle to the wrist). The spine, neck and head belong to none."""
+    leg = ("pelvis", "upperleg", "lowerleg", "foot", "toe")
+    out: dict[str, list[int]] = {"arm.L": [], "arm.R": [], "leg.L": [], "leg.R": []}
+    for n in driven:
+        side = n.rsplit(".", 1)[-1] if "." in n else None
+        if side in ("L", "R"):
+            out[("leg." if n.startswith(leg) else "arm.") + side].append(joint_names.index(n))
+    return {k: torch.tensor(v, dtype=torch.long) for k, v in out.items()}
 
 
 POSE_SOURCES = ("mocap", "prior", "uniform")

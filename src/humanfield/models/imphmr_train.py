@@ -61,6 +61,7 @@ class ImpHMRTrainConfig:
     shard: int = 1024
     image: int = 128
     data_seed: int = 0
+    val_seed: int = -1  # the validation shards' seed; -1: data_seed + 1
     batch: int = 32
     iterations: int = 12_000
     lr: float = 3e-4
@@ -73,6 +74,8 @@ class ImpHMRTrainConfig:
     unseen: float = 0.5
     unseen_ramp: tuple[float, float] = (0.1, 0.3)
     mirror: float = 0.5  # share of each batch flipped left-right (exact, see mirror_examples)
+    perturb: float = 0.03  # training poses' Gaussian joint noise, radians (the engine's)
+    limb_mix: float = 0.0  # probability that each limb of a training pose is another frame's
     init: str = ""  # a network (save_network file) to start from instead of random weights
     checkpoint_every: int = 500
     log_every: int = 50
@@ -152,14 +155,18 @@ def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: i
     out.mkdir(parents=True, exist_ok=True)
     landmarks = default_landmarks(model)
     paths: dict[str, list[pathlib.Path]] = {}
-    for split, count, seed in (("train", cfg.train_examples, cfg.data_seed), ("val", cfg.val_examples, cfg.data_seed + 1)):
+    val_seed = cfg.data_seed + 1 if cfg.val_seed < 0 else cfg.val_seed
+    for split, count, seed in (("train", cfg.train_examples, cfg.data_seed), ("val", cfg.val_examples, val_seed)):
         if split not in splits:
             continue
-        eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=("mask", "keypoints"), batch_size=32, split=split), seed=seed)
+        # Pose augmentation is for training only: the validation poses stay the subjects' own.
+        aug = {"perturb": cfg.perturb, "limb_mix": cfg.limb_mix} if split == "train" else {}
+        tag = "".join(f"-{k[0]}{v:g}" for k, v in aug.items() if v != EngineConfig.__dataclass_fields__[k].default)
+        eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=("mask", "keypoints"), batch_size=32, split=split, **aug), seed=seed)
         paths[split] = []
         shards = math.ceil(count / cfg.shard)
         for s in range(shards):
-            path = out / f"{split}-{seed}-{size}-{cfg.image}-j{len(POSE_JOINTS)}-{s:04d}.safetensors"
+            path = out / f"{split}-{seed}-{size}-{cfg.image}-j{len(POSE_JOINTS)}{tag}-{s:04d}.safetensors"
             paths[split].append(path)
             if path.is_file():
                 try:

@@ -192,15 +192,16 @@ class Detector(Protocol):
 class MediapipeDetector:
     """mediapipe 0.10.21's pose solution (BlazePose GHUM 3D, "full" model, with segmentation).
 
-    ``model_complexity`` 1 ("full") ships in the wheel; 2 ("heavy") would be downloaded on first
-    use, which an offline machine cannot do, so it is refused.
+    Only ``model_complexity`` 1 ("full") ships in the wheel; 0 ("lite") and 2 ("heavy") are
+    downloaded on first use (checked: mediapipe tries to fetch pose_landmark_lite.tflite),
+    which an offline machine cannot do, so they are refused.
     """
 
     name = "mediapipe-pose-full"
 
     def __init__(self, model_complexity: int = 1, min_confidence: float = 0.5, flip: bool = True) -> None:
-        if model_complexity not in (0, 1):
-            raise ValueError("model_complexity must be 0 (lite) or 1 (full); the heavy model is not shipped with mediapipe")
+        if model_complexity != 1:
+            raise ValueError("model_complexity must be 1 (full): mediapipe's wheel ships no lite (0) or heavy (2) pose model, it downloads them on first use")
         self.model_complexity = model_complexity
         self.min_confidence = min_confidence
         self.flip = flip
