@@ -182,6 +182,23 @@ def case_imphmr_speed(photos: int = 50) -> dict:
             res[mode] = {"photos": photos, "photos_without_a_person": photos - len(kept), "detect_s": t_det, "regress_s": t_reg,
                          "network_ms_batch": timing["network_ms"], "photos_per_second_end_to_end": photos / (t_det + t_reg),
                          "photos_per_second_without_detector": photos / t_reg, "regressor_pa_mpjpe_mm_mean": float(np.mean(errs))}  # fmt: skip
+        # The CLI on the same photos as files, in-process (model loaded once): detection,
+        # regression and every output written (params.json, body.ply, the overlay render).
+        import tempfile
+
+        from PIL import Image
+
+        from humanfield.cli.main import main as cli
+
+        with tempfile.TemporaryDirectory() as tmp:
+            files = []
+            for k, sp in zip(range(len(kept)), kept):
+                files.append(f"{tmp}/p{k:03d}.png")
+                Image.fromarray(sp.rgb).save(files[-1])
+            t = time.perf_counter()
+            rc = cli(["regress", *files, "--out", f"{tmp}/out", "--quick"])
+            dt = time.perf_counter() - t
+            res["cli_quick"] = {"photos": len(files), "exit": rc, "seconds": dt, "photos_per_second": len(files) / dt}
     return res
 
 

@@ -310,3 +310,28 @@ def test_points_picture_puts_each_point_at_its_projection():
     for u, v in uv[0].round().long().tolist():
         assert img[v, u].tolist() == [1, 2, 3]
     assert (img == [1, 2, 3]).all(-1).sum() == 2  # behind the camera and outside: not drawn
+
+
+def test_rasterised_render_matches_sphere_tracing(body_model):
+    from humanfield.body import sample_bodies
+    from humanfield.render.images import shaded_picture
+    from humanfield.render.raster import render_mesh
+
+    with torch.no_grad():
+        out = body_model(sample_bodies(body_model, 1, seed=3))
+    field = MeshField.from_body(out)
+    cams = Camera.framing(field.bounds, torch.tensor([0.0, 120.0]), 10.0, 35.0, 80, 100)
+    a, b = render(field, cams), render_mesh(out.vertices[0], out.faces, cams)
+    assert b.hit.shape == a.hit.shape and a.hit.sum() > 1000
+    assert (a.hit ^ b.hit).float().mean() < 0.005  # only outline pixels may differ
+    both = a.hit & b.hit
+    assert (a.depth[both] - b.depth[both]).abs().max() < 1e-4  # metres
+    assert (a.points[both] - b.points[both]).norm(dim=-1).max() < 1e-4
+    assert torch.isinf(b.depth[~b.hit]).all() and (b.normals[~b.hit] == 0).all()
+    smooth = (a.shading_normals[both] * b.shading_normals[both]).sum(-1)
+    assert (smooth > 0.99).float().mean() > 0.99
+    flat = (a.normals[both] * b.normals[both]).sum(-1)  # face normals vs the field's gradient
+    assert flat.quantile(0.05) > 0.9
+    for v in range(2):
+        diff = np.abs(shaded_picture(a, v).astype(float) - shaded_picture(b, v))
+        assert diff.mean() < 1.0

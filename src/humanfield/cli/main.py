@@ -560,19 +560,22 @@ def cmd_regress(args: argparse.Namespace) -> None:
     t = time.perf_counter()
     bodies, timing = reg.predict(obs, cams)
     t_regress = time.perf_counter() - t
-    from humanfield.fields import MeshField
-    from humanfield.render import render
-    from humanfield.render.images import overlay, shaded_picture
+    import torch
 
+    from humanfield.body.params import BodyParams
+    from humanfield.render.images import overlay, shaded_picture
+    from humanfield.render.raster import render_mesh
+
+    with torch.no_grad():  # every body in one forward pass
+        outputs = model(BodyParams(*(torch.cat([getattr(b, k) for b in bodies]) for k in ("global_orient", "body_pose", "transl", "shape"))))
     with _output_dir(args.out) as tmp:
         for i, (photo, body, cam) in enumerate(zip(photos, bodies, cams)):
             d = tmp if len(photos) == 1 else tmp / stems[i]
             d.mkdir(parents=True, exist_ok=True)
-            output = model(body)
             save_json({"body": body.to_dict(), "camera": {**cam.to_dict(), "focal_source": sources[i]}}, d / "params.json")
-            save_mesh(body_mesh(output), d / "body.ply")
+            save_mesh(body_mesh(outputs, i), d / "body.ply")
             rcam = render_camera(cam)
-            res = render(MeshField.from_body(output), rcam)
+            res = render_mesh(outputs.vertices[i], outputs.faces, rcam)  # rasterised: no field to build
             save_image(overlay(_resize_rgb(photo.rgb, rcam.width, rcam.height), shaded_picture(res), res.hit[0].numpy()), d / "overlay.png")
             mask = obs[i].mask
             iou = None

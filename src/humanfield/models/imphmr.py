@@ -518,16 +518,19 @@ class Regressor:
         t1 = time.perf_counter()
         p = self.network(x)
         t2 = time.perf_counter()
+        # One batched body forward for every photo's landmarks (the hips place each body).
+        B = len(cameras)
+        Rs = torch.stack([cam.R[0].float() for cam in cameras])
+        pose = torch.zeros(B, self.model.num_joints, 3)
+        pose[:, self.index] = rotmat_to_rotvec(p["pose"][:B])
+        orient = rotmat_to_rotvec(Rs.transpose(1, 2) @ p["orient"][:B])
+        shape = p["shape"][:B].clamp(0, 1)
+        with torch.no_grad():
+            lm = self.landmarks(self.model(BodyParams(orient, pose, torch.zeros(B, 3), shape))).float()
         bodies = []
         for i, cam in enumerate(cameras):
-            R, t = cam.R[0].float(), cam.t[0].float()
-            pose = torch.zeros(1, self.model.num_joints, 3)
-            pose[0, self.index] = rotmat_to_rotvec(p["pose"][i])
-            orient = rotmat_to_rotvec(R.T @ p["orient"][i])[None]
-            params = BodyParams(orient, pose, torch.zeros(1, 3), p["shape"][i : i + 1].clamp(0, 1))
-            with torch.no_grad():
-                lm = self.landmarks(self.model(params)).float()[0]
-            hips = 0.5 * (lm[23] + lm[24])
+            R, t = Rs[i], cam.t[0].float()
+            hips = 0.5 * (lm[i, 23] + lm[i, 24])
             s, tx, ty = (float(v) for v in p["cam"][i])
             u0, v0, side = (float(v) for v in boxes[i])
             fx, fy = float(cam.fx[0]), float(cam.fy[0])
@@ -535,6 +538,6 @@ class Regressor:
             u, v = u0 + s * tx * side / 2, v0 + s * ty * side / 2
             P = torch.tensor([(u - float(cam.cx[0])) * z / fx, (v - float(cam.cy[0])) * z / fy, z])
             world = R.T @ (P - t)
-            bodies.append(BodyParams(orient, pose, (world - hips)[None], params.shape))
+            bodies.append(BodyParams(orient[i : i + 1], pose[i : i + 1], (world - hips)[None], shape[i : i + 1]))
         t3 = time.perf_counter()
         return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t2 - t1), "place_ms": 1000 * (t3 - t2)}

@@ -39,17 +39,22 @@ def _camera_normals(res: RenderResult, view: int, smooth: bool = True) -> np.nda
 def lighting(res: RenderResult, view: int = 0, specular: float = 0.18) -> np.ndarray:
     """(H, W) shading factor in [0, ~1.1] from the normals: ambient + two Lambert lights +
     a Blinn highlight of the key light (viewer along -z in camera space)."""
-    n = _camera_normals(res, view)
+    # Only the hit pixels are lit (missed ones have zero normals: the ambient term alone).
+    hit = res.hit[view].numpy()
+    src = res.shading_normals if res.shading_normals is not None else res.normals
+    n = (src[view][res.hit[view]].double() @ res.camera.R[view].double().T).numpy()
     # Rays point away from the camera, so the view vector at a pixel is -ray direction; for
     # shading we use the camera axis (a distant viewer), good enough at these fields of view.
-    shade = np.full(n.shape[:2], _AMBIENT)
+    lit = np.full(n.shape[0], _AMBIENT)
     for direction, power in _LIGHTS:
         l = np.asarray(direction) / np.linalg.norm(direction)
-        shade += power * np.clip(n @ l, 0, None)
+        lit += power * np.clip(n @ l, 0, None)
     key = np.asarray(_LIGHTS[0][0]) / np.linalg.norm(_LIGHTS[0][0])
     half = key + np.array([0.0, 0.0, -1.0])
     half /= np.linalg.norm(half)
-    shade += specular * np.clip(n @ half, 0, None) ** 24
+    lit += specular * np.clip(n @ half, 0, None) ** 24
+    shade = np.full(hit.shape, _AMBIENT)
+    shade[hit] = lit
     return shade
 
 

@@ -210,3 +210,39 @@ def parity_occupancy(vertices_grid: torch.Tensor, faces: torch.Tensor, shape: tu
     wp.launch(parity_pass, dim=f32.shape[0], inputs=[wp.from_torch(xyz, dtype=wp.vec3), wp.from_torch(f32, dtype=wp.vec3i), nx, ny, nz,
                                                    wp.from_torch(delta)], device="cpu")  # fmt: skip
     return delta.cumsum(2, dtype=torch.int32) > 0
+
+
+def render_mesh(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera, near: float = 1e-3):
+    """A :class:`~humanfield.render.trace.RenderResult` of one mesh ((V, 3) world, metres)
+    through C cameras by rasterising instead of sphere tracing: the same pictures
+    (:func:`~humanfield.render.images.shaded_picture`, overlays) at a fraction of the cost,
+    without building a field. ``normals`` are the visible triangles' (outward for Anny's
+    winding), ``shading_normals`` the interpolated vertex normals; no semantics or parts.
+    Agrees with :func:`~humanfield.render.trace.render` of the mesh's field pixel for pixel
+    except along the outline (tested). Not differentiable."""
+    import time
+
+    from humanfield.geometry.triangles import face_normals, vertex_normals
+    from humanfield.render.trace import RenderResult
+
+    t0 = time.perf_counter()
+    v = vertices.detach().float()
+    C = camera.batch_size
+    r = rasterize(v.expand(C, *v.shape), faces, camera, near)
+    hit = r.face >= 0
+    # Attributes at the hit pixels only (a person covers a fraction of the frame).
+    where = torch.nonzero(hit, as_tuple=True)
+    face = r.face[where]
+    w = r.bary[where][..., None]  # (N, 3, 1)
+    corner = faces.long()[face]  # (N, 3)
+
+    def scatter(values: torch.Tensor) -> torch.Tensor:
+        img = torch.zeros(*hit.shape, 3)
+        img[where] = values
+        return img
+
+    pts = scatter((v[corner] * w).sum(1))
+    normals = scatter(face_normals(v, faces)[face])
+    smooth = scatter(torch.nn.functional.normalize((vertex_normals(v, faces)[corner] * w).sum(1), dim=-1))
+    stats = {"seconds": time.perf_counter() - t0, "method": "raster", "rays": int(hit.numel()), "queries": 0, "steps": 0}
+    return RenderResult(camera, hit, r.depth, pts, normals, None, None, stats, smooth)
