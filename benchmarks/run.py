@@ -160,15 +160,14 @@ def case_imphmr_speed(photos: int = 50) -> dict:
         sps = [make_photo(model, 500 + i, poses="mocap", split="test") for i in range(photos)]
         # "full": the default detector (the mirrored second pass, up to 4 people); "quick":
         # regress --quick (one pass, the first person found).
-        for mode, det, people in (("full", MediapipeDetector(), 4), ("quick", MediapipeDetector(flip=False), 1)):
+        # Detection as regress does it: every core, one detector per thread.
+        from humanfield.observe.photo import observe_photos
+
+        for mode, flip, people in (("full", True, 4), ("quick", False, 1)):
             t = time.perf_counter()
-            obs, kept = [], []
-            for sp in sps:
-                try:
-                    obs.append(observe_photo(Photo(sp.rgb), det, max_people=people))
-                    kept.append(sp)
-                except NoPersonError:  # counted: the detector found nobody
-                    pass
+            found = observe_photos([Photo(sp.rgb) for sp in sps], lambda: MediapipeDetector(flip=flip), max_people=people)
+            obs = [o for o in found if not isinstance(o, NoPersonError)]
+            kept = [sp for sp, o in zip(sps, found) if not isinstance(o, NoPersonError)]
             t_det = time.perf_counter() - t
             cams = [photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)[0] for sp in kept]
             t = time.perf_counter()

@@ -141,6 +141,27 @@ def test_detector_keypoints_against_hand_labels(detector):
     assert len(errs) >= 12 and np.mean(np.array(errs) < 0.1) >= 0.9
 
 
+def test_photos_detected_on_threads_equal_a_serial_run(detector):
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, load_photo, observe_photo, observe_photos
+
+    photos = [load_photo(RYOTA), load_photo(DATA / "coco1.png"), Photo(np.full((160, 120, 3), 90, np.uint8)), load_photo(DATA / "random.jpg")]
+    made = []
+
+    def make():
+        made.append(MediapipeDetector())
+        return made[-1]
+
+    out = observe_photos(photos, make, workers=2)
+    assert len(made) == 2  # one detector per thread, not one per photo
+    assert isinstance(out[2], NoPersonError)
+    for photo, o in zip(photos, out):
+        if isinstance(o, NoPersonError):
+            continue
+        ref = observe_photo(photo, detector)
+        assert np.array_equal(o.keypoints, ref.keypoints) and np.array_equal(o.mask, ref.mask)
+        assert o.people == ref.people
+
+
 def test_several_people_largest_or_by_box_and_nobody(tmp_path, detector):
     from humanfield.observe.photo import NoPersonError, Photo, load_photo, observe_photo
 

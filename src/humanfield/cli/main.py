@@ -525,7 +525,7 @@ def cmd_regress(args: argparse.Namespace) -> None:
     from humanfield.fit.reconstruct import _resize_rgb, render_camera
     from humanfield.io import body_mesh, save_image, save_json, save_mesh
     from humanfield.models.imphmr import Regressor, default_checkpoint
-    from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photo
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photos
 
     if args.fov is not None and not 1.0 <= args.fov <= 170.0:
         raise UserError(f"--fov {args.fov} must lie between 1 and 170 degrees")
@@ -543,18 +543,16 @@ def cmd_regress(args: argparse.Namespace) -> None:
     reg = Regressor.load(model, ckpt)
     t_load = time.perf_counter() - t0
     # --quick: one detector pass per photo (no mirrored second pass, the first person found).
-    detector = MediapipeDetector(flip=not args.quick)
-    photos, obs, cams, sources, t_detect = [], [], [], [], []
-    for path in args.photos:
-        photo = load_photo(path)
-        t = time.perf_counter()
-        try:
-            obs.append(observe_photo(photo, detector, max_people=1 if args.quick else 4))
-        except NoPersonError as exc:
-            raise UserError(f"{path}: {exc}") from None
-        t_detect.append(time.perf_counter() - t)
+    photos = [load_photo(path) for path in args.photos]
+    # Photos are detected on every core, one detector per thread.
+    obs = observe_photos(photos, lambda: MediapipeDetector(flip=not args.quick), max_people=1 if args.quick else 4)
+    for path, o in zip(args.photos, obs):
+        if isinstance(o, NoPersonError):
+            raise UserError(f"{path}: {o}")
+    t_detect = [o.seconds for o in obs]
+    cams, sources = [], []
+    for photo in photos:
         cam, src = photo_camera(photo, args.fov, args.focal)
-        photos.append(photo)
         cams.append(cam)
         sources.append(src)
     t = time.perf_counter()

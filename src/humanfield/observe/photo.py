@@ -362,6 +362,38 @@ def _detect_scaled(detector: Detector, rgb: np.ndarray) -> Detection | None:
     return det
 
 
+def observe_photos(
+    photos: Sequence[Photo],
+    make_detector,
+    workers: int | None = None,
+    max_people: int = 4,
+) -> list:
+    """:func:`observe_photo` of many photos on ``workers`` threads (default: the CPU count,
+    at most 8), each thread with its own detector from ``make_detector()`` (a mediapipe graph
+    must not be shared between threads; with one per thread the results equal a serial run's,
+    tested). Returns, in the photos' order, an :class:`Observation2D` or the
+    :class:`NoPersonError` raised for that photo. mediapipe runs one photo on one core, so two
+    threads detect about twice as fast on two cores."""
+    import concurrent.futures
+    import threading
+
+    workers = max(1, min(workers or os.cpu_count() or 1, 8, len(photos)))
+    local = threading.local()
+
+    def one(photo: Photo):
+        if not hasattr(local, "detector"):
+            local.detector = make_detector()
+        try:
+            return observe_photo(photo, local.detector, max_people=max_people)
+        except NoPersonError as exc:
+            return exc
+
+    if workers == 1:
+        return [one(p) for p in photos]
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(one, photos))
+
+
 def observe_photo(
     photo: Photo,
     detector: Detector | None = None,
