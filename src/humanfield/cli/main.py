@@ -565,7 +565,7 @@ def cmd_regress(args: argparse.Namespace) -> None:
     from humanfield.render.raster import render_mesh
 
     with torch.no_grad():  # every body in one forward pass
-        outputs = model(BodyParams(*(torch.cat([getattr(b, k) for b in bodies]) for k in ("global_orient", "body_pose", "transl", "shape"))))
+        outputs = model(BodyParams.cat(bodies))
     with _output_dir(args.out) as tmp:
         for i, (photo, body, cam) in enumerate(zip(photos, bodies, cams)):
             d = tmp if len(photos) == 1 else tmp / stems[i]

@@ -30,10 +30,11 @@ _VIRIDIS = np.array(
 )
 
 
-def _camera_normals(res: RenderResult, view: int, smooth: bool = True) -> np.ndarray:
+def _camera_normals(res: RenderResult, view: int, smooth: bool = True, hit_only: bool = False) -> np.ndarray:
+    """(H, W, 3) normals in camera axes, or (N, 3) at the hit pixels only with ``hit_only``."""
     src = res.shading_normals if smooth and res.shading_normals is not None else res.normals
-    n = src[view].double() @ res.camera.R[view].double().T
-    return n.numpy()
+    src = src[view][res.hit[view]] if hit_only else src[view]
+    return (src.double() @ res.camera.R[view].double().T).numpy()
 
 
 def lighting(res: RenderResult, view: int = 0, specular: float = 0.18) -> np.ndarray:
@@ -41,8 +42,7 @@ def lighting(res: RenderResult, view: int = 0, specular: float = 0.18) -> np.nda
     a Blinn highlight of the key light (viewer along -z in camera space)."""
     # Only the hit pixels are lit (missed ones have zero normals: the ambient term alone).
     hit = res.hit[view].numpy()
-    src = res.shading_normals if res.shading_normals is not None else res.normals
-    n = (src[view][res.hit[view]].double() @ res.camera.R[view].double().T).numpy()
+    n = _camera_normals(res, view, hit_only=True)
     # Rays point away from the camera, so the view vector at a pixel is -ray direction; for
     # shading we use the camera axis (a distant viewer), good enough at these fields of view.
     lit = np.full(n.shape[0], _AMBIENT)
