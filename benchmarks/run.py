@@ -819,9 +819,10 @@ def case_esv(subjects: int = 4, views: int = 12) -> dict:
                 if name not in rend:  # the subject's first photo, rendered from 360 directions
                     x, _ = reg.inputs([obs])
                     with torch.no_grad():
-                        z, _ = reg.net.encoder(x)
+                        z, _, lifted = reg.net.encoder(x)
                         phi = 2 * math.pi * torch.arange(360) / 360
-                        rend[name] = split_params(reg.net.regress(reg.net.render(z.expand(360, -1), phi)))["shape"]
+                        lifted = lifted.expand(360, -1, -1) if lifted is not None else None
+                        rend[name] = split_params(reg.net.view(z.expand(360, -1), lifted, phi)[1])["shape"]
             fit = fit_photo(model, obs, cam, landmarks=lm)
             got["fit-only"].append(fit.params.shape[0].detach().float())
         if min(len(v) for v in got.values()) < 2:

@@ -311,13 +311,21 @@ def test_reconstruct_starts_from_the_regressor(tmp_path):
 
 
 def test_heatmap_keypoints_read_back_the_crop_positions():
-    from humanfield.models.imphmr import crop_heatmaps, heatmap_keypoints
+    from humanfield.models.imphmr import crop_heatmaps, heatmap_keypoints, keypoint_features
 
     kp = torch.tensor([[[0.1, -0.3], [-0.5, 0.6], [0.0, 0.0]]])
     conf = torch.tensor([[1.0, 1.0, 0.0]])
     got = heatmap_keypoints(crop_heatmaps(kp, conf, 64))
     assert torch.allclose(got[0, :2, :2], kp[0, :2], atol=2e-3)
     assert got[0, :, 2].tolist() == [1.0, 1.0, 0.0] and got[0, 2].abs().max() == 0
+    # The shortcut the lifting path's pretraining takes reads the same, without drawing maps,
+    # also for landmarks at and past the crop's edge (cut Gaussians, empty maps).
+    g = torch.Generator().manual_seed(3)
+    kp = torch.rand(16, 33, 2, generator=g) * 2.4 - 1.2
+    conf = torch.rand(16, 33, generator=g)
+    ref = heatmap_keypoints(crop_heatmaps(kp, conf, 64))
+    assert 0.2 < float(ref[..., 2].mean()) < 0.8
+    assert torch.allclose(keypoint_features(kp, conf, 64), ref, atol=1e-5)
 
 
 def test_the_shipped_checkpoint_turns_its_prediction_with_the_view(body_model):
@@ -343,3 +351,36 @@ def test_the_shipped_checkpoint_turns_its_prediction_with_the_view(body_model):
         assert float(angle(turned["orient"], want).mean()) < 0.35 * math.degrees(abs(phi)), phi
         assert float((turned["shape"] - seen["shape"]).abs().mean()) < 0.05
         assert float(((turned["pose"] - seen["pose"]) ** 2).sum((2, 3)).mean()) < 0.3
+
+
+def test_a_grown_lifting_path_keeps_the_network_and_learns_to_lift():
+    import dataclasses
+
+    from humanfield.models.imphmr_train import ImpHMRTrainConfig, grown_network, pretrain_lifter
+
+    torch.manual_seed(0)
+    small = ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=128)
+    old = ImpHMR(small).eval()
+    for p in old.parameters():  # a trained-looking network, not the zero-initialised last layer
+        p.data.add_(0.05 * torch.randn_like(p))
+    grown = grown_network(old, dataclasses.replace(small, keypoint_vector=True, keypoint_width=64, lifted_to_ief=True)).eval()
+    x = torch.rand(4, 34, 64, 64)
+    phis = [torch.zeros(4), torch.full((4,), 1.3)]
+    with torch.no_grad():
+        a, b = old(x, phis), grown(x, phis)
+    # The same function (zero columns change only the rounding of the latent layer's sums).
+    assert all(torch.allclose(p, q, atol=1e-5) for p, q in zip(a["params"], b["params"])) and b["lifted"].shape == (4, 33, 3)
+    assert a["lifted"] is None and float((a["params"][0] - a["params"][1]).abs().max()) > 1e-3
+    with pytest.raises(ValueError, match="differs"):
+        grown_network(old, dataclasses.replace(small, latent=32))
+    # Pretraining the path alone: 3D landmarks that are a fixed linear function of the 2D ones
+    # (its landmarks are read back from heatmaps: 32 pixels keep this quick).
+    grown = ImpHMR(dataclasses.replace(small, input_size=32, keypoint_vector=True, keypoint_width=256))
+    n = 512
+    kp = torch.rand(n, 33, 2) * 1.6 - 0.8
+    A = torch.randn(66, 99) * 0.05
+    data = {"keypoints": kp, "confidence": torch.ones(n, 33), "kp3d": (kp.flatten(1) @ A).view(n, 33, 3), "mask": torch.zeros(n, 64, 64, dtype=torch.uint8)}
+    cfg = ImpHMRTrainConfig(lift_pretrain=300, lift_batch=64, lift_lr=3e-3, mirror=0.0)
+    res = pretrain_lifter(grown, data, {k: v[:64] for k, v in data.items()}, cfg)
+    of_mean = float(((data["kp3d"] - data["kp3d"].mean(0)) ** 2).sum(-1).mean())  # what answering the mean costs
+    assert res["after"] < 0.3 * of_mean and res["after"] < 0.2 * res["before"], (res, of_mean)

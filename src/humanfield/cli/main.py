@@ -730,8 +730,17 @@ def _train_imphmr(args: argparse.Namespace) -> None:
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
         train_task = bar.add_task("training", total=stop, terms="")
 
+        lift_task = None
+
         def on_log(rec: dict) -> None:
-            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen"))
+            nonlocal lift_task
+            if "lift_step" in rec:  # the lifting path trained alone first
+                if lift_task is None:
+                    lift_task = bar.add_task("lifting path", total=run.train.lift_pretrain, terms="")
+                val = f" val {rec['lift_val']:.4f}" if "lift_val" in rec else ""
+                bar.update(lift_task, completed=rec["lift_step"], terms=f"lift {rec['lift']:.4f}{val}")
+                return
+            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen", "lift"))
             bar.update(train_task, completed=rec["step"], terms=terms)
 
         path = train(
@@ -841,7 +850,8 @@ def _eval_imphmr(args: argparse.Namespace) -> None:
         report["flip" if flip else "plain"] = r
         print(f"{'mirror-averaged' if flip else 'plain'}: PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm (median {r['median_pa_mpjpe_mm']:.1f}), "
               f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
-              f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else ""))  # fmt: skip
+              f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else "")
+              + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else ""))  # fmt: skip
     if args.report:
         save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
 

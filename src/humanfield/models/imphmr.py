@@ -65,11 +65,15 @@ class ImpHMRConfig:
     head_width: int = 512
     field: str = "field"  # "field" (ImpHMR) or "ptn" (Baseline-PTN)
     silhouette_size: int = 128
-    keypoint_vector: bool = False  # tried: no gain at 400 steps on the 40k set (val PA-MPJPE 189.7 vs 190.2 mm)
+    keypoint_vector: bool = False  # the lifting path (see Encoder); off in the first checkpoints
+    keypoint_width: int = 512  # its width (two residual blocks)
+    lifted_to_ief: bool = False  # the lifted landmarks, turned into each view, also feed the IEF regressor
 
     def __post_init__(self) -> None:
         if self.field not in ("field", "ptn"):
             raise ValueError("field must be 'field' (ImpHMR) or 'ptn' (Baseline-PTN)")
+        if self.lifted_to_ief and not self.keypoint_vector:
+            raise ValueError("lifted_to_ief needs the lifting path (keypoint_vector)")
         if self.input_size % (2 ** len(self.channels)):
             raise ValueError("input_size must be divisible by 2 ** len(channels)")
 
@@ -288,12 +292,57 @@ def heatmap_keypoints(hm: torch.Tensor) -> torch.Tensor:
     return torch.stack([u * seen, v * seen, seen], -1)
 
 
+class KeypointLifter(nn.Module):
+    """The lifting path: (B, 33, 3) landmarks (soft-argmax u, v in the crop's [-1, 1] and a
+    seen flag, :func:`heatmap_keypoints`) -> (B, width) features and (B, 33, 3) root-centred 3D
+    landmarks in metres, camera axes (Martinez et al.'s simple baseline: linear, two residual
+    blocks of linear + BN + ReLU + dropout). The 3D output is supervised on its own
+    (``lambda_lift``) so that the features carry depth before the field has to route them."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+
+        def block() -> nn.Sequential:
+            return nn.Sequential(nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(0.2),
+                                 nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(0.2))  # fmt: skip
+
+        self.inp = nn.Sequential(nn.Linear(3 * KEYPOINTS, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True))
+        self.blocks = nn.ModuleList([block(), block()])
+        self.head = nn.Linear(width, 3 * KEYPOINTS)
+
+    def forward(self, kp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.inp(kp.flatten(1))
+        for b in self.blocks:
+            h = h + b(h)
+        return h, self.head(h).view(-1, KEYPOINTS, 3)
+
+
+def keypoint_features(keypoints: torch.Tensor, confidence: torch.Tensor, size: int, sigma: float = 1.5, min_confidence: float = 0.3) -> torch.Tensor:
+    """What :func:`heatmap_keypoints` reads from :func:`crop_heatmaps` of the same arguments,
+    (B, K, 3), without drawing the maps: a heatmap is the outer product of two 1D Gaussians, so
+    its soft-argmax and peak are those of each factor (O(size) per landmark, not size^2)."""
+    kc = (keypoints + 1) / 2 * size - 0.5
+    px = torch.arange(size, dtype=torch.float32)
+    c = (px + 0.5) / size * 2 - 1
+    g = torch.exp(-((px - kc[..., None]) ** 2) / (2 * sigma**2))  # (B, K, 2, S): x and y factors
+    on = (confidence >= min_confidence).to(g.dtype)
+    mass = g.sum(-1)  # (B, K, 2)
+    # heatmap_keypoints divides by the map's mass, prod(mass) * on, clamped at 1e-6.
+    total = (mass.prod(-1) * on).clamp_min(1e-6)
+    uv = (g * c).sum(-1) * mass.flip(-1) * on[..., None] / total[..., None]
+    seen = (g.amax(-1).prod(-1) * on > 0.5).to(g.dtype)
+    return torch.cat([uv * seen[..., None], seen[..., None]], -1)
+
+
 class Encoder(nn.Module):
-    """(B, 34, S, S) -> z_fg (B, latent) and the attention map (B, 1, S/2^L, S/2^L).
+    """(B, 34, S, S) -> z_fg (B, latent), the attention map (B, 1, S/2^L, S/2^L) and the lifted
+    3D landmarks (B, 33, 3) (None without ``keypoint_vector``).
 
     With ``keypoint_vector`` the landmarks' soft-argmax positions (the same heatmaps, read
-    out) join the attention-pooled features through a small MLP before the latent: a lifting
-    path, since the convolutions alone learn the 2D-to-3D step slowly from scratch."""
+    out) go through a :class:`KeypointLifter` whose features join the attention-pooled ones
+    before the latent: a lifting path, since the convolutions alone learn the 2D-to-3D step
+    poorly from scratch (on the held-out subjects a plain lifter of the coordinates beat the
+    convolutional network by 35 mm, see docs/imphmr.md)."""
 
     def __init__(self, cfg: ImpHMRConfig) -> None:
         super().__init__()
@@ -304,18 +353,18 @@ class Encoder(nn.Module):
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.attention = SpatialAttention()
-        self.kp = None
-        if cfg.keypoint_vector:
-            self.kp = nn.Sequential(nn.Linear(3 * KEYPOINTS, 256), nn.ReLU(inplace=True), nn.Linear(256, 256), nn.ReLU(inplace=True))
-        self.out = nn.Linear(c_in + (256 if cfg.keypoint_vector else 0), cfg.latent)
+        self.kp = KeypointLifter(cfg.keypoint_width) if cfg.keypoint_vector else None
+        self.out = nn.Linear(c_in + (cfg.keypoint_width if cfg.keypoint_vector else 0), cfg.latent)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         f = self.convs(x)
         a = self.attention(f)
         pooled = (a * f).sum((2, 3)) / a.sum((2, 3)).clamp_min(1e-6)
+        lifted = None
         if self.kp is not None:
-            pooled = torch.cat([pooled, self.kp(heatmap_keypoints(x[:, 1:]).flatten(1))], 1)
-        return self.out(pooled), a
+            h, lifted = self.kp(heatmap_keypoints(x[:, 1:]))
+            pooled = torch.cat([pooled, h], 1)
+        return self.out(pooled), a, lifted
 
 
 class FeatureField(nn.Module):
@@ -392,7 +441,7 @@ class ImpHMR(nn.Module):
         self.field = FeatureField(cfg) if cfg.field == "field" else FeatureVolume(cfg)
         fdim = cfg.rays * cfg.rays * cfg.feature
         self.ief = nn.Sequential(
-            nn.Linear(fdim + NUM_PARAMS, cfg.head_width), nn.ReLU(inplace=True), nn.Dropout(0.2),
+            nn.Linear(fdim + NUM_PARAMS + (3 * KEYPOINTS if cfg.lifted_to_ief else 0), cfg.head_width), nn.ReLU(inplace=True), nn.Dropout(0.2),
             nn.Linear(cfg.head_width, cfg.head_width), nn.ReLU(inplace=True), nn.Dropout(0.2),
             nn.Linear(cfg.head_width, NUM_PARAMS),
         )  # fmt: skip
@@ -419,26 +468,36 @@ class ImpHMR(nn.Module):
         fmap, _ = composite(sigma, feats, delta)
         return fmap
 
-    def regress(self, fmap: torch.Tensor) -> torch.Tensor:
-        """IEF: (B, R, C) feature map -> (B, NUM_PARAMS) after ``iterations`` refinements."""
+    def regress(self, fmap: torch.Tensor, lifted: torch.Tensor | None = None) -> torch.Tensor:
+        """IEF: (B, R, C) feature map -> (B, NUM_PARAMS) after ``iterations`` refinements.
+        ``lifted``: (B, 33, 3) lifted landmarks in this view's axes (``lifted_to_ief`` only)."""
         flat = fmap.flatten(1)
+        extra = [lifted.flatten(1)] if self.cfg.lifted_to_ief else []  # last: a grown network's new columns
         x = self.mean_params.expand(flat.shape[0], -1)
         for _ in range(self.cfg.iterations):
-            x = x + self.ief(torch.cat([flat, x], 1))
+            x = x + self.ief(torch.cat([flat, x, *extra], 1))
         return x
+
+    def view(self, z: torch.Tensor, lifted: torch.Tensor | None, phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The view phi (B,): its feature map (B, R, C) and its parameters (B, NUM_PARAMS). The
+        lifted landmarks (camera axes of the photo) enter the view turned like the body in it:
+        row vectors times R_y(phi), as the unseen-view truth is made."""
+        fmap = self.render(z, phi)
+        return fmap, self.regress(fmap, lifted @ yaw_matrix(phi) if self.cfg.lifted_to_ief else None)
 
     def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False) -> dict:
         """x: (B, 34, S, S) inputs; phis: viewing directions, each (B,) radians (default: the
         seen view only). Returns {"params": [(B, NUM_PARAMS) per view], "z", "attention",
-        "silhouette": (B, 1, 128, 128) logits of the first view (when asked)}."""
-        z, att = self.encoder(x)
+        "silhouette": (B, 1, 128, 128) logits of the first view (when asked), "lifted": the
+        lifting path's (B, 33, 3) landmarks or None}."""
+        z, att, lifted = self.encoder(x)
         phis = [torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)] if phis is None else phis
         out, first = [], None
         for phi in phis:
-            fmap = self.render(z, phi)
+            fmap, params = self.view(z, lifted, phi)
             first = fmap if first is None else first
-            out.append(self.regress(fmap))
-        res = {"params": out, "z": z, "attention": att}
+            out.append(params)
+        res = {"params": out, "z": z, "attention": att, "lifted": lifted}
         if silhouette:
             n = self.cfg.rays
             res["silhouette"] = self.silhouette(first.transpose(1, 2).reshape(x.shape[0], self.cfg.feature, n, n))

@@ -47,7 +47,7 @@ from humanfield.models.imphmr import (
 
 HIPS = (23, 24)  # BlazePose left_hip, right_hip
 SHAPE_STD = 0.2  # phenotypes' spread over the population (0..1 scale), for the shape loss
-TERMS = ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen")
+TERMS = ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen", "lift")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +77,10 @@ class ImpHMRTrainConfig:
     perturb: float = 0.03  # training poses' Gaussian joint noise, radians (the engine's)
     limb_mix: float = 0.0  # probability that each limb of a training pose is another frame's
     init: str = ""  # a network (save_network file) to start from instead of random weights
+    lambda_lift: float = 300.0  # the lifting path's own 3D landmarks (models with keypoint_vector)
+    lift_pretrain: int = 0  # steps of training the lifting path alone before the network (0: none)
+    lift_batch: int = 256
+    lift_lr: float = 1e-3
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -273,6 +277,7 @@ def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg:
         "kp3d": ((lm - batch["kp3d"]) ** 2).sum(-1).mean(),
         "pose": ((seen["orient"] - batch["orient"]) ** 2).sum((1, 2)).mean() + ((seen["pose"] - batch["pose"]) ** 2).sum((2, 3)).mean(1).mean(),
         "shape": (((seen["shape"] - batch["shape"]) / SHAPE_STD) ** 2).sum(-1).mean(),
+        "lift": ((out["lifted"] - batch["kp3d"]) ** 2).sum(-1).mean() if out["lifted"] is not None else torch.zeros(()),
     }
     sil = torch.nn.functional.adaptive_avg_pool2d(out["silhouette"], size)[:, 0]
     terms["silhouette"] = torch.nn.functional.binary_cross_entropy_with_logits(sil, batch["mask"].float() / 255)
@@ -300,6 +305,7 @@ def total(terms: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, step: int | No
     return (
         cfg.lambda_2d * terms["kp2d"] + cfg.lambda_3d * terms["kp3d"] + cfg.lambda_pose * terms["pose"]
         + cfg.lambda_shape * terms["shape"] + cfg.lambda_silhouette * terms["silhouette"] + unseen_weight(cfg, step) * terms["unseen"]
+        + cfg.lambda_lift * terms["lift"]
     )  # fmt: skip
 
 
@@ -360,6 +366,73 @@ def load_network(path: str | pathlib.Path) -> tuple[ImpHMR, dict]:
     return net.eval(), meta
 
 
+def grown_network(start: ImpHMR, cfg, name: str = "init") -> ImpHMR:
+    """``start`` as a network of configuration ``cfg``: the same network when the
+    configurations agree; when ``cfg`` only adds the lifting path (``keypoint_vector``), a
+    network that computes exactly what ``start`` does (the new inputs of the latent layer start
+    at zero) with the lifting path freshly initialised."""
+    a, b = dataclasses.asdict(start.cfg), dataclasses.asdict(cfg)
+    if a == b:
+        return start
+    grow = not start.cfg.keypoint_vector and cfg.keypoint_vector
+    if not grow or {k for k in a if a[k] != b[k]} - {"keypoint_vector", "keypoint_width", "lifted_to_ief"}:
+        raise ValueError(f"{name}: its network configuration differs from this run's model section")
+    net = ImpHMR(cfg)
+    state = start.state_dict()
+    grown = {k: state.pop(k) for k in ("encoder.out.weight", "ief.0.weight")}  # new input columns at the end
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    assert not unexpected and all(k.startswith("encoder.kp.") or k in grown for k in missing), (missing, unexpected)
+    new = net.state_dict()
+    with torch.no_grad():
+        for k, w in grown.items():
+            new[k].zero_()
+            new[k][:, : w.shape[1]] = w
+    return net
+
+
+def pretrain_lifter(net: ImpHMR, data: dict[str, torch.Tensor], val: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig,
+                    on_log: Callable[[dict], None] | None = None) -> dict[str, float]:  # fmt: skip
+    """Train the lifting path alone (``cfg.lift_pretrain`` Adam steps of ``cfg.lift_batch``,
+    mirrored like the network's batches) on its 3D landmarks; returns its validation loss
+    (m^2, summed over x, y, z) before and after."""
+    from humanfield.models.imphmr import keypoint_features
+
+    lifter = net.encoder.kp
+    size, sigma = net.cfg.input_size, net.cfg.heatmap_sigma
+
+    def kp_of(b):  # = heatmap_keypoints of the heatmaps the network sees (tested), without drawing them
+        return keypoint_features(b["keypoints"], b["confidence"], size, sigma)
+
+    def val_loss() -> float:
+        was = lifter.training
+        lifter.eval()
+        acc = 0.0
+        with torch.no_grad():
+            for s in range(0, val["mask"].shape[0], 256):
+                b = {k: v[s : s + 256] for k, v in val.items()}
+                acc += float(((lifter(kp_of(b))[1] - b["kp3d"]) ** 2).sum(-1).mean(1).sum())
+        lifter.train(was)
+        return acc / val["mask"].shape[0]
+
+    before = val_loss()
+    opt = torch.optim.Adam(lifter.parameters(), lr=cfg.lift_lr)
+    n = data["mask"].shape[0]
+    lifter.train()
+    for step in range(cfg.lift_pretrain):
+        for group in opt.param_groups:  # cosine decay to 0
+            group["lr"] = cfg.lift_lr * 0.5 * (1 + math.cos(math.pi * step / cfg.lift_pretrain))
+        g = torch.Generator().manual_seed(cfg.seed * 7_000_003 + step)
+        idx = torch.randint(n, (cfg.lift_batch,), generator=g)
+        b = mirror_some({k: v[idx] for k, v in data.items()}, cfg.mirror, g)
+        loss = ((lifter(kp_of(b))[1] - b["kp3d"]) ** 2).sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if on_log and ((step + 1) % 500 == 0 or step + 1 == cfg.lift_pretrain):
+            on_log({"lift_step": step + 1, "lift": float(loss), **({"lift_val": val_loss()} if step + 1 == cfg.lift_pretrain else {})})
+    return {"before": before, "after": val_loss()}
+
+
 def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, batch: int = 64) -> dict[str, float]:
     """Mean loss terms over ``data`` (eval mode, fixed unseen views)."""
     was = net.training
@@ -393,10 +466,14 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
     with torch.no_grad():
         for s in range(0, n, batch):
             b = {k: v[s : s + batch] for k, v in data.items()}
-            p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), flip)
+            x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
+            p = predict_params(net, x, flip)
             lm, uv = head.landmarks(p)
             for i in range(lm.shape[0]):
                 rows["pa_mpjpe_mm"].append(1000 * float(pa_mpjpe(lm[i].double(), b["kp3d"][i].double())))
+            if net.encoder.kp is not None:  # the lifting path's own 3D landmarks (not a body)
+                lifted = net.encoder(x)[2]
+                rows.setdefault("lifted_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lifted[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
             rows["mpjpe_hips_mm"] += (1000 * (lm - b["kp3d"]).norm(dim=-1).mean(1)).tolist()
             cos = ((p["orient"] * b["orient"]).sum((1, 2)) - 1) / 2
             rows["orient_deg"] += torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).tolist()
@@ -413,11 +490,11 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
         b = {k: v[:esv_subjects] for k, v in data.items()}
         x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
         with torch.no_grad():
-            z, _ = net.encoder(x)
+            z, _, lifted = net.encoder(x)
             shapes = []
             for k in range(esv_views):
                 phi = torch.full((x.shape[0],), 2 * math.pi * k / esv_views)
-                shapes.append(split_params(net.regress(net.render(z, phi)))["shape"])
+                shapes.append(split_params(net.view(z, lifted, phi)[1])["shape"])
         res["esv"] = float(esv(torch.stack(shapes, 1)))
     return res
 
@@ -458,10 +535,7 @@ def train(
     n = data["mask"].shape[0]
     torch.manual_seed(cfg.seed)
     if cfg.init:  # fine-tune: the start network's weights (its IEF start included)
-        net, _ = load_network(cfg.init)
-        if dataclasses.asdict(net.cfg) != dataclasses.asdict(run.model):
-            raise ValueError(f"init {cfg.init}: its network configuration differs from this run's model section")
-        net = net.train()
+        net = grown_network(load_network(cfg.init)[0], run.model, cfg.init).train()
     else:
         net = ImpHMR(run.model)
         net.mean_params.copy_(mean_params(data))
@@ -472,6 +546,9 @@ def train(
     if last.is_file():
         step = load_state(last, net, opt)
     stop = min(iterations or cfg.iterations, cfg.iterations)
+    if step == 0 and cfg.lift_pretrain and net.encoder.kp is not None:
+        # The same seed on every process: the pretrained path is the same everywhere.
+        pretrain_lifter(net, data, val, cfg, on_log=on_log if rank == 0 else None)
     t0 = time.perf_counter()
     log = (out / "log.jsonl").open("a") if rank == 0 else None
     acc, acc_n = {k: 0.0 for k in TERMS}, 0
