@@ -371,6 +371,16 @@ def test_a_grown_lifting_path_keeps_the_network_and_learns_to_lift():
     # The same function (zero columns change only the rounding of the latent layer's sums).
     assert all(torch.allclose(p, q, atol=1e-5) for p, q in zip(a["params"], b["params"])) and b["lifted"].shape == (4, 33, 3)
     assert a["lifted"] is None and float((a["params"][0] - a["params"][1]).abs().max()) > 1e-3
+    # View dropout: where ``keep`` is 0 the regressor sees a zero feature map (and the lifted
+    # landmarks turned into the view), elsewhere the same as without it.
+    keep = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    with torch.no_grad():
+        d = grown(x, phis, keep=keep)
+        z, _, lifted = grown.encoder(x)
+        blind = grown.regress(torch.zeros_like(grown.render(z, phis[1])), lifted @ yaw_matrix(phis[1]))
+    assert torch.allclose(d["params"][1][[0, 2]], b["params"][1][[0, 2]], atol=1e-6)
+    assert torch.allclose(d["params"][1][[1, 3]], blind[[1, 3]], atol=1e-6)
+    assert float((d["params"][1][[1, 3]] - b["params"][1][[1, 3]]).abs().max()) > 1e-3
     with pytest.raises(ValueError, match="differs"):
         grown_network(old, dataclasses.replace(small, latent=32))
     # Pretraining the path alone: 3D landmarks that are a fixed linear function of the 2D ones

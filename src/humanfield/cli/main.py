@@ -851,7 +851,8 @@ def _eval_imphmr(args: argparse.Namespace) -> None:
         print(f"{'mirror-averaged' if flip else 'plain'}: PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm (median {r['median_pa_mpjpe_mm']:.1f}), "
               f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
               f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else "")
-              + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else ""))  # fmt: skip
+              + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else "")
+              + (f"; the body with the feature map hidden {r['view_hidden_pa_mpjpe_mm']:.1f} mm" if "view_hidden_pa_mpjpe_mm" in r else ""))  # fmt: skip
     if args.report:
         save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
 

@@ -478,23 +478,25 @@ class ImpHMR(nn.Module):
             x = x + self.ief(torch.cat([flat, x, *extra], 1))
         return x
 
-    def view(self, z: torch.Tensor, lifted: torch.Tensor | None, phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def view(self, z: torch.Tensor, lifted: torch.Tensor | None, phi: torch.Tensor, keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The view phi (B,): its feature map (B, R, C) and its parameters (B, NUM_PARAMS). The
         lifted landmarks (camera axes of the photo) enter the view turned like the body in it:
-        row vectors times R_y(phi), as the unseen-view truth is made."""
+        row vectors times R_y(phi), as the unseen-view truth is made. ``keep`` (B,) 0/1: the
+        feature map the regressor sees is zeroed where 0 (training's view dropout)."""
         fmap = self.render(z, phi)
-        return fmap, self.regress(fmap, lifted @ yaw_matrix(phi) if self.cfg.lifted_to_ief else None)
+        seen = fmap if keep is None else fmap * keep[:, None, None]
+        return fmap, self.regress(seen, lifted @ yaw_matrix(phi) if self.cfg.lifted_to_ief else None)
 
-    def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False) -> dict:
+    def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False, keep: torch.Tensor | None = None) -> dict:
         """x: (B, 34, S, S) inputs; phis: viewing directions, each (B,) radians (default: the
         seen view only). Returns {"params": [(B, NUM_PARAMS) per view], "z", "attention",
         "silhouette": (B, 1, 128, 128) logits of the first view (when asked), "lifted": the
-        lifting path's (B, 33, 3) landmarks or None}."""
+        lifting path's (B, 33, 3) landmarks or None}. ``keep``: see :meth:`view`."""
         z, att, lifted = self.encoder(x)
         phis = [torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)] if phis is None else phis
         out, first = [], None
         for phi in phis:
-            fmap, params = self.view(z, lifted, phi)
+            fmap, params = self.view(z, lifted, phi, keep)
             first = fmap if first is None else first
             out.append(params)
         res = {"params": out, "z": z, "attention": att, "lifted": lifted}

@@ -81,6 +81,7 @@ class ImpHMRTrainConfig:
     lift_pretrain: int = 0  # steps of training the lifting path alone before the network (0: none)
     lift_batch: int = 256
     lift_lr: float = 1e-3
+    view_dropout: float = 0.0  # share of examples whose feature maps the regressor does not see (it must use the lifted landmarks)
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -268,7 +269,10 @@ def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg:
     x = inputs(batch, size, net.cfg.heatmap_sigma)
     B = x.shape[0]
     phi = (torch.rand(B, generator=g) * 2 - 1) * math.pi
-    out = net(x, [torch.zeros(B), phi], silhouette=True)
+    keep = None
+    if cfg.view_dropout > 0 and net.training:
+        keep = (torch.rand(B, generator=g) >= cfg.view_dropout).to(x.dtype)
+    out = net(x, [torch.zeros(B), phi], silhouette=True, keep=keep)
     seen, unseen = split_params(out["params"][0]), split_params(out["params"][1])
     lm, uv = head.landmarks(seen)
     vis = batch["visible"].float()
@@ -474,6 +478,9 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
             if net.encoder.kp is not None:  # the lifting path's own 3D landmarks (not a body)
                 lifted = net.encoder(x)[2]
                 rows.setdefault("lifted_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lifted[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
+            if net.cfg.lifted_to_ief:  # the body from the lifted landmarks alone (the feature map hidden)
+                lm_h, _ = head.landmarks(split_params(net(x, keep=torch.zeros(x.shape[0]))["params"][0]))
+                rows.setdefault("view_hidden_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lm_h[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
             rows["mpjpe_hips_mm"] += (1000 * (lm - b["kp3d"]).norm(dim=-1).mean(1)).tolist()
             cos = ((p["orient"] * b["orient"]).sum((1, 2)) - 1) / 2
             rows["orient_deg"] += torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).tolist()
