@@ -23,6 +23,9 @@ The network (ImpHMR, Cho et al. 2023; see docs/imphmr.md for every change from t
   to a 128 x 128 silhouette logit.
 * **Baseline-PTN** (``field="ptn"``): a 4 x 4 x 4 feature volume from z_fg, turned by phi and
   max-projected along the view, instead of the field.
+* **Lifting path** (``keypoint_vector``, ``lifted_to_ief``; off in the shipped checkpoint): the
+  landmarks' soft-argmax positions through a :class:`KeypointLifter` into z_fg and, as 3D
+  landmarks turned into each view, into the regressor (docs/imphmr.md, "A fourth try").
 
 Unseen views: for phi != 0 the prediction should be the body turned by -phi about the camera's
 y axis (:func:`turn_orientation`): pose, shape and the turned orientation agree with phi = 0.
