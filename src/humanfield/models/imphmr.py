@@ -345,7 +345,7 @@ class Encoder(nn.Module):
     out) go through a :class:`KeypointLifter` whose features join the attention-pooled ones
     before the latent: a lifting path, since the convolutions alone learn the 2D-to-3D step
     poorly from scratch (on the held-out subjects a plain lifter of the coordinates beat the
-    convolutional network by 35 mm, see docs/imphmr.md)."""
+    convolutional network by about 38 mm, see docs/imphmr.md)."""
 
     def __init__(self, cfg: ImpHMRConfig) -> None:
         super().__init__()
