@@ -239,3 +239,34 @@ def test_local_shape_explains_a_body_the_phenotypes_cannot():
 
     e_plain, e_local = fit(plain), fit(local)
     assert e_plain > 0.004 and e_local < 0.5 * e_plain
+
+
+def test_forward_in_steps_equals_annys_own_forward_and_reuses_a_fixed_shape(body_model):
+    from humanfield.geometry.rotations import rigid_to_homogeneous, rotvec_to_rotmat
+
+    params = sample_bodies(body_model, 2, seed=21, config=SamplerConfig(pose_scale=1.0))
+    base = body_model._model(torch.float32)
+    root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
+    pose = torch.cat([root[:, None], rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))], dim=1)
+    ref = base(pose_parameters=pose, **body_model._shape_kwargs(params.shape))  # anny's forward, untouched
+    keep = body_model._keep
+    # A fixed shape: the rest body is computed once and kept; the sliced (landmarks-only)
+    # models are shallow copies of the full one and must not be served its rest body.
+    body_model.landmarks(params)
+    for _ in range(2):
+        out = body_model(params)
+        assert torch.equal(out.vertices, ref["vertices"][:, keep]) and torch.equal(out.joints, ref["bone_poses"][..., :3, 3])
+    fast = body_model.landmarks(params)
+    assert float((fast - out.keypoints["blazepose33"]).norm(dim=-1).max()) < 1e-3
+    # A shape that needs gradients is recomputed with them, the same numbers; pose gradients
+    # agree between the kept and the recomputed rest body.
+    shape = params.shape.clone().requires_grad_(True)
+    orient = params.global_orient.clone().requires_grad_(True)
+    moving = BodyParams(orient, params.body_pose, params.transl, shape, body_model.name)
+    v = body_model(moving).vertices
+    assert torch.equal(v.detach(), ref["vertices"][:, keep])
+    g_shape, g_orient = torch.autograd.grad(v.square().sum(), [shape, orient])
+    assert float(g_shape.abs().max()) > 0
+    orient2 = params.global_orient.clone().requires_grad_(True)
+    (g_orient2,) = torch.autograd.grad(body_model(BodyParams(orient2, params.body_pose, params.transl, params.shape, body_model.name)).vertices.square().sum(), orient2)
+    assert torch.allclose(g_orient, g_orient2, rtol=1e-5, atol=1e-5)

@@ -242,3 +242,22 @@ def test_wider_search_runs_only_when_the_fit_does_not_converge(monkeypatch):
     fars = [0.2]  # switched off
     scan_mod.fit_body(None, None, scan_mod.FitConfig(wide_hypotheses=None))
     assert calls == [16]
+
+
+def test_leaves_a_stage_does_not_move_get_no_gradient(body_model):
+    pose = torch.zeros(1, body_model.num_joints, 3)
+    shape = torch.full((1, body_model.num_shape), 0.5)
+    with torch.no_grad():
+        target = body_model(BodyParams(torch.zeros(1, 3), pose, torch.tensor([[0.1, 0.0, 0.0]]), shape)).joints
+    seen = []
+
+    def term(ctx):
+        seen.append((ctx.params.shape.requires_grad, ctx.params.transl.requires_grad))
+        return _joint_term(target)(ctx)
+
+    hyp = Hypotheses(body_model, torch.zeros(1, 3), torch.zeros(1, 3), pose, shape)
+    out, _ = solve(hyp, Stage("t", ("transl",), {"joints": 1.0}, iters=5, lr=0.01), {"joints": term}, {})
+    assert seen and all(s == (False, True) for s in seen[:-1])  # the last: the no-grad evaluation
+    assert float(out.transl.detach()[0, 0]) > 0.01  # it moved towards the target
+    assert all(getattr(out, n).requires_grad for n in out.LEAVES)  # restored for the next stage
+    assert out.logit.grad is None

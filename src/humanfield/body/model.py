@@ -238,6 +238,48 @@ class AnnyBody(BodyModel):
             out["local_changes_kwargs"] = 2.0 * shape[:, k:] - 1.0
         return out
 
+    _REST_CACHE = 16  # rest bodies kept (a fit's pose-only stages reuse one)
+
+    def _rest(self, model: torch.nn.Module, shape: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Anny's rest body (vertices and bone poses) of shape codes (B, S). When ``shape``
+        needs no gradient it is computed once per value and kept (a fit that moves only the
+        pose, like the fingers' fit, then pays for the kinematics and skinning alone)."""
+        kw = self._shape_kwargs(shape)
+
+        def compute() -> dict[str, torch.Tensor]:
+            _, ph, lc, fa = model.get_tensor_inputs(None, kw["phenotype_kwargs"], kw.get("local_changes_kwargs"), None)
+            rest = model.get_rest_model(model._get_phenotype_blendshape_coefficients(ph, lc, fa))
+            return {"rest_vertices": rest["rest_vertices"], "rest_bone_poses": rest["rest_bone_poses"]}
+
+        if shape.requires_grad:
+            return compute()
+        # Keyed by the model too: the sliced models are shallow copies of the full one.
+        key = (id(model), shape.dtype, tuple(shape.shape), shape.detach().cpu().numpy().tobytes())
+        cache = self.__dict__.setdefault("_rest_cache", {})
+        if key not in cache:
+            with torch.no_grad():
+                rest = compute()
+            if len(cache) >= self._REST_CACHE:
+                cache.pop(next(iter(cache)))
+            cache[key] = rest
+        return cache[key]
+
+    def _run(self, model: torch.nn.Module, pose: torch.Tensor, shape: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Anny's forward pass (``model(pose_parameters=pose, ...)``, the same numbers) in its
+        three steps: rest body, kinematics, skinning. (B, J+1, 4, 4) pose transforms and (B, S)
+        shape codes -> {"vertices": (B, V, 3), "bone_poses": (B, J+1, 4, 4)}."""
+        rest = self._rest(model, shape)
+        bone_transforms, bone_poses = model.get_bone_transforms(pose, rest["rest_bone_poses"])
+        rest_v = rest["rest_vertices"].expand(bone_transforms.shape[0], -1, -1)
+        dense = getattr(model, "_humanfield_dense_weights", None)
+        if dense is not None:
+            from anny.skinning.skinning import dense_linear_blend_skinning
+
+            vertices = dense_linear_blend_skinning(rest_v, dense.to(rest_v.dtype), bone_transforms)
+        else:
+            vertices = model.get_skinned_vertices(rest_v, bone_transforms)
+        return {"vertices": vertices, "bone_poses": bone_poses}
+
     # ---------------------------------------------------------------- landmarks only
     def _sliced(self, full_idx: torch.Tensor, dtype: torch.dtype) -> torch.nn.Module:
         """Anny with only the vertices ``full_idx`` (indices of the full mesh): the same bones
@@ -259,6 +301,13 @@ class AnnyBody(BodyModel):
                         sub._buffers[name] = buf[full_idx]
                     elif name == "blendshapes":
                         sub._buffers[name] = buf[:, full_idx]
+                # Dense skinning weights: for a few thousand vertices one matrix product over
+                # the bones is faster than warp's sparse kernel (its launch costs milliseconds).
+                from anny.skinning.skinning import dense_bone_weights
+
+                sub._humanfield_dense_weights = dense_bone_weights(
+                    sub._buffers["vertex_bone_weights"], sub._buffers["vertex_bone_indices"].long(), base.bone_count
+                )
                 cache[key] = sub
             return cache[key]
 
@@ -309,7 +358,7 @@ class AnnyBody(BodyModel):
         model = self._sliced(support, dtype)
         root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
         local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
-        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), **self._shape_kwargs(params.shape))
+        out = self._run(model, torch.cat([root[:, None], local], dim=1), params.shape)
         v = out["vertices"]  # (B, N, 3)
         if regressor is not None:
             w = regressor.weights.to(v)
@@ -336,7 +385,7 @@ class AnnyBody(BodyModel):
         model = self._sliced(self._keep[torch.tensor(tips)], params.dtype)
         root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
         local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
-        out = model(pose_parameters=torch.cat([root[:, None], local], dim=1), **self._shape_kwargs(params.shape))
+        out = self._run(model, torch.cat([root[:, None], local], dim=1), params.shape)
         joints = out["bone_poses"][..., :3, 3]
         return torch.cat([r.points(joints, out["vertices"], row) for r in rigs], dim=1)
 
@@ -350,7 +399,7 @@ class AnnyBody(BodyModel):
         root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)  # (B,4,4)
         local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))  # (B,J,4,4)
         pose = torch.cat([root[:, None], local], dim=1)
-        out = model(pose_parameters=pose, **self._shape_kwargs(params.shape))
+        out = self._run(model, pose, params.shape)
         v_full = out["vertices"]
         joints = out["bone_poses"][..., :3, 3]
         coco = torch.einsum("kv,bvd->bkd", self._coco_weights[dtype], v_full)

@@ -135,8 +135,11 @@ def semantic_volume(
         H = torch.stack(hits, 1)  # (cols, K)
         S = torch.stack(signs, 1)
         tz = voxel * (torch.arange(nz) + 1.0)  # voxel centres' distance from the line start
-        count = ((H[:, :, None] < tz[None, None]) * S[:, :, None]).sum(1)
-        occ = count > 0
+        # A crossing counts for every voxel centre past it: add its sign at the first such
+        # voxel and sum along the line (a (cols, Z) cumulative sum instead of (cols, K, Z)).
+        first = torch.searchsorted(tz, H.contiguous(), right=True).clamp(max=nz)  # nz: past the end (or no hit)
+        steps = torch.zeros(o.shape[0], nz + 1, dtype=torch.long).scatter_add_(1, first, S)
+        occ = steps.cumsum(1)[:, :nz] > 0
     occ = occ.reshape(nx, ny, nz)
     sem = torch.zeros(nx, ny, nz, 3)
     inside = torch.nonzero(occ)

@@ -45,13 +45,19 @@ class ResidualMLP(nn.Module):
         nn.init.zeros_(self.out.bias)
         self.act = nn.SiLU()
 
-    def forward(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """s (...,) metres and c (..., 3) in [0, 1] -> s^ (...,) metres. Differentiable."""
+    def encode(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """The network's input (..., 4 + 6 * fourier) of s (...,) and c (..., 3)."""
         x = torch.cat([(s / self.s_scale)[..., None], 2 * c - 1], dim=-1).to(self.l1.weight.dtype)
         if self.fourier:
             freq = math.pi * 2.0 ** torch.arange(self.fourier, dtype=x.dtype, device=x.device)
             a = (x[..., 1:, None] * freq).flatten(-2)
             x = torch.cat([x, torch.sin(a), torch.cos(a)], dim=-1)
+        return x
+
+    def forward(self, s: torch.Tensor, c: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+        """s (...,) metres and c (..., 3) in [0, 1] -> s^ (...,) metres. Differentiable. ``x``:
+        :meth:`encode` ``(s, c)`` when already known (training samples are encoded once)."""
+        x = self.encode(s, c) if x is None else x
         h = self.act(self.l1(x))
         h = self.act(self.l2(h))
         h = self.act(self.l3(torch.cat([h, x], dim=-1)))
@@ -193,13 +199,17 @@ def train_residual(
     t0 = time.perf_counter()
     g = torch.Generator().manual_seed(config.seed)
     mlp = ResidualMLP(width=config.width, fourier=config.fourier)
-    opt = torch.optim.Adam(mlp.parameters(), lr=config.lr)
+    # Fused Adam: one kernel for all parameters instead of a dozen small ops per tensor (a third
+    # of a step's time for this small network on a CPU).
+    opt = torch.optim.Adam(mlp.parameters(), lr=config.lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr * 0.05)
     tgt = target.float().clamp(-config.clamp, config.clamp)
+    with torch.no_grad():
+        enc = mlp.encode(s, c)  # the samples' inputs, encoded once
     loss = torch.zeros(())
     for step in range(config.steps):
         idx = torch.randint(tgt.shape[0], (config.batch,), generator=g)
-        pred = mlp(s[idx], c[idx]).clamp(-config.clamp, config.clamp)
+        pred = mlp(s[idx], c[idx], enc[idx]).clamp(-config.clamp, config.clamp)
         w = 1.0 + 4.0 * (tgt[idx].abs() < 0.01).float()
         loss = (w * (pred - tgt[idx]).abs()).mean()
         opt.zero_grad()

@@ -125,6 +125,7 @@ class PhotoFitConfig:
     seated_yaws: tuple[float, ...] = (90.0, -90.0)
     iters_global: int = 20
     iters_keypoints: int = 30
+    iters_keypoints_init: int = 0
     iters_refine: int = 60
     iters_silhouette: int = 12
     silhouette_size: int = 96
@@ -421,7 +422,8 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
                       options={"landmarks": "rest", "weights": "torso", "scale": (10.0, 4.0)}), hyp)  # fmt: skip
     seconds["global"] = time.perf_counter() - ta
     ta = time.perf_counter()
-    hyp = stage(Stage("keypoints", moving, {"keypoints": 1.0, **extra}, config.iters_keypoints, lr=config.lr, lr_scale=lrs,
+    iters_kp = config.iters_keypoints if init is None else config.iters_keypoints_init
+    hyp = stage(Stage("keypoints", moving, {"keypoints": 1.0, **extra}, iters_kp, lr=config.lr, lr_scale=lrs,
                       keep=hyp.size, options={"scale": (6.0, 2.0)}), hyp)  # fmt: skip
     ranked = stages_report[-1]
     start_losses = {label: loss for label, loss in zip(ranked["kept"], ranked["losses"])}

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from typing import Callable
 
 import torch
@@ -217,18 +218,30 @@ def evaluate(hyp: Hypotheses, terms: dict[str, Term], weights: dict[str, float],
 def solve(hyp: Hypotheses, stage: Stage, terms: dict[str, Term], data: dict, progress: Progress | None = None) -> tuple[Hypotheses, StageReport]:
     """Run one stage over the batch; returns the hypotheses kept (``stage.keep``, lowest loss
     first; the same object when all are kept and their order unchanged) and its report."""
-    import time
-
     t0 = time.perf_counter()
     progress = progress or (lambda name, fraction: None)
     leaves = hyp.leaves(stage.params)
+    # Leaves the stage does not move need no gradient: the backward pass then skips them (and
+    # a body model may reuse work that depends on them alone, e.g. the rest body of a fixed shape).
+    moving = {id(x) for x in leaves.values()}
+    frozen = [x for x in (getattr(hyp, n) for n in hyp.LEAVES) if id(x) not in moving and x.requires_grad]
+    for x in frozen:
+        x.requires_grad_(False)
+    try:
+        return _solve(hyp, stage, terms, data, progress, leaves, t0)
+    finally:
+        for x in frozen:
+            x.requires_grad_(True)
+
+
+def _solve(hyp, stage, terms, data, progress, leaves, t0):
     groups = [{"params": [x], "lr": stage.lr * stage.lr_scale.get(n, 1.0)} for n, x in leaves.items()]
     per = torch.zeros(hyp.size)
     parts: dict[str, torch.Tensor] = {}
     best_hist: list[float] = []
     steps = 0
     if groups and stage.iters > 0:
-        opt = torch.optim.Adam(groups)
+        opt = torch.optim.Adam(groups, fused=True)  # one kernel for all leaves: less per-step overhead
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(stage.iters, 1), eta_min=stage.eta_min * stage.lr)
         for it in range(stage.iters):
             opt.zero_grad()
