@@ -261,7 +261,10 @@ def silhouette_term(ctx: Context) -> torch.Tensor:
     from humanfield.render.silhouette import soft_silhouette
 
     d = ctx.data
-    field = MeshField(ctx.output.vertices[0], ctx.hyp.model.faces)
+    v = ctx.output.vertices[0]
+    prev = d.get("sil_field")  # the last step's field: refit its BVH instead of building one
+    field = prev.moved(v) if prev is not None and prev.vertices.shape[1:] == v.shape else MeshField(v, ctx.hyp.model.faces)
+    d["sil_field"] = field
     b = soft_silhouette(field, d["sil_camera"], eta=d["sil_eta"])[0]
     wgt = torch.where(b.detach() > d["sil_target"], d["sil_outside"], 1.0)
     return ((wgt * (b - d["sil_target"]) ** 2).mean() / 0.05).reshape(1)
