@@ -321,12 +321,18 @@ def test_rasterised_render_matches_sphere_tracing(body_model):
         out = body_model(sample_bodies(body_model, 1, seed=3))
     field = MeshField.from_body(out)
     cams = Camera.framing(field.bounds, torch.tensor([0.0, 120.0]), 10.0, 35.0, 80, 100)
-    a, b = render(field, cams), render_mesh(out.vertices[0], out.faces, cams)
+    a = render(field, cams)
+    b = render_mesh(out.vertices[0], out.faces, cams, semantics=out.semantics, part=out.part)
     assert b.hit.shape == a.hit.shape and a.hit.sum() > 1000
     assert (a.hit ^ b.hit).float().mean() < 0.005  # only outline pixels may differ
     both = a.hit & b.hit
     assert (a.depth[both] - b.depth[both]).abs().max() < 1e-4  # metres
     assert (a.points[both] - b.points[both]).norm(dim=-1).max() < 1e-4
+    # Semantics and parts as the mesh's field gives them at the hit point.
+    assert (a.semantics[both] - b.semantics[both]).abs().max() < 1e-3
+    assert (a.part[both] == b.part[both]).float().mean() > 0.995  # a corner tie may go either way
+    assert (b.part[~b.hit] == -1).all() and (b.semantics[~b.hit] == 0).all()
+    assert render_mesh(out.vertices[0], out.faces, cams).semantics is None
     assert torch.isinf(b.depth[~b.hit]).all() and (b.normals[~b.hit] == 0).all()
     smooth = (a.shading_normals[both] * b.shading_normals[both]).sum(-1)
     assert (smooth > 0.99).float().mean() > 0.99

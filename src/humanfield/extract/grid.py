@@ -53,6 +53,13 @@ def make_grid(field: Field, resolution: int, padding_cells: int = 2) -> Grid:
         raise ValueError("the field's bounds are not a valid box")
     if not field.bounds_are_tight:
         box = probe_bounds(field, box)
+    return grid_around(box, resolution, padding_cells)
+
+
+def grid_around(box: torch.Tensor, resolution: int, padding_cells: int = 2) -> Grid:
+    """The cube grid of ``resolution`` cells per axis centred on a (2, 3) box (metres) that it
+    holds with ``padding_cells`` free cells per side (for a surface known to lie in the box)."""
+    box = box.detach().to(torch.float64)
     extent = float((box[1] - box[0]).max())
     extent = max(extent, 1e-6)
     voxel = extent / (resolution - 2 * padding_cells)

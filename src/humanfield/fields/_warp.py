@@ -408,7 +408,7 @@ def buried_faces(
     A face is *exposed* when the winding number just outside its centroid is ~0 and just inside
     ~1; any other face (buried in a self-intersection, on a hole's rim, degenerate) is flagged,
     with ``rings`` rings of neighbours, so that intersection curves between samples are covered.
-    ``parallel(n, run, chunk)`` maps ``run(start)`` over chunks (MeshField's thread pool).
+    ``parallel(n, run)`` maps ``run(start, end)`` over ranges covering n (MeshField's thread pool).
     ``closed``: the mesh is watertight, so the winding number just outside a face is 0 when a
     ray from there along the normal meets nothing (it counts the signed crossings of any ray);
     only the other faces need the two winding-number probes. ``also``: (F,) bool faces to flag
@@ -435,8 +435,7 @@ def buried_faces(
     elif parallel is None:
         sign = closest_faces(mesh, probe, "winding", accuracy)[2]
     else:
-        chunk = max(1, -(-len(probe) // 8))
-        sign = torch.cat(parallel(len(probe), lambda s: closest_faces(mesh, probe[s : s + chunk], "winding", accuracy)[2], chunk))
+        sign = torch.cat(parallel(len(probe), lambda s, e: closest_faces(mesh, probe[s:e], "winding", accuracy)[2]))
     sign = sign.numpy()
     k = len(todo)
     bad = area2 < 1e-14

@@ -31,6 +31,18 @@ def _threads() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
+_MIN_SPLIT = 2048  # points per thread below which one launch beats splitting
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    """One pool for every field's launches (made on first use; a pool per call cost ~0.1 ms)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = concurrent.futures.ThreadPoolExecutor(_threads(), thread_name_prefix="humanfield-warp")
+    return _POOL
+
+
 class MeshField(Field):
     """Exact SDF of B meshes sharing one topology.
 
@@ -201,7 +213,7 @@ class MeshField(Field):
             order = morton_order(points) if n > 4 * self.chunk else torch.arange(n)
             out = PseudoQuery(points, order)
             acc = self._fallback_accuracy()
-            self._parallel(n, lambda s: closest_pseudo(mesh, out, s, min(s + self.chunk, n), tables, acc))
+            self._parallel(n, lambda s, e: closest_pseudo(mesh, out, s, e, tables, acc))
             dev = points.device
             return out.face.long().to(dev), out.bary.to(dev), out.sign.to(dev), out.dist.to(dev)
 
@@ -210,8 +222,8 @@ class MeshField(Field):
             order = morton_order(points)
             points = points[order]
 
-        def run(s: int):
-            p = points[s : s + self.chunk]
+        def run(s: int, e: int):
+            p = points[s:e]
             if mode == "outside":
                 f, uv, _ = closest_faces(mesh, p, "normal")
                 return f, uv, None
@@ -268,14 +280,19 @@ class MeshField(Field):
             part = self.part[tri_idx.gather(1, corner)[:, 0]]
         return FieldSample(sdf, sem, part)
 
-    def _parallel(self, n: int, run, chunk: int | None = None) -> list:
-        """``run(start)`` over chunks of ``chunk`` (default ``self.chunk``) of n items, on
-        threads for CPU meshes."""
-        chunk = self.chunk if chunk is None else chunk
-        if n <= chunk or self.vertices.is_cuda:
-            return [run(s) for s in range(0, max(n, 1), chunk)]
-        with concurrent.futures.ThreadPoolExecutor(_threads()) as pool:
-            return list(pool.map(run, range(0, n, chunk)))
+    def _parallel(self, n: int, run) -> list:
+        """``run(start, end)`` over consecutive ranges covering n items, in order: at most
+        ``self.chunk`` items each, and for CPU meshes split further so that every core gets
+        a share (warp runs a CPU launch on one thread; the launches release the GIL), down to
+        ``_MIN_SPLIT`` items per range."""
+        pieces = max(1, -(-n // self.chunk))
+        if not self.vertices.is_cuda:
+            pieces = max(pieces, min(_threads(), n // _MIN_SPLIT))
+        size = max(1, -(-n // pieces))
+        starts = list(range(0, max(n, 1), size))
+        if len(starts) == 1 or self.vertices.is_cuda:
+            return [run(s, min(s + size, n)) for s in starts]
+        return list(_pool().map(lambda s: run(s, min(s + size, n)), starts))
 
     def smooth_normals_one(self, b: int, points: torch.Tensor) -> torch.Tensor:
         """(1, N, 3) vertex normals interpolated at the closest points of (1, N, 3) points
@@ -296,7 +313,7 @@ class MeshField(Field):
         p = points[0].detach()
         self.query_count += p.shape[0]
         c = 1.0e6 if cap is None else float(cap)
-        parts = self._parallel(p.shape[0], lambda s: unsigned_distances(self._meshes[b], p[s : s + self.chunk], c))
+        parts = self._parallel(p.shape[0], lambda s, e: unsigned_distances(self._meshes[b], p[s:e], c))
         return torch.cat(parts).to(device=points.device, dtype=points.dtype)[None]
 
     def march(self, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
@@ -306,7 +323,7 @@ class MeshField(Field):
         """First-hit distance (1, N) along (1, N, 3) unit rays of field ``b`` (inf on a miss)."""
         o, d, tm = origins[0].detach(), dirs[0].detach(), t_max[0].detach()
         parts = self._parallel(
-            o.shape[0], lambda s: cast_rays(self._meshes[b], o[s : s + self.chunk], d[s : s + self.chunk], tm[s : s + self.chunk])[0]
+            o.shape[0], lambda s, e: cast_rays(self._meshes[b], o[s:e], d[s:e], tm[s:e])[0]
         )
         t = torch.cat(parts).to(device=origins.device, dtype=origins.dtype)
         return torch.where(t >= 0, t, torch.full_like(t, float("inf")))[None]

@@ -117,11 +117,10 @@ def reconstruct(
     :func:`~humanfield.fit.photo.fit_photo`."""
     from humanfield.body import BodyParams, load_body_model
     from humanfield.body.regressor import default_landmarks
-    from humanfield.extract import extract_octree
     from humanfield.extract.volume import semantic_volume
     from humanfield.fields import MeshField
     from humanfield.fields.residual import ResidualField
-    from humanfield.render import render
+    from humanfield.render.raster import render_mesh
 
     progress = progress or (lambda stage, f: None)
     seconds: dict[str, float] = {}
@@ -162,10 +161,11 @@ def reconstruct(
 
     with torch.no_grad():
         output = model(fit.params)
-    body = MeshField.from_body(output)
     rcam = render_camera(camera)
     t = time.perf_counter()
-    res = render(body, rcam)  # kept for the overlay and the semantic map
+    # Rasterised (the sphere-traced picture pixel for pixel but the outline, at a fraction of
+    # the cost); kept for the overlay and the semantic map.
+    res = render_mesh(output.vertices[0], output.faces, rcam, semantics=output.semantics, part=output.part)
     body_hit = _upsample_mask(res.hit[0].numpy(), camera.width, camera.height)
     seconds["silhouette"] = time.perf_counter() - t
     det_mask = obs.mask >= 0.5 if obs.mask is not None else None
@@ -176,12 +176,12 @@ def reconstruct(
         t = time.perf_counter()
         with torch.no_grad():
             rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
-        mlp, _, dressed_info = dressed_from_mask(
+        mlp, offsets, dressed_info = dressed_from_mask(
             output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress
         )
         field = ResidualField(MeshField.from_body(output), mlp)
-        dmesh = extract_octree(field, config.dressed_resolution, progress=progress).mesh
-        dres = render(MeshField(dmesh.vertices.float(), dmesh.faces), rcam, with_semantics=False)
+        dmesh = _extract_dressed(field, output.vertices[0], float(offsets.max()), config.dressed_resolution, progress)
+        dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
         dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
         seconds["dressed"] = time.perf_counter() - t
 
@@ -208,6 +208,25 @@ def reconstruct(
     return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res)
 
 
+def _extract_dressed(field, body_vertices: torch.Tensor, max_offset: float, resolution: int, progress):
+    """The dressed field's mesh on a grid around the body grown by the largest trained offset
+    (+ 2 cm for the network's error), instead of probing the field for its box (a 32^3 probe:
+    0.14 s on ryota). Should the surface come within a voxel of that grid's side anyway, it is
+    extracted again on the probed grid."""
+    from humanfield.extract import extract_octree, make_grid
+    from humanfield.extract.grid import grid_around
+
+    v = body_vertices.detach().double()
+    pad = min(field.max_offset, max(max_offset, 0.0) + 0.02)
+    grid = grid_around(torch.stack([v.min(0).values - pad, v.max(0).values + pad]), resolution)
+    mesh = extract_octree(field, resolution, grid=grid, progress=progress).mesh
+    lo, hi = grid.origin, grid.origin + grid.voxel * resolution
+    mv = mesh.vertices.double()
+    if mv.shape[0] == 0 or ((mv - lo).min() < 1.5 * grid.voxel) or ((hi - mv).min() < 1.5 * grid.voxel):
+        mesh = extract_octree(field, resolution, grid=make_grid(field, resolution), progress=progress).mesh
+    return mesh
+
+
 def coco17_pixels(rec: Reconstruction) -> dict:
     """The fitted body's COCO-17 keypoints projected to the photo's pixels, by name."""
     from humanfield.body.keypoints import COCO17_NAMES
@@ -222,8 +241,8 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
 
     from humanfield.fields import MeshField
     from humanfield.io import body_mesh, save_image, save_json, save_mesh
-    from humanfield.render import render
     from humanfield.render.images import overlay, semantic_picture, shaded_picture, silhouette_picture, strip
+    from humanfield.render.raster import render_mesh
     from humanfield.render.views import view_cameras
 
     out = pathlib.Path(out)
@@ -239,7 +258,8 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
 
     body = MeshField.from_body(rec.output)
     rcam = render_camera(rec.camera)
-    res = rec.body_render if rec.body_render is not None else render(body, rcam)
+    out0 = rec.output
+    res = rec.body_render if rec.body_render is not None else render_mesh(out0.vertices[0], out0.faces, rcam, semantics=out0.semantics, part=out0.part)
     small = _resize_rgb(rec.photo.rgb, rcam.width, rcam.height)
     save_image(overlay(small, shaded_picture(res), res.hit[0].numpy()), out / "overlay.png")
     save_image(semantic_picture(res), out / "semantic_map.png")
@@ -249,11 +269,12 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
 
     # Front / side / back of the body, and of the dressed surface below it.
     views = []
-    for field, colour in ((body, None), (None if rec.dressed_mesh is None else MeshField(rec.dressed_mesh.vertices.float(), rec.dressed_mesh.faces), (170, 190, 170))):
-        if field is None:
+    cams = view_cameras(body, [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
+    dressed = None if rec.dressed_mesh is None else (rec.dressed_mesh.vertices.float(), rec.dressed_mesh.faces)
+    for mesh_vf, colour in (((out0.vertices[0], out0.faces), None), (dressed, (170, 190, 170))):
+        if mesh_vf is None:
             continue
-        cams = view_cameras(body, [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
-        r = render(field, cams, with_semantics=False)
+        r = render_mesh(*mesh_vf, cams)
         row = [shaded_picture(r, i) if colour is None else shaded_picture(r, i, colour=colour) for i in range(3)]
         views.append(strip(row, gap=6))
     save_image(np.concatenate(views, axis=0) if len(views) > 1 else views[0], out / "views.png")

@@ -212,14 +212,23 @@ def parity_occupancy(vertices_grid: torch.Tensor, faces: torch.Tensor, shape: tu
     return delta.cumsum(2, dtype=torch.int32) > 0
 
 
-def render_mesh(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera, near: float = 1e-3):
+def render_mesh(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    camera: Camera,
+    near: float = 1e-3,
+    semantics: torch.Tensor | None = None,
+    part: torch.Tensor | None = None,
+):
     """A :class:`~humanfield.render.trace.RenderResult` of one mesh ((V, 3) world, metres)
     through C cameras by rasterising instead of sphere tracing: the same pictures
-    (:func:`~humanfield.render.images.shaded_picture`, overlays) at a fraction of the cost,
-    without building a field. ``normals`` are the visible triangles' (outward for Anny's
-    winding), ``shading_normals`` the interpolated vertex normals; no semantics or parts.
-    Agrees with :func:`~humanfield.render.trace.render` of the mesh's field pixel for pixel
-    except along the outline (tested). Not differentiable."""
+    (:func:`~humanfield.render.images.shaded_picture`, overlays, semantic maps) at a fraction
+    of the cost, without building a field. ``normals`` are the visible triangles' (outward for
+    Anny's winding), ``shading_normals`` the interpolated vertex normals. ``semantics`` (V, 3)
+    and ``part`` (V,) per vertex give the result's semantics (interpolated) and part (the
+    label of the triangle corner nearest the hit), as :class:`~humanfield.fields.MeshField`
+    gives them at a surface point. Agrees with :func:`~humanfield.render.trace.render` of the
+    mesh's field pixel for pixel except along the outline (tested). Not differentiable."""
     import time
 
     from humanfield.geometry.triangles import face_normals, vertex_normals
@@ -244,5 +253,11 @@ def render_mesh(vertices: torch.Tensor, faces: torch.Tensor, camera: Camera, nea
     pts = scatter((v[corner] * w).sum(1))
     normals = scatter(face_normals(v, faces)[face])
     smooth = scatter(torch.nn.functional.normalize((vertex_normals(v, faces)[corner] * w).sum(1), dim=-1))
+    sem = lab = None
+    if semantics is not None:
+        sem = scatter((semantics.detach().float()[corner] * w).sum(1))
+    if part is not None:
+        lab = torch.full(hit.shape, -1, dtype=torch.long)
+        lab[where] = part.long()[corner.gather(1, w[..., 0].argmax(-1, keepdim=True))[:, 0]]
     stats = {"seconds": time.perf_counter() - t0, "method": "raster", "rays": int(hit.numel()), "queries": 0, "steps": 0}
-    return RenderResult(camera, hit, r.depth, pts, normals, None, None, stats, smooth)
+    return RenderResult(camera, hit, r.depth, pts, normals, sem, lab, stats, smooth)
