@@ -162,8 +162,11 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     from humanfield.models.imphmr_train import BodyHead, ImpHMRRun, ImpHMRTrainConfig, load, load_network, mirror_examples, train
 
     # The seen view only, unmirrored: the unseen-view term (random turns) and mirrored copies
-    # need far more than 200 steps.
-    cfg = ImpHMRTrainConfig(train_examples=8, val_examples=8, shard=8, batch=8, iterations=200, lr=3e-3, lr_final=1.0, log_every=40,
+    # need far more than 200 steps. The learning rate decays (to 5 %): at a constant 3e-3 Adam
+    # oscillates, and whether step 200 fell on a low point changed with float rounding (one
+    # thread or two): the pose loss ended at 0.42 or 1.44. Decayed, it ends at 0.68-0.84 of
+    # about 3.1 either way (measured over both thread counts and two rotation kernels).
+    cfg = ImpHMRTrainConfig(train_examples=8, val_examples=8, shard=8, batch=8, iterations=200, lr=3e-3, lr_final=0.05, log_every=40,
                             checkpoint_every=100, unseen=0.0, mirror=0.0)  # fmt: skip
     run = ImpHMRRun(ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=256), cfg)
     logs = []

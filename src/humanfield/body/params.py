@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 from typing import Any
 
@@ -62,16 +63,19 @@ class BodyParams:
         devices = {getattr(self, n).device for n in names}
         if len(devices) != 1:
             raise ValueError(f"BodyParams tensors must share one device, got {sorted(map(str, devices))}")
-        for name in names:
-            value = getattr(self, name).detach()
-            if not torch.isfinite(value).all():
-                raise ValueError(f"BodyParams.{name} contains NaN or infinite values")
+        # One small reduction per check and a single read-back: a fit builds these at every
+        # step. A tensor's sum is finite exactly when its values are (short of overflow).
         s = self.shape.detach()
-        if (s < 0).any() or (s > 1).any():
-            raise ValueError(
-                f"BodyParams.shape (phenotypes) must lie in [0, 1], got range "
-                f"[{s.min().item():.3g}, {s.max().item():.3g}]"
-            )
+        with torch.no_grad():
+            stats = [getattr(self, n).detach().sum() for n in names]
+            if s.numel():
+                stats += [s.min(), s.max()]
+            stats = torch.stack(stats).tolist()
+        for name, total in zip(names, stats):
+            if not math.isfinite(total):
+                raise ValueError(f"BodyParams.{name} contains NaN or infinite values")
+        if s.numel() and (stats[4] < 0 or stats[5] > 1):
+            raise ValueError(f"BodyParams.shape (phenotypes) must lie in [0, 1], got range [{stats[4]:.3g}, {stats[5]:.3g}]")
 
     # ------------------------------------------------------------------ helpers
     @property

@@ -59,7 +59,7 @@ class DressedConfig:
     depth_falloff: float = 0.5
     smooth_iters: int = 10
     samples: int = 40000
-    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=200, batch=2048, width=64, lr=5e-3, fourier=4))
+    train: ResidualTrainConfig = dataclasses.field(default_factory=lambda: ResidualTrainConfig(steps=200, batch=1024, width=64, lr=5e-3, fourier=4))
 
 
 def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
