@@ -7,6 +7,7 @@ it into the files ``humanfield reconstruct`` writes.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import pathlib
 import time
@@ -170,24 +171,30 @@ def reconstruct(
     seconds["silhouette"] = time.perf_counter() - t
     det_mask = obs.mask >= 0.5 if obs.mask is not None else None
 
-    mlp = dmesh = dhit = None
-    dressed_info: dict = {}
-    if config.dressed and obs.mask is not None:
+    def volume_of_body():
         t = time.perf_counter()
-        with torch.no_grad():
-            rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
-        mlp, offsets, dressed_info = dressed_from_mask(
-            output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress
-        )
-        field = ResidualField(MeshField.from_body(output), mlp)
-        dmesh = _extract_dressed(field, output.vertices[0], float(offsets.max()), config.dressed_resolution, progress)
-        dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
-        dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
-        seconds["dressed"] = time.perf_counter() - t
+        vol = semantic_volume(output.vertices[0], output.faces, output.semantics, camera, config.volume_shape)
+        return vol, time.perf_counter() - t
 
-    t = time.perf_counter()
-    volume = semantic_volume(output.vertices[0], output.faces, output.semantics, camera, config.volume_shape)
-    seconds["semantic_volume"] = time.perf_counter() - t
+    # The semantic volume (mostly warp's ray casts, which release the GIL) is made on a thread
+    # while the dressed layer trains (torch): each leaves the cores idle part of the time.
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="humanfield-volume") as pool:
+        volume_job = pool.submit(volume_of_body)
+        mlp = dmesh = dhit = None
+        dressed_info: dict = {}
+        if config.dressed and obs.mask is not None:
+            t = time.perf_counter()
+            with torch.no_grad():
+                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+            mlp, offsets, dressed_info = dressed_from_mask(
+                output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress
+            )
+            field = ResidualField(MeshField.from_body(output), mlp)
+            dmesh = _extract_dressed(field, output.vertices[0], float(offsets.max()), config.dressed_resolution, progress)
+            dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
+            dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
+            seconds["dressed"] = time.perf_counter() - t
+        volume, seconds["semantic_volume"] = volume_job.result()  # its own duration (overlapping)
     seconds["total"] = time.perf_counter() - t0
 
     report = {
