@@ -1,4 +1,4 @@
-"""Rotation conversions (thin, documented wrappers over roma).
+"""Rotation conversions: roma's, and a fused Rodrigues (``rotvec_to_rotmat``, tested against roma).
 
 Rotation vectors are axis * angle (radians), right-handed; rotation matrices act on column
 vectors (x' = R x). All functions accept any leading batch shape and are differentiable.
