@@ -199,6 +199,20 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     assert r["plain"]["shape_mae_of_mean"] == pytest.approx(float((val["shape"] - val["shape"].mean(0)).abs().mean()), rel=1e-5)
     assert r["flip"]["pa_mpjpe_mm"] > 0 and r["flip"]["pa_mpjpe_mm"] != r["plain"]["pa_mpjpe_mm"]
     assert main(["eval", "imphmr", "--checkpoint", str(path), "--data", str(tmp_path / "nothing")]) == 2
+    # A run of the lifting path alone (iterations 0) from that network, as the shipped one was
+    # made: the network's body is unchanged and it gains landmarks.
+    import dataclasses
+
+    from humanfield.models.imphmr_train import inputs
+
+    lift_run = ImpHMRRun(dataclasses.replace(run.model, keypoint_vector=True, keypoint_width=64),
+                         dataclasses.replace(cfg, iterations=0, init=str(path), lift_pretrain=20, lift_batch=8))  # fmt: skip
+    grown, gmeta = load_network(train(body_model, lift_run, tmp_path / "lift", tmp_path / "data"))
+    assert gmeta["step"] == "0" and float(gmeta["lift_seconds"]) > 0
+    x = inputs(val, run.model.input_size)
+    with torch.no_grad():
+        a, b = net(x), grown(x)
+    assert torch.allclose(a["params"][0], b["params"][0], atol=1e-5) and b["lifted"].shape == (8, 33, 3)
 
 
 def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
@@ -255,7 +269,7 @@ def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
     depth_got = float(cam.world_to_camera(got)[0, 23:25, 2].mean())
     assert abs(depth_got / depth_true - 1) < 0.05
     assert torch.allclose(rotvec_to_rotmat(body.global_orient), rotvec_to_rotmat(truth.global_orient), atol=1e-4)
-    assert set(timing) == {"crop_ms", "network_ms", "place_ms"}
+    assert set(timing) == {"crop_ms", "network_ms", "ik_ms", "place_ms"}
 
 
 def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
@@ -397,3 +411,76 @@ def test_a_grown_lifting_path_keeps_the_network_and_learns_to_lift():
     res = pretrain_lifter(grown, data, {k: v[:64] for k, v in data.items()}, cfg)
     of_mean = float(((data["kp3d"] - data["kp3d"].mean(0)) ** 2).sum(-1).mean())  # what answering the mean costs
     assert res["after"] < 0.3 * of_mean and res["after"] < 0.2 * res["before"], (res, of_mean)
+
+
+def _skeleton_problem(body_model, B=3, seed=0):
+    """True bodies (root in camera axes, 25 joints, shape, camera) and a start near them."""
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+    from humanfield.models.imphmr import POSE_JOINTS
+
+    g = torch.Generator().manual_seed(seed)
+    R0 = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # upright, facing the camera
+    J = len(POSE_JOINTS)
+    truth = {"orient": rotvec_to_rotmat(0.4 * torch.randn(B, 3, generator=g)) @ R0, "pose": rotvec_to_rotmat(0.3 * torch.randn(B, J, 3, generator=g)),
+             "shape": torch.rand(B, 6, generator=g), "cam": torch.ones(B, 3)}  # fmt: skip
+    start = dict(truth)
+    start["orient"] = rotvec_to_rotmat(0.2 * torch.randn(B, 3, generator=g)) @ truth["orient"]
+    start["pose"] = truth["pose"] @ rotvec_to_rotmat(0.25 * torch.randn(B, J, 3, generator=g))
+    return truth, start
+
+
+def test_lift_ik_solves_each_body_onto_a_reachable_skeleton(body_model):
+    # The target is a true body's own landmarks (the body model is the reference): from a start
+    # 0.25 rad off at every joint, the solve must reach them, each body on its own.
+    from humanfield.models.imphmr import lift_ik
+    from humanfield.models.imphmr_train import BodyHead
+
+    head = BodyHead(body_model)
+    truth, start = _skeleton_problem(body_model)
+    with torch.no_grad():
+        target, _ = head.landmarks(truth)
+        before, _ = head.landmarks(start)
+    out = lift_ik(head, {**start, "lifted": target}, steps=150)
+    with torch.no_grad():
+        after, _ = head.landmarks(out)
+    err0, err1 = ((before - target).norm(dim=-1).mean(1)), ((after - target).norm(dim=-1).mean(1))
+    assert float(err0.min()) > 0.03, err0  # the start is far off (> 3 cm a landmark)
+    assert float(err1.max()) < 0.012 and bool((err1 < 0.25 * err0).all()), (err0, err1)
+    assert torch.equal(out["shape"], start["shape"]) and torch.equal(out["cam"], start["cam"])
+    assert not out["pose"].requires_grad and torch.allclose(out["pose"] @ out["pose"].transpose(-1, -2), torch.eye(3).expand_as(out["pose"]), atol=1e-5)
+    # Body 1 solved alone gives what it got in the batch (the loss is a sum of independent terms).
+    one = lift_ik(head, {k: v[1:2] for k, v in {**start, "lifted": target}.items()}, steps=150)
+    assert torch.allclose(one["pose"], out["pose"][1:2], atol=1e-4)
+    # No steps: the start itself.
+    same = lift_ik(head, {**start, "lifted": target}, steps=0)
+    assert torch.equal(same["pose"], start["pose"]) and torch.equal(same["orient"], start["orient"])
+
+
+def test_the_regressor_refines_onto_its_lifted_landmarks_only_when_asked():
+    import dataclasses
+
+    from humanfield.body import load_body_model
+    from humanfield.models.imphmr import Regressor, mirror_landmarks, predict_params
+
+    torch.manual_seed(0)
+    small = ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=128)
+    net = ImpHMR(dataclasses.replace(small, keypoint_vector=True, keypoint_width=64)).eval()
+    x = torch.rand(2, 34, 64, 64)
+    p = predict_params(net, x)
+    assert p["lifted"].shape == (2, 33, 3)
+    # Mirror-averaged landmarks are mirror-equivariant: the mirrored crop gives the mirror image.
+    a, b = predict_params(net, x, flip=True), predict_params(net, mirror_inputs(x), flip=True)
+    assert torch.allclose(b["lifted"], mirror_landmarks(a["lifted"]), atol=1e-5)
+    model = load_body_model()
+    assert Regressor(model, net, ik_steps=0).refine(p) is p
+    with pytest.raises(ValueError, match="ik_steps"):
+        Regressor(model, net, ik_steps=-1)
+    reg = Regressor(model, net, ik_steps=5)
+    q = reg.refine(p)
+    assert torch.equal(q["shape"], p["shape"]) and float((q["pose"] - p["pose"]).abs().max()) > 1e-3
+    with torch.no_grad():
+        d0 = (reg._head.landmarks(p)[0] - p["lifted"]).norm(dim=-1).mean()
+        d1 = (reg._head.landmarks(q)[0] - p["lifted"]).norm(dim=-1).mean()
+    assert float(d1) < float(d0)
+    # A network without the lifting path has nothing to solve onto.
+    assert Regressor(model, ImpHMR(small).eval(), ik_steps=5).ik_steps == 0

@@ -524,7 +524,7 @@ def cmd_regress(args: argparse.Namespace) -> None:
     from humanfield.fit.photo import photo_camera
     from humanfield.fit.reconstruct import _resize_rgb, render_camera
     from humanfield.io import body_mesh, save_image, save_json, save_mesh
-    from humanfield.models.imphmr import Regressor, default_checkpoint
+    from humanfield.models.imphmr import IK_STEPS, QUICK_IK_STEPS, Regressor, default_checkpoint
     from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photos
 
     if args.fov is not None and not 1.0 <= args.fov <= 170.0:
@@ -540,7 +540,9 @@ def cmd_regress(args: argparse.Namespace) -> None:
         raise UserError("two photos share a file name; their output folders would collide")
     t0 = time.perf_counter()
     model = load_body_model()
-    reg = Regressor.load(model, ckpt)
+    if args.ik_steps is not None and args.ik_steps < 0:
+        raise UserError(f"--ik-steps {args.ik_steps} must be 0 or more")
+    reg = Regressor.load(model, ckpt, ik_steps=args.ik_steps if args.ik_steps is not None else QUICK_IK_STEPS if args.quick else IK_STEPS)
     t_load = time.perf_counter() - t0
     # --quick: one detector pass per photo (no mirrored second pass, the first person found).
     photos = [load_photo(path) for path in args.photos]
@@ -584,13 +586,15 @@ def cmd_regress(args: argparse.Namespace) -> None:
             report = {
                 "checkpoint": {"path": str(ckpt), "step": reg.meta.get("step")},
                 "seconds": {"load_model": round(t_load, 3), "detect": round(t_detect[i], 3), "regress_batch": round(t_regress, 3)},
-                "network_ms_batch": round(timing["network_ms"], 2), "photos_in_batch": len(photos),
+                "network_ms_batch": round(timing["network_ms"], 2), "ik_ms_batch": round(timing["ik_ms"], 2), "ik_steps": reg.ik_steps,
+                "photos_in_batch": len(photos),
                 "mask_iou_vs_detector": None if iou is None else round(iou, 4),
                 "person": obs[i].report(),
             }  # fmt: skip
             save_json(json.loads(json.dumps(report, default=float)), d / "report.json")
     total = time.perf_counter() - t0
-    print(f"wrote {args.out}/: {len(photos)} photo{'s' if len(photos) > 1 else ''}, network {timing['network_ms']:.1f} ms for the batch, {total:.1f} s in all")
+    print(f"wrote {args.out}/: {len(photos)} photo{'s' if len(photos) > 1 else ''}, network {timing['network_ms']:.1f} ms and inverse kinematics "
+          f"{timing['ik_ms']:.0f} ms for the batch, {total:.1f} s in all")
 
 
 def _resize_mask(hit, shape):
@@ -685,7 +689,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     with Progress(*cols, redirect_stdout=False) as bar:
         data_task = bar.add_task("training data", total=run.data.shards, terms="")
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
-        train_task = bar.add_task("training", total=stop, terms="")
+        train_task = bar.add_task("training", total=stop, terms="") if stop else None  # none: a run of the lifting path alone
 
         def on_data(stage: str, fraction: float) -> None:
             bar.update(data_task, completed=round(fraction * run.data.shards))
@@ -728,7 +732,7 @@ def _train_imphmr(args: argparse.Namespace) -> None:
     with Progress(*cols, redirect_stdout=False) as bar:
         data_task = bar.add_task("training data", total=1.0, terms="")
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
-        train_task = bar.add_task("training", total=stop, terms="")
+        train_task = bar.add_task("training", total=stop, terms="") if stop else None  # none: a run of the lifting path alone
 
         lift_task = None
 
@@ -741,7 +745,8 @@ def _train_imphmr(args: argparse.Namespace) -> None:
                 bar.update(lift_task, completed=rec["lift_step"], terms=f"lift {rec['lift']:.4f}{val}")
                 return
             terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen", "lift"))
-            bar.update(train_task, completed=rec["step"], terms=terms)
+            if train_task is not None:
+                bar.update(train_task, completed=rec["step"], terms=terms)
 
         path = train(
             load_body_model(), run, args.out, data_dir, iterations=args.iterations, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
@@ -852,6 +857,7 @@ def _eval_imphmr(args: argparse.Namespace) -> None:
               f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
               f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else "")
               + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else "")
+              + (f"; the body after inverse kinematics onto them (what `regress` gives) {r['ik_pa_mpjpe_mm']:.1f} mm, about the hips {r['ik_mpjpe_hips_mm']:.1f} mm" if "ik_pa_mpjpe_mm" in r else "")
               + (f"; the body with the feature map hidden {r['view_hidden_pa_mpjpe_mm']:.1f} mm" if "view_hidden_pa_mpjpe_mm" in r else ""))  # fmt: skip
     if args.report:
         save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
@@ -924,7 +930,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="directory for params.json, body.ply, overlay.png, report.json (one folder per photo when several)")
     p.add_argument("--checkpoint", help="an ImpHMR model.safetensors (default: the shipped one)")
     p.add_argument("--quick", action="store_true",
-                   help="one detector pass per photo (no mirrored second pass; the most prominent person only): about 4x faster detection, noisier landmarks")
+                   help="one detector pass per photo (no mirrored second pass; the most prominent person only) and 10 steps of inverse kinematics: about 4x faster detection, noisier landmarks")
+    p.add_argument("--ik-steps", type=int,
+                   help="steps of inverse kinematics onto the network's lifted 3D landmarks (default 40, 10 with --quick; 0: the network's body as it is)")
     p.add_argument("--fov", type=float, help="camera field of view across the longer side (degrees); default EXIF or 55")
     p.add_argument("--focal", type=float, help="focal length in pixels")
     p.set_defaults(func=cmd_regress)

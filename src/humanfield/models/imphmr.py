@@ -23,9 +23,13 @@ The network (ImpHMR, Cho et al. 2023; see docs/imphmr.md for every change from t
   to a 128 x 128 silhouette logit.
 * **Baseline-PTN** (``field="ptn"``): a 4 x 4 x 4 feature volume from z_fg, turned by phi and
   max-projected along the view, instead of the field.
-* **Lifting path** (``keypoint_vector``, ``lifted_to_ief``; off in the shipped checkpoint): the
-  landmarks' soft-argmax positions through a :class:`KeypointLifter` into z_fg and, as 3D
-  landmarks turned into each view, into the regressor (docs/imphmr.md, "A fourth try").
+* **Lifting path** (``keypoint_vector``; on in the shipped checkpoint, ``lifted_to_ief`` off): the
+  landmarks' soft-argmax positions through a :class:`KeypointLifter` to root-centred 3D
+  landmarks (and features into z_fg; with ``lifted_to_ief``, the 3D landmarks turned into each
+  view also feed the regressor; docs/imphmr.md, "A fourth try").
+* **Inverse kinematics** (:func:`lift_ik`, in :class:`Regressor`): the IEF body's rotations
+  solved onto the lifted landmarks (HybrIK's idea), since the lifter generalises to new people
+  far better than the IEF head does (docs/imphmr.md, "A fifth try").
 
 Unseen views: for phi != 0 the prediction should be the body turned by -phi about the camera's
 y axis (:func:`turn_orientation`): pose, shape and the turned orientation agree with phi = 0.
@@ -116,16 +120,70 @@ def mirror_inputs(x: torch.Tensor) -> torch.Tensor:
     return x[:, order].flip(-1)
 
 
+def mirror_landmarks(lm: torch.Tensor) -> torch.Tensor:
+    """(B, 33, 3) landmarks in camera axes -> those of the mirror image (x -> -x, sides swapped)."""
+    return lm[:, MIRROR_LANDMARKS] * lm.new_tensor([-1.0, 1.0, 1.0])
+
+
 def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False) -> dict[str, torch.Tensor]:
     """The seen view's parameters (:func:`split_params`) for inputs ``x`` (B, 34, S, S), no
-    gradient. ``flip``: averaged with the un-mirrored prediction for the mirrored crop."""
+    gradient; with the lifting path also "lifted", its (B, 33, 3) root-centred landmarks in
+    metres, camera axes. ``flip``: averaged with the un-mirrored prediction for the mirrored crop."""
     with torch.no_grad():
         if not flip:
-            return split_params(net(x)["params"][0])
-        both = split_params(net(torch.cat([x, mirror_inputs(x)]))["params"][0])
+            out = net(x)
+            p = split_params(out["params"][0])
+            if out.get("lifted") is not None:
+                p["lifted"] = out["lifted"]
+            return p
+        out = net(torch.cat([x, mirror_inputs(x)]))
+        both = split_params(out["params"][0])
         B = x.shape[0]
         a = {k: v[:B] for k, v in both.items()}
-        return average_predictions(a, mirror_prediction({k: v[B:] for k, v in both.items()}))
+        p = average_predictions(a, mirror_prediction({k: v[B:] for k, v in both.items()}))
+        if out.get("lifted") is not None:
+            p["lifted"] = 0.5 * (out["lifted"][:B] + mirror_landmarks(out["lifted"][B:]))
+        return p
+
+
+# Adam steps of lift_ik in Regressor. On the 19 benchmark renders of held-out subjects
+# (docs/imphmr.md) PA-MPJPE went 82 -> 51 / 50 / 45 / 44 mm at 10 / 20 / 40 / 80 steps (0.12 s
+# a 10 steps at batch 1): 40 is where more steps stop paying.
+IK_STEPS = 40
+QUICK_IK_STEPS = 10  # regress --quick: 51 mm on those renders, a quarter of the time
+
+
+def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, lr: float = 0.05, lr_final: float = 1.0) -> dict[str, torch.Tensor]:
+    """Inverse kinematics onto the lifting path's landmarks (the idea of HybrIK: the network's
+    3D joints, made a body by solving for rotations). The root and the 25 regressed joints of
+    ``p`` (:func:`predict_params` with "lifted") are turned by per-joint rotation vectors found
+    by ``steps`` Adam steps (``lr`` radians) on the mean squared distance between the body's
+    root-centred landmarks (``head``: :class:`~humanfield.models.imphmr_train.BodyHead`,
+    camera axes) and ``p["lifted"]``. Each body is solved on its own (the loss is a sum over the
+    batch); shape and camera are kept. No image evidence enters: the photo is seen only through
+    the network. Returns a new dict, detached (the solve is not differentiated through)."""
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+
+    target = p["lifted"].detach()
+    B, J = target.shape[0], p["pose"].shape[1]
+    with torch.enable_grad():
+        d_root = torch.zeros(B, 3, requires_grad=True)
+        d_pose = torch.zeros(B, J, 3, requires_grad=True)
+        opt = torch.optim.Adam([d_root, d_pose], lr=lr)
+
+        def turned() -> dict[str, torch.Tensor]:
+            return {**p, "orient": rotvec_to_rotmat(d_root) @ p["orient"], "pose": p["pose"] @ rotvec_to_rotmat(d_pose)}
+
+        for step in range(steps):
+            for group in opt.param_groups:  # exponential decay to lr * lr_final
+                group["lr"] = lr * lr_final ** (step / max(steps - 1, 1))
+            lm, _ = head.landmarks(turned())
+            loss = ((lm - target) ** 2).sum(-1).mean(1).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        return {k: v.detach() for k, v in turned().items()}
 
 
 def average_predictions(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -533,25 +591,41 @@ class Regressor:
     implies for the camera's focal length (Z = 2 f / (s * crop side)) under the pixel the
     camera's (tx, ty) point at."""
 
-    def __init__(self, model, net: ImpHMR, meta: dict | None = None, flip: bool = False) -> None:
+    def __init__(self, model, net: ImpHMR, meta: dict | None = None, flip: bool = False, ik_steps: int = IK_STEPS) -> None:
         from humanfield.body.regressor import default_landmarks
 
+        if ik_steps < 0:
+            raise ValueError(f"ik_steps {ik_steps} must be >= 0")
         self.model, self.net, self.meta, self.flip = model, net.eval(), meta or {}, flip
         self.landmarks = default_landmarks(model)
         self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
+        # Inverse kinematics onto the lifted landmarks needs the lifting path.
+        self.ik_steps = ik_steps if net.cfg.keypoint_vector else 0
+        self._head = None
 
     @classmethod
-    def load(cls, model, path=None, flip: bool = False) -> "Regressor":
+    def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS) -> "Regressor":
         """``flip``: also run the mirror image of each crop and average the two predictions
-        (twice the network time)."""
+        (twice the network time). ``ik_steps``: :func:`lift_ik` steps after the network (0:
+        the network's body as it is; ignored for networks without the lifting path)."""
         from humanfield.models.imphmr_train import load_network
 
         net, meta = load_network(path or default_checkpoint())
-        return cls(model, net, meta, flip)
+        return cls(model, net, meta, flip, ik_steps)
 
     def network(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """The seen view's parameters (:func:`split_params`) of inputs ``x`` (no gradient)."""
         return predict_params(self.net, x, self.flip)
+
+    def refine(self, p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """:func:`lift_ik` with this regressor's ``ik_steps`` (``p`` itself when 0)."""
+        if not self.ik_steps or "lifted" not in p:
+            return p
+        if self._head is None:
+            from humanfield.models.imphmr_train import BodyHead
+
+            self._head = BodyHead(self.model)
+        return lift_ik(self._head, p, self.ik_steps)
 
     def inputs(self, observations) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 34, S, S) network inputs and (B, 3) crop boxes of Observation2D's (BlazePose-33)."""
@@ -571,7 +645,7 @@ class Regressor:
 
     def predict(self, observations, cameras) -> tuple[list, dict]:
         """Bodies (BodyParams, one per observation, in the world of its camera) and timings
-        ({"network_ms", "place_ms"}). ``cameras``: one :class:`Camera` per observation."""
+        ({"crop_ms", "network_ms", "ik_ms", "place_ms"}). ``cameras``: one :class:`Camera` per observation."""
         import time
 
         from humanfield.body.params import BodyParams
@@ -581,6 +655,8 @@ class Regressor:
         x, boxes = self.inputs(observations)
         t1 = time.perf_counter()
         p = self.network(x)
+        t_net = time.perf_counter()
+        p = self.refine(p)
         t2 = time.perf_counter()
         # One batched body forward for every photo's landmarks (the hips place each body).
         B = len(cameras)
@@ -604,4 +680,4 @@ class Regressor:
             world = R.T @ (P - t)
             bodies.append(BodyParams(orient[i : i + 1], pose[i : i + 1], (world - hips)[None], shape[i : i + 1]))
         t3 = time.perf_counter()
-        return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t2 - t1), "place_ms": 1000 * (t3 - t2)}
+        return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t_net - t1), "ik_ms": 1000 * (t2 - t_net), "place_ms": 1000 * (t3 - t2)}

@@ -31,10 +31,12 @@ import torch
 from humanfield.models.imphmr import (
     POSE_JOINTS,
     ImpHMR,
+    IK_STEPS,
     ImpHMRConfig,
     crop_box,
     crop_heatmaps,
     crop_inputs,
+    lift_ik,
     mirror_rotations,
     predict_params,
     MIRROR_JOINTS,
@@ -433,7 +435,7 @@ def pretrain_lifter(net: ImpHMR, data: dict[str, torch.Tensor], val: dict[str, t
         loss.backward()
         opt.step()
         if on_log and ((step + 1) % 500 == 0 or step + 1 == cfg.lift_pretrain):
-            on_log({"lift_step": step + 1, "lift": float(loss), **({"lift_val": val_loss()} if step + 1 == cfg.lift_pretrain else {})})
+            on_log({"lift_step": step + 1, "lift": float(loss.detach()), **({"lift_val": val_loss()} if step + 1 == cfg.lift_pretrain else {})})
     return {"before": before, "after": val_loss()}
 
 
@@ -455,12 +457,15 @@ def evaluate_loss(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], cf
 
 
 def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor], batch: int = 64, esv_subjects: int = 0, esv_views: int = 360,
-                       flip: bool = False) -> dict[str, float]:  # fmt: skip
+                       flip: bool = False, ik_steps: int = IK_STEPS) -> dict[str, float]:  # fmt: skip
     """The seen view's accuracy on ``data`` (validation shards: held-out subjects): 3D landmark
     errors in mm (PA-MPJPE over the 33 landmarks, and about the hips' midpoint), the root's
     angle error in degrees, the phenotypes' mean absolute error, the 2D error in crop units;
     with ``esv_subjects``, ESV over the phenotypes from ``esv_views`` rendered directions.
-    ``flip``: the mirror-averaged prediction (:func:`~humanfield.models.imphmr.predict_params`)."""
+    ``flip``: the mirror-averaged prediction (:func:`~humanfield.models.imphmr.predict_params`).
+    With the lifting path also its own landmarks' PA-MPJPE ("lifted_pa_mpjpe_mm") and the body
+    after ``ik_steps`` of :func:`~humanfield.models.imphmr.lift_ik` ("ik_*", what
+    :class:`~humanfield.models.imphmr.Regressor` returns)."""
     from humanfield.metrics import esv, pa_mpjpe
 
     net.eval()
@@ -475,9 +480,12 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
             lm, uv = head.landmarks(p)
             for i in range(lm.shape[0]):
                 rows["pa_mpjpe_mm"].append(1000 * float(pa_mpjpe(lm[i].double(), b["kp3d"][i].double())))
-            if net.encoder.kp is not None:  # the lifting path's own 3D landmarks (not a body)
-                lifted = net.encoder(x)[2]
-                rows.setdefault("lifted_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lifted[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
+            if "lifted" in p:  # the lifting path's own 3D landmarks (not a body), and the body solved onto them
+                rows.setdefault("lifted_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(p["lifted"][i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
+                if ik_steps:
+                    lm_k, _ = head.landmarks(lift_ik(head, p, ik_steps))
+                    rows.setdefault("ik_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lm_k[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
+                    rows.setdefault("ik_mpjpe_hips_mm", []).extend((1000 * (lm_k - b["kp3d"]).norm(dim=-1).mean(1)).tolist())
             if net.cfg.lifted_to_ief:  # the body from the lifted landmarks alone (the feature map hidden)
                 lm_h, _ = head.landmarks(split_params(net(x, keep=torch.zeros(x.shape[0]))["params"][0]))
                 rows.setdefault("view_hidden_pa_mpjpe_mm", []).extend(1000 * float(pa_mpjpe(lm_h[i].double(), b["kp3d"][i].double())) for i in range(lm.shape[0]))
@@ -553,9 +561,11 @@ def train(
     if last.is_file():
         step = load_state(last, net, opt)
     stop = min(iterations or cfg.iterations, cfg.iterations)
+    t_lift = time.perf_counter()
     if step == 0 and cfg.lift_pretrain and net.encoder.kp is not None:
         # The same seed on every process: the pretrained path is the same everywhere.
         pretrain_lifter(net, data, val, cfg, on_log=on_log if rank == 0 else None)
+    lift_seconds = time.perf_counter() - t_lift
     t0 = time.perf_counter()
     log = (out / "log.jsonl").open("a") if rank == 0 else None
     acc, acc_n = {k: 0.0 for k in TERMS}, 0
@@ -601,4 +611,9 @@ def train(
     finally:
         if log:
             log.close()
+    if rank == 0 and stop == 0:  # a run of the lifting path alone (iterations 0): the network is its start plus that path
+        meta = {"step": 0, "run": json.dumps(run.to_dict()), "train_seconds": 0.0, "data_seconds": round(data_seconds, 1),
+                "lift_seconds": round(lift_seconds, 1), "train_subjects": "pose set 'train' split", "val_subjects": "pose set 'val' split",
+                "threads": torch.get_num_threads(), "world": world, "host_cpus": os.cpu_count()}  # fmt: skip
+        save_network(out / "model.safetensors", net, meta)
     return out / "model.safetensors"
