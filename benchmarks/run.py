@@ -163,10 +163,7 @@ def case_imphmr_speed(photos: int = 50) -> dict:
         # Detection as regress does it: every core, one detector per thread.
         from humanfield.observe.photo import observe_photos
 
-        from humanfield.models.imphmr import QUICK_IK_STEPS
-
-        quick_reg = Regressor(model, reg.net, reg.meta, ik_steps=QUICK_IK_STEPS)  # regress --quick
-        for mode, flip, people, r in (("full", True, 4, reg), ("quick", False, 1, quick_reg)):
+        for mode, flip, people in (("full", True, 4), ("quick", False, 1)):
             t = time.perf_counter()
             found = observe_photos([Photo(sp.rgb) for sp in sps], lambda: MediapipeDetector(flip=flip), max_people=people)
             obs = [o for o in found if not isinstance(o, NoPersonError)]
@@ -174,7 +171,7 @@ def case_imphmr_speed(photos: int = 50) -> dict:
             t_det = time.perf_counter() - t
             cams = [photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)[0] for sp in kept]
             t = time.perf_counter()
-            bodies, timing = r.predict(obs, cams)
+            bodies, timing = reg.predict(obs, cams)
             t_reg = time.perf_counter() - t
             errs = []
             with torch.no_grad():
@@ -182,7 +179,7 @@ def case_imphmr_speed(photos: int = 50) -> dict:
                     rj = cam.world_to_camera(model(body).keypoints["coco17"].float())[0].double()
                     errs.append(1000 * float(pa_mpjpe(rj, sp.camera.world_to_camera(sp.coco17[None].float())[0].double())))
             res[mode] = {"photos": photos, "photos_without_a_person": photos - len(kept), "detect_s": t_det, "regress_s": t_reg,
-                         "network_ms_batch": timing["network_ms"], "ik_steps": r.ik_steps, "ik_ms_batch": timing["ik_ms"], "photos_per_second_end_to_end": photos / (t_det + t_reg),
+                         "network_ms_batch": timing["network_ms"], "ik_steps": reg.ik_steps, "ik_ms_batch": timing["ik_ms"], "photos_per_second_end_to_end": photos / (t_det + t_reg),
                          "photos_per_second_without_detector": photos / t_reg, "regressor_pa_mpjpe_mm_mean": float(np.mean(errs))}  # fmt: skip
         # The CLI on the same photos as files, in-process (model loaded once): detection,
         # regression and every output written (params.json, body.ply, the overlay render).

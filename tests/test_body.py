@@ -273,3 +273,34 @@ def test_forward_in_steps_equals_annys_own_forward_and_reuses_a_fixed_shape(body
     orient2 = params.global_orient.clone().requires_grad_(True)
     (g_orient2,) = torch.autograd.grad(body_model(BodyParams(orient2, params.body_pose, params.transl, params.shape, body_model.name)).vertices.square().sum(), orient2)
     assert torch.allclose(g_orient, g_orient2, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("joints", ["imphmr", "left arm"])
+def test_reduced_landmarks_equal_the_body_models_landmarks(body_model, joints):
+    # The reduced kinematics (only the driven joints' chain, the rest folded into constants)
+    # against the body model's own landmarks, values and gradients, for random shapes and poses.
+    from humanfield.body.reduced import ReducedLandmarks
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.models.imphmr import POSE_JOINTS
+
+    names = list(POSE_JOINTS) if joints == "imphmr" else ["upperarm01.L", "lowerarm01.L", "wrist.L"]
+    g = torch.Generator().manual_seed(3)
+    B, J = 3, len(names)
+    shape = torch.rand(B, 6, generator=g)
+    root_v = (0.8 * torch.randn(B, 3, generator=g)).requires_grad_()
+    local_v = (0.4 * torch.randn(B, J, 3, generator=g)).requires_grad_()
+    reg = default_landmarks(body_model)
+    red = ReducedLandmarks(body_model, shape, reg, names)
+    got = red(rotvec_to_rotmat(root_v), rotvec_to_rotmat(local_v))
+    idx = torch.tensor([body_model.joint_names.index(n) for n in names])
+    pose = torch.zeros(B, body_model.num_joints, 3).index_copy(1, idx, local_v)
+    want = body_model.landmarks(BodyParams(root_v, pose, torch.zeros(B, 3), shape), regressor=reg).float()
+    assert got.shape == want.shape == (B, len(reg.names), 3)
+    assert float((got - want).abs().max()) < 1e-5
+    w = torch.randn(got.shape, generator=g)
+    g1 = torch.autograd.grad((got * w).sum(), [root_v, local_v])
+    g2 = torch.autograd.grad((want * w).sum(), [root_v, local_v])
+    for a, b in zip(g1, g2):
+        assert float((a - b).abs().max()) < 1e-4 * float(b.abs().max()) + 1e-5
+    with pytest.raises(ValueError, match="twice"):
+        ReducedLandmarks(body_model, shape, reg, names + names[:1])

@@ -524,7 +524,7 @@ def cmd_regress(args: argparse.Namespace) -> None:
     from humanfield.fit.photo import photo_camera
     from humanfield.fit.reconstruct import _resize_rgb, render_camera
     from humanfield.io import body_mesh, save_image, save_json, save_mesh
-    from humanfield.models.imphmr import IK_STEPS, QUICK_IK_STEPS, Regressor, default_checkpoint
+    from humanfield.models.imphmr import IK_STEPS, Regressor, default_checkpoint
     from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photos
 
     if args.fov is not None and not 1.0 <= args.fov <= 170.0:
@@ -542,7 +542,7 @@ def cmd_regress(args: argparse.Namespace) -> None:
     model = load_body_model()
     if args.ik_steps is not None and args.ik_steps < 0:
         raise UserError(f"--ik-steps {args.ik_steps} must be 0 or more")
-    reg = Regressor.load(model, ckpt, ik_steps=args.ik_steps if args.ik_steps is not None else QUICK_IK_STEPS if args.quick else IK_STEPS)
+    reg = Regressor.load(model, ckpt, ik_steps=IK_STEPS if args.ik_steps is None else args.ik_steps)
     t_load = time.perf_counter() - t0
     # --quick: one detector pass per photo (no mirrored second pass, the first person found).
     photos = [load_photo(path) for path in args.photos]
@@ -930,9 +930,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="directory for params.json, body.ply, overlay.png, report.json (one folder per photo when several)")
     p.add_argument("--checkpoint", help="an ImpHMR model.safetensors (default: the shipped one)")
     p.add_argument("--quick", action="store_true",
-                   help="one detector pass per photo (no mirrored second pass; the most prominent person only) and 10 steps of inverse kinematics: about 4x faster detection, noisier landmarks")
+                   help="one detector pass per photo (no mirrored second pass; the most prominent person only): about 4x faster detection, noisier landmarks")
     p.add_argument("--ik-steps", type=int,
-                   help="steps of inverse kinematics onto the network's lifted 3D landmarks (default 40, 10 with --quick; 0: the network's body as it is)")
+                   help="steps of inverse kinematics onto the network's lifted 3D landmarks (default 40; 0: the network's body as it is)")
     p.add_argument("--fov", type=float, help="camera field of view across the longer side (degrees); default EXIF or 55")
     p.add_argument("--focal", type=float, help="focal length in pixels")
     p.set_defaults(func=cmd_regress)

@@ -46,6 +46,7 @@ from torch import nn
 from humanfield.models.pose_prior import PRIOR_JOINTS, sixd_to_rotmat
 
 KEYPOINTS = 33
+HIPS = (23, 24)  # BlazePose left_hip, right_hip: 3D landmarks are centred on their midpoint
 # The pose prior's 23 joints and the two pelvis bones the mocap also drives (without them the
 # true parameters miss the true landmarks by up to 8 cm; the toes left at rest cost < 1 cm).
 POSE_JOINTS = PRIOR_JOINTS + ("pelvis.L", "pelvis.R")
@@ -147,25 +148,31 @@ def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False) -> dict[s
 
 
 # Adam steps of lift_ik in Regressor. On the 19 benchmark renders of held-out subjects
-# (docs/imphmr.md) PA-MPJPE went 82 -> 51 / 50 / 45 / 44 mm at 10 / 20 / 40 / 80 steps (0.12 s
-# a 10 steps at batch 1): 40 is where more steps stop paying.
+# (docs/imphmr.md) PA-MPJPE went 82 -> 51 / 50 / 45 / 44 mm at 10 / 20 / 40 / 80 steps: 40 is
+# where more steps stop paying (0.2-0.3 s for 40 steps at batch 1 to 50).
 IK_STEPS = 40
-QUICK_IK_STEPS = 10  # regress --quick: 51 mm on those renders, a quarter of the time
 
 
 def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, lr: float = 0.05, lr_final: float = 1.0) -> dict[str, torch.Tensor]:
     """Inverse kinematics onto the lifting path's landmarks (the idea of HybrIK: the network's
     3D joints, made a body by solving for rotations). The root and the 25 regressed joints of
     ``p`` (:func:`predict_params` with "lifted") are turned by per-joint rotation vectors found
-    by ``steps`` Adam steps (``lr`` radians) on the mean squared distance between the body's
-    root-centred landmarks (``head``: :class:`~humanfield.models.imphmr_train.BodyHead`,
-    camera axes) and ``p["lifted"]``. Each body is solved on its own (the loss is a sum over the
+    by ``steps`` Adam steps (``lr`` radians, decayed to ``lr * lr_final``) on the mean squared
+    distance between the body's root-centred landmarks (those of ``head``, a
+    :class:`~humanfield.models.imphmr_train.BodyHead`, in camera axes, computed through
+    :class:`~humanfield.body.reduced.ReducedLandmarks`) and ``p["lifted"]``. Each body is solved on its own (the loss is a sum over the
     batch); shape and camera are kept. No image evidence enters: the photo is seen only through
     the network. Returns a new dict, detached (the solve is not differentiated through)."""
+    from humanfield.body.reduced import ReducedLandmarks
     from humanfield.geometry.rotations import rotvec_to_rotmat
 
     target = p["lifted"].detach()
     B, J = target.shape[0], p["pose"].shape[1]
+    if steps == 0:
+        return dict(p)
+    # The same landmarks as head.landmarks (tested), through the 26 joints that move only.
+    reduced = ReducedLandmarks(head.model, p["shape"], head.regressor, POSE_JOINTS)
+    hips = list(HIPS)
     with torch.enable_grad():
         d_root = torch.zeros(B, 3, requires_grad=True)
         d_pose = torch.zeros(B, J, 3, requires_grad=True)
@@ -177,7 +184,9 @@ def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, lr: float =
         for step in range(steps):
             for group in opt.param_groups:  # exponential decay to lr * lr_final
                 group["lr"] = lr * lr_final ** (step / max(steps - 1, 1))
-            lm, _ = head.landmarks(turned())
+            q = turned()
+            lm = reduced(q["orient"], q["pose"])
+            lm = lm - lm[:, hips].mean(1, keepdim=True)
             loss = ((lm - target) ** 2).sum(-1).mean(1).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()

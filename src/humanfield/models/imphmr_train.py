@@ -29,6 +29,7 @@ from typing import Callable
 import torch
 
 from humanfield.models.imphmr import (
+    HIPS,
     POSE_JOINTS,
     ImpHMR,
     IK_STEPS,
@@ -47,7 +48,6 @@ from humanfield.models.imphmr import (
     yaw_matrix,
 )
 
-HIPS = (23, 24)  # BlazePose left_hip, right_hip
 SHAPE_STD = 0.2  # phenotypes' spread over the population (0..1 scale), for the shape loss
 TERMS = ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen", "lift")
 
