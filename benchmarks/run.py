@@ -146,6 +146,29 @@ def case_imphmr_speed(photos: int = 50) -> dict:
                 net(x)
                 ts.append(time.perf_counter() - t)
         res[f"{field}_rays{rays}_fps"] = 1.0 / float(np.median(ts))
+    if default_checkpoint().is_file():
+        # The shipped network (its lifting path included) and the regressor's inverse kinematics
+        # onto the lifted landmarks, at batch 1 (median of 20 after 3).
+        from humanfield.body import load_body_model
+        from humanfield.models.imphmr import IK_STEPS, lift_ik, predict_params
+        from humanfield.models.imphmr_train import BodyHead, load_network
+
+        net, _ = load_network(default_checkpoint())
+        head = BodyHead(load_body_model())
+        xs = torch.rand(1, 34, net.cfg.input_size, net.cfg.input_size)
+        tn, ti = [], []
+        for k in range(23):
+            t = time.perf_counter()
+            p = predict_params(net, xs)
+            t1 = time.perf_counter()
+            if "lifted" in p:
+                lift_ik(head, p, IK_STEPS)
+            if k >= 3:
+                tn.append(t1 - t)
+                ti.append(time.perf_counter() - t1)
+        res["shipped_network_fps"] = 1.0 / float(np.median(tn))
+        res["shipped_ik_steps"], res["shipped_ik_ms_batch1"] = IK_STEPS, 1000 * float(np.median(ti))
+        res["shipped_regressor_fps_batch1"] = 1.0 / (float(np.median(tn)) + float(np.median(ti)))
     if default_checkpoint().is_file() and photos:
         from humanfield.body import load_body_model
         from humanfield.data.synthetic import make_photo
