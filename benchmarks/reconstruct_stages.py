@@ -22,6 +22,7 @@ def main() -> None:
     ap.add_argument("--photo", default=str(pathlib.Path(__file__).resolve().parents[1] / "examples" / "ryota.png"))
     ap.add_argument("--init", default="regress", choices=["fit", "regress"])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--checkpoint", help="with --init regress: an ImpHMR checkpoint (default: the shipped one)")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "reconstruct_stages.jsonl"))
     args = ap.parse_args()
 
@@ -32,7 +33,7 @@ def main() -> None:
 
     model = load_body_model("anny")
     photo = load_photo(args.photo)
-    cfg = ReconstructConfig(init=args.init)
+    cfg = ReconstructConfig(init=args.init, regressor=args.checkpoint)
     reconstruct(photo, model, config=cfg)  # warm-up: detector, regressor and kernels loaded
     rows = [reconstruct(photo, model, config=cfg).report["seconds"] for _ in range(args.runs)]
     src = pathlib.Path(humanfield.__file__).resolve().parents[2]
@@ -41,7 +42,7 @@ def main() -> None:
     except OSError:
         commit = None
     row = {
-        "date": time.strftime("%Y-%m-%d %H:%M"), "photo": pathlib.Path(args.photo).name, "init": args.init, "runs": args.runs,
+        "date": time.strftime("%Y-%m-%d %H:%M"), "photo": pathlib.Path(args.photo).name, "init": args.init, "checkpoint": args.checkpoint, "runs": args.runs,
         "source": str(src), "commit": commit, "median_seconds": {k: round(statistics.median(r.get(k, 0.0) for r in rows), 3) for k in rows[0]},
         "totals": [r["total"] for r in rows],
     }  # fmt: skip
