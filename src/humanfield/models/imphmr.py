@@ -595,7 +595,9 @@ class Regressor:
     """A trained network as a function from detector outputs to bodies in a photo's camera.
 
     ``predict(observations, cameras)`` crops each person as in training, runs the network once
-    for the batch, and places each body in its camera's world frame: the root orientation from
+    for the batch, solves each body onto the network's lifted landmarks (:func:`lift_ik`,
+    ``ik_steps``; networks with the lifting path only), and places each body in its camera's
+    world frame: the root orientation from
     camera axes to the world, and the hips' midpoint at the depth the weak-perspective scale
     implies for the camera's focal length (Z = 2 f / (s * crop side)) under the pixel the
     camera's (tx, ty) point at."""
