@@ -304,3 +304,18 @@ def test_reduced_landmarks_equal_the_body_models_landmarks(body_model, joints):
         assert float((a - b).abs().max()) < 1e-4 * float(b.abs().max()) + 1e-5
     with pytest.raises(ValueError, match="twice"):
         ReducedLandmarks(body_model, shape, reg, names + names[:1])
+    # The closed-form Jacobian against forward-mode differentiation of the landmarks, for
+    # turns exp(d) @ root and local @ exp(d).
+    from torch.func import jacfwd
+
+    R0, L0 = rotvec_to_rotmat(root_v.detach()), rotvec_to_rotmat(local_v.detach())
+    lm, jac = red.jacobian(R0, L0)
+
+    def f(d):
+        return red(rotvec_to_rotmat(d[:, :3]) @ R0, L0 @ rotvec_to_rotmat(d[:, 3:].reshape(B, J, 3)))
+
+    full = jacfwd(f)(torch.zeros(B, 3 * (J + 1)))  # (B, K, 3, B, n): bodies are independent
+    ref = torch.stack([full[b, :, :, b] for b in range(B)])
+    assert jac.shape == ref.shape == (B, len(reg.names), 3, 3 * (J + 1))
+    assert torch.allclose(lm, red(R0, L0), atol=1e-6)
+    assert float((jac - ref).abs().max()) < 1e-5 and float(ref.abs().max()) > 0.1

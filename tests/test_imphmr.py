@@ -430,8 +430,9 @@ def _skeleton_problem(body_model, B=3, seed=0):
 
 
 def test_lift_ik_solves_each_body_onto_a_reachable_skeleton(body_model):
-    # The target is a true body's own landmarks (the body model is the reference): from a start
-    # 0.25 rad off at every joint, the solve must reach them, each body on its own.
+    # The target is a true body's own landmarks (the body model's, through BodyHead, is the
+    # reference): from a start 0.25 rad off at every joint, the solve must reach them, each body
+    # on its own.
     from humanfield.models.imphmr import lift_ik
     from humanfield.models.imphmr_train import BodyHead
 
@@ -440,16 +441,16 @@ def test_lift_ik_solves_each_body_onto_a_reachable_skeleton(body_model):
     with torch.no_grad():
         target, _ = head.landmarks(truth)
         before, _ = head.landmarks(start)
-    out = lift_ik(head, {**start, "lifted": target}, steps=150)
+    out = lift_ik(head, {**start, "lifted": target}, steps=30, damping=0.01)
     with torch.no_grad():
         after, _ = head.landmarks(out)
     err0, err1 = ((before - target).norm(dim=-1).mean(1)), ((after - target).norm(dim=-1).mean(1))
     assert float(err0.min()) > 0.03, err0  # the start is far off (> 3 cm a landmark)
-    assert float(err1.max()) < 0.012 and bool((err1 < 0.25 * err0).all()), (err0, err1)
+    assert float(err1.max()) < 0.002 and bool((err1 < 0.02 * err0).all()), (err0, err1)
     assert torch.equal(out["shape"], start["shape"]) and torch.equal(out["cam"], start["cam"])
     assert not out["pose"].requires_grad and torch.allclose(out["pose"] @ out["pose"].transpose(-1, -2), torch.eye(3).expand_as(out["pose"]), atol=1e-5)
-    # Body 1 solved alone gives what it got in the batch (the loss is a sum of independent terms).
-    one = lift_ik(head, {k: v[1:2] for k, v in {**start, "lifted": target}.items()}, steps=150)
+    # Body 1 solved alone gives what it got in the batch (each body's system is its own).
+    one = lift_ik(head, {k: v[1:2] for k, v in {**start, "lifted": target}.items()}, steps=30, damping=0.01)
     assert torch.allclose(one["pose"], out["pose"][1:2], atol=1e-4)
     # No steps: the start itself.
     same = lift_ik(head, {**start, "lifted": target}, steps=0)

@@ -162,6 +162,21 @@ def test_photos_detected_on_threads_equal_a_serial_run(detector):
         assert o.people == ref.people
 
 
+def test_the_mirrored_pass_on_a_second_thread_equals_the_serial_detector():
+    # The parallel mirrored pass (the default) against the same detector run serially: the
+    # same landmarks, confidences and masks, people and all.
+    from humanfield.observe.photo import MediapipeDetector, load_photo, observe_photo
+
+    par, ser = MediapipeDetector(), MediapipeDetector(parallel=False)
+    for photo in (load_photo(RYOTA), load_photo(DATA / "random.jpg")):
+        a, b = observe_photo(photo, par), observe_photo(photo, ser)
+        assert np.array_equal(a.keypoints, b.keypoints) and np.array_equal(a.confidence, b.confidence)
+        assert np.array_equal(a.mask, b.mask) and a.people == b.people
+    assert par._mirror is not None and ser._mirror is None
+    par.close()
+    assert par._mirror is None and par._pool is None
+
+
 def test_several_people_largest_or_by_box_and_nobody(tmp_path, detector):
     from humanfield.observe.photo import NoPersonError, Photo, load_photo, observe_photo
 

@@ -76,18 +76,17 @@ class ReducedLandmarks:
                 post = _homogeneous(torch.eye(3, dtype=dtype).expand(B, nb, 3, 3))
                 pre0 = post[:, 0]
             inv = torch.linalg.inv
-            # F_b (undriven b, also the identity for a driven b: its own pose is W_b itself).
-            F = torch.eye(4, dtype=dtype).repeat(B, nb, 1, 1)
+            # F_b = W0_a(b)^-1 W0_b for an undriven b, the identity for a driven b (its own pose
+            # is W_b itself); group[b, j] = 1 where b's transform is carried by driven joint j.
+            own = [b if b in pos else anchor(b) for b in range(nb)]
+            W0_inv = inv(W0)
+            undriven = torch.tensor([b not in pos for b in range(nb)])
+            F = torch.where(undriven[:, None, None], W0_inv[:, own] @ W0, torch.eye(4, dtype=dtype))
             group = torch.zeros(nb, len(driven), dtype=dtype)
-            for b in range(nb):
-                if b in pos:
-                    group[b, pos[b]] = 1.0
-                else:
-                    a = anchor(b)
-                    F[:, b] = inv(W0[:, a]) @ W0[:, b]
-                    group[b, pos[a]] = 1.0
-            pre = [pre0] + [inv(W0[:, anchor(j)]) @ W0[:, j] @ inv(post[:, j]) for j in driven[1:]]
-            self._pre = torch.stack(pre, 1)  # (B, Jd, 4, 4)
+            group[torch.arange(nb), torch.tensor([pos[b] for b in own])] = 1.0
+            jd = torch.tensor(driven[1:])
+            pre = W0_inv[:, [anchor(j) for j in driven[1:]]] @ W0[:, jd] @ inv(post[:, jd])
+            self._pre = torch.cat([pre0[:, None], pre], 1)  # (B, Jd, 4, 4)
             self._post = post[:, driven]
             # a_kb: landmark k's share of bone b's transform (homogeneous rest vertices, weighted).
             dense = model._humanfield_dense_weights.to(dtype)  # (N, nb)
@@ -108,12 +107,44 @@ class ReducedLandmarks:
             order += [pos[j] for j in level]
         self._unorder = torch.tensor([order.index(i) for i in range(len(driven))])
         self.joints = len(driven) - 1
+        # sub[i, d] = 1 where driven joint d is i or below it (what turning i carries along).
+        self._sub = torch.zeros(len(driven), len(driven), dtype=dtype)
+        for d in driven:
+            b = d
+            while True:
+                self._sub[pos[b], pos[d]] = 1.0
+                if b == 0:
+                    break
+                b = anchor(b)
+        self._post_inv = torch.linalg.inv(self._post)
 
-    def __call__(self, root: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
-        """root (B, 3, 3), local (B, J, 3, 3) rotation matrices -> (B, K, 3) landmarks (metres)."""
+    def _poses(self, root: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+        """(B, Jd, 4, 4) posed transforms W of the driven joints (root first, then ``joints``)."""
         K = self._pre[:, 1:] @ _homogeneous(local) @ self._post[:, 1:]  # (B, J, 4, 4)
         W = self._pre[:, :1] @ _homogeneous(root)[:, None] @ self._post[:, :1]  # (B, 1, 4, 4)
         for idx, par in self._levels:
             W = torch.cat([W, W[:, par] @ K[:, idx - 1]], 1)
-        W = W[:, self._unorder, :3]  # (B, Jd, 3, 4)
-        return torch.einsum("bjxy,bkjy->bkx", W, self._g)
+        return W[:, self._unorder]
+
+    def __call__(self, root: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+        """root (B, 3, 3), local (B, J, 3, 3) rotation matrices -> (B, K, 3) landmarks (metres)."""
+        return torch.einsum("bjxy,bkjy->bkx", self._poses(root, local)[:, :, :3], self._g)
+
+    def jacobian(self, root: torch.Tensor, local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Landmarks (B, K, 3) and their Jacobian (B, K, 3, 3 (J + 1)) with respect to rotation
+        vectors that turn the root as exp(d) @ root and each joint as local @ exp(d) (root
+        first, then ``joints``), at d = 0. Closed form: turning joint i rotates everything
+        it carries about the pivot o_i of the frame G_i = W_i Post_i^-1 (for the root, Pre_0) by
+        the axis R_Gi d, so each landmark moves by (R_Gi d) x (S_ki - s_ki o_i), where S_ki and s_ki
+        sum its shares (spatial and homogeneous) over the joints that i carries (tested against
+        forward-mode differentiation). No autograd."""
+        W = self._poses(root, local)
+        G = torch.cat([self._pre[:, :1], W[:, 1:] @ self._post_inv[:, 1:]], 1)  # (B, Jd, 4, 4)
+        c = torch.einsum("bjxy,bkjy->bkjx", W[:, :, :3], self._g)  # (B, K, Jd, 3): each joint's share
+        S = torch.einsum("bkdx,id->bkix", c, self._sub)
+        s = torch.einsum("bkd,id->bki", self._g[..., 3], self._sub)
+        v = S - s[..., None] * G[:, None, :, :3, 3]  # (B, K, Jd, 3)
+        axes = G[:, None, :, :3, :3].transpose(-1, -2).expand(-1, v.shape[1], -1, -1, -1)  # rows: the frame's axes R_G e_c
+        jac = torch.cross(axes, v[..., None, :].expand_as(axes), dim=-1)  # (B, K, Jd, 3 c, 3 x)
+        B, K, Jd = jac.shape[:3]
+        return c.sum(2), jac.permute(0, 1, 4, 2, 3).reshape(B, K, 3, 3 * Jd)

@@ -932,7 +932,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help="one detector pass per photo (no mirrored second pass; the most prominent person only): about 4x faster detection, noisier landmarks")
     p.add_argument("--ik-steps", type=int,
-                   help="steps of inverse kinematics onto the network's lifted 3D landmarks (default 40; 0: the network's body as it is)")
+                   help="Gauss-Newton iterations of inverse kinematics onto the network's lifted 3D landmarks (default 4; 0: the network's body as it is)")
     p.add_argument("--fov", type=float, help="camera field of view across the longer side (degrees); default EXIF or 55")
     p.add_argument("--focal", type=float, help="focal length in pixels")
     p.set_defaults(func=cmd_regress)

@@ -147,52 +147,48 @@ def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False) -> dict[s
         return p
 
 
-# Adam steps of lift_ik in Regressor. On the 19 benchmark renders of held-out subjects
-# (docs/imphmr.md) PA-MPJPE went 82 -> 51 / 50 / 45 / 44 mm at 10 / 20 / 40 / 80 steps: 40 is
-# where more steps stop paying (0.2-0.3 s for 40 steps at batch 1 to 50).
-IK_STEPS = 40
+# Gauss-Newton iterations of lift_ik in Regressor, and their damping (m^2 per rad^2, which
+# also keeps joints the landmarks barely see near the network's answer). On the 19 benchmark
+# renders of held-out subjects PA-MPJPE went 82.0 mm (none) -> 44.5 / 43.5 / 43.3 / 43.3 mm
+# at 2 / 3 / 4 / 6 iterations (damping 1.0: 45.8; 0.3: 43.7; 0.03: 43.3; docs/imphmr.md).
+IK_STEPS = 4
+IK_DAMPING = 0.1
 
 
-def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, lr: float = 0.05, lr_final: float = 1.0) -> dict[str, torch.Tensor]:
+def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, damping: float = IK_DAMPING) -> dict[str, torch.Tensor]:
     """Inverse kinematics onto the lifting path's landmarks (the idea of HybrIK: the network's
     3D joints, made a body by solving for rotations). The root and the 25 regressed joints of
-    ``p`` (:func:`predict_params` with "lifted") are turned by per-joint rotation vectors found
-    by ``steps`` Adam steps (``lr`` radians, decayed to ``lr * lr_final``) on the mean squared
-    distance between the body's root-centred landmarks (those of ``head``, a
-    :class:`~humanfield.models.imphmr_train.BodyHead`, in camera axes, computed through
-    :class:`~humanfield.body.reduced.ReducedLandmarks`) and ``p["lifted"]``. Each body is solved on its own (the loss is a sum over the
-    batch); shape and camera are kept. No image evidence enters: the photo is seen only through
-    the network. Returns a new dict, detached (the solve is not differentiated through)."""
+    ``p`` (:func:`predict_params` with "lifted") are turned by per-joint rotation vectors
+    (the root as exp(d) @ R, a joint as R @ exp(d)) found by ``steps`` damped Gauss-Newton
+    iterations (Levenberg-Marquardt with a fixed ``damping``) on the squared distances between
+    the body's root-centred landmarks (those of ``head``, a
+    :class:`~humanfield.models.imphmr_train.BodyHead`, camera axes) and ``p["lifted"]``. The
+    landmarks and their Jacobian come in closed form from
+    :class:`~humanfield.body.reduced.ReducedLandmarks`. Each body is solved on its own; shape
+    and camera are kept. No image evidence enters: the photo is seen only through the network.
+    Returns a new dict, without gradient."""
     from humanfield.body.reduced import ReducedLandmarks
     from humanfield.geometry.rotations import rotvec_to_rotmat
 
-    target = p["lifted"].detach()
-    B, J = target.shape[0], p["pose"].shape[1]
     if steps == 0:
         return dict(p)
-    # The same landmarks as head.landmarks (tested), through the 26 joints that move only.
+    target = p["lifted"].detach()
+    B, J = target.shape[0], p["pose"].shape[1]
     reduced = ReducedLandmarks(head.model, p["shape"], head.regressor, POSE_JOINTS)
-    hips = list(HIPS)
-    with torch.enable_grad():
-        d_root = torch.zeros(B, 3, requires_grad=True)
-        d_pose = torch.zeros(B, J, 3, requires_grad=True)
-        opt = torch.optim.Adam([d_root, d_pose], lr=lr)
-
-        def turned() -> dict[str, torch.Tensor]:
-            return {**p, "orient": rotvec_to_rotmat(d_root) @ p["orient"], "pose": p["pose"] @ rotvec_to_rotmat(d_pose)}
-
-        for step in range(steps):
-            for group in opt.param_groups:  # exponential decay to lr * lr_final
-                group["lr"] = lr * lr_final ** (step / max(steps - 1, 1))
-            q = turned()
-            lm = reduced(q["orient"], q["pose"])
-            lm = lm - lm[:, hips].mean(1, keepdim=True)
-            loss = ((lm - target) ** 2).sum(-1).mean(1).sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+    n = 3 * (J + 1)
+    eye = torch.eye(n)
+    orient, pose = p["orient"].detach(), p["pose"].detach()
     with torch.no_grad():
-        return {k: v.detach() for k, v in turned().items()}
+        for _ in range(steps):
+            lm, jac = reduced.jacobian(orient, pose)  # (B, K, 3), (B, K, 3, n)
+            lm = lm - lm[:, list(HIPS)].mean(1, keepdim=True)  # root-centred, like the target
+            jac = (jac - jac[:, list(HIPS)].mean(1, keepdim=True)).reshape(B, -1, n)
+            r = (lm - target).reshape(B, -1, 1)
+            jt = jac.transpose(1, 2)
+            d = -torch.linalg.solve(jt @ jac + damping * eye, jt @ r)[..., 0]  # (B, n)
+            orient = rotvec_to_rotmat(d[:, :3]) @ orient
+            pose = pose @ rotvec_to_rotmat(d[:, 3:].reshape(B, J, 3))
+    return {**p, "orient": orient, "pose": pose}
 
 
 def average_predictions(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

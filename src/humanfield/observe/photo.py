@@ -199,13 +199,27 @@ class MediapipeDetector:
 
     name = "mediapipe-pose-full"
 
-    def __init__(self, model_complexity: int = 1, min_confidence: float = 0.5, flip: bool = True) -> None:
+    def __init__(self, model_complexity: int = 1, min_confidence: float = 0.5, flip: bool = True, parallel: bool = True) -> None:
         if model_complexity != 1:
             raise ValueError("model_complexity must be 1 (full): mediapipe's wheel ships no lite (0) or heavy (2) pose model, it downloads them on first use")
         self.model_complexity = model_complexity
         self.min_confidence = min_confidence
         self.flip = flip
+        # With flip: the mirrored image on a second graph in a helper thread, at the same time
+        # as the direct one (a graph must not be shared between threads; both are stateless
+        # in static-image mode, so the results are a serial run's: tested).
+        self.parallel = parallel
         self._pose = None
+        self._mirror = None
+        self._pool = None
+
+    def _mirror_detector(self) -> "MediapipeDetector":
+        if self._mirror is None:
+            self._mirror = MediapipeDetector(self.model_complexity, self.min_confidence, flip=False)
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="humanfield-mirror")
+        return self._mirror
 
     def _solution(self):
         if self._pose is None:
@@ -230,11 +244,15 @@ class MediapipeDetector:
     def detect(self, rgb: np.ndarray) -> Detection | None:
         """One person; with ``flip`` (default) the mirrored image is detected too and the two
         averaged (left and right swapped back), which steadies the metric landmarks."""
-        det = self._detect_once(rgb)
-        if det is None or not self.flip:
-            return det
-        mir = self._detect_once(np.ascontiguousarray(rgb[:, ::-1]))
-        if mir is None:
+        if self.flip and self.parallel:
+            other = self._mirror_detector()
+            future = self._pool.submit(other._detect_once, np.ascontiguousarray(rgb[:, ::-1]))
+            det = self._detect_once(rgb)
+            mir = future.result()
+        else:
+            det = self._detect_once(rgb)
+            mir = None if det is None or not self.flip else self._detect_once(np.ascontiguousarray(rgb[:, ::-1]))
+        if det is None or mir is None:
             return det
         h, w = rgb.shape[:2]
         kp = mir.keypoints[_MIRROR].copy()
@@ -274,6 +292,10 @@ class MediapipeDetector:
         if self._pose is not None:
             self._pose.close()
             self._pose = None
+        if self._mirror is not None:
+            self._pool.shutdown(wait=True)
+            self._mirror.close()
+            self._mirror, self._pool = None, None
 
 
 @dataclasses.dataclass
