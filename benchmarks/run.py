@@ -188,7 +188,7 @@ def case_imphmr_speed(photos: int = 50) -> dict:
 
         for mode, flip, people in (("full", True, 4), ("quick", False, 1)):
             t = time.perf_counter()
-            found = observe_photos([Photo(sp.rgb) for sp in sps], lambda: MediapipeDetector(flip=flip), max_people=people)
+            found = observe_photos([Photo(sp.rgb) for sp in sps], lambda: MediapipeDetector(flip=flip, parallel=False), max_people=people)
             obs = [o for o in found if not isinstance(o, NoPersonError)]
             kept = [sp for sp, o in zip(sps, found) if not isinstance(o, NoPersonError)]
             t_det = time.perf_counter() - t

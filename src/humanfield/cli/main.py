@@ -547,7 +547,8 @@ def cmd_regress(args: argparse.Namespace) -> None:
     # --quick: one detector pass per photo (no mirrored second pass, the first person found).
     photos = [load_photo(path) for path in args.photos]
     # Photos are detected on every core, one detector per thread.
-    obs = observe_photos(photos, lambda: MediapipeDetector(flip=not args.quick), max_people=1 if args.quick else 4)
+    # One photo: its mirrored pass on the second core; several: the cores are the photos'.
+    obs = observe_photos(photos, lambda: MediapipeDetector(flip=not args.quick, parallel=len(photos) == 1), max_people=1 if args.quick else 4)
     for path, o in zip(args.photos, obs):
         if isinstance(o, NoPersonError):
             raise UserError(f"{path}: {o}")
