@@ -613,8 +613,9 @@ class Regressor:
     @classmethod
     def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS) -> "Regressor":
         """``flip``: also run the mirror image of each crop and average the two predictions
-        (twice the network time). ``ik_steps``: :func:`lift_ik` steps after the network (0:
-        the network's body as it is; ignored for networks without the lifting path)."""
+        (twice the network time). ``ik_steps``: :func:`lift_ik`'s Gauss-Newton iterations after
+        the network (0: the network's body as it is; ignored for networks without the lifting
+        path)."""
         from humanfield.models.imphmr_train import load_network
 
         net, meta = load_network(path or default_checkpoint())
