@@ -304,6 +304,22 @@ def test_reduced_landmarks_equal_the_body_models_landmarks(body_model, joints):
         assert float((a - b).abs().max()) < 1e-4 * float(b.abs().max()) + 1e-5
     with pytest.raises(ValueError, match="twice"):
         ReducedLandmarks(body_model, shape, reg, names + names[:1])
+    # Another pose parameterization is refused with a way out, not computed wrongly.
+    import copy
+
+    real = body_model._sliced
+
+    def sliced_world(*a):
+        m = copy.copy(real(*a))
+        m.pose_parameterization = "world"
+        return m
+
+    body_model._sliced = sliced_world
+    try:
+        with pytest.raises(NotImplementedError, match="ik-steps 0"):
+            ReducedLandmarks(body_model, shape, reg, names)
+    finally:
+        del body_model._sliced
     # The closed-form Jacobian against forward-mode differentiation of the landmarks, for
     # turns exp(d) @ root and local @ exp(d).
     from torch.func import jacfwd

@@ -18,13 +18,7 @@ from __future__ import annotations
 
 import torch
 
-
-def _homogeneous(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 4, 4) rigid transforms without translation."""
-    top = torch.cat([R, R.new_zeros(R.shape[:-1] + (1,))], -1)
-    bottom = R.new_zeros(R.shape[:-2] + (1, 4))
-    bottom[..., 0, 3] = 1.0
-    return torch.cat([top, bottom], -2)
+from humanfield.geometry.rotations import rigid_to_homogeneous as _homogeneous
 
 
 class ReducedLandmarks:
@@ -44,7 +38,10 @@ class ReducedLandmarks:
         model = body._sliced(support, dtype)
         param = getattr(model, "pose_parameterization", None)
         if param not in ("local-ref", "local-bone"):
-            raise NotImplementedError(f"reduced kinematics for pose parameterization {param!r}")
+            raise NotImplementedError(
+                f"ReducedLandmarks handles Anny's 'local-ref' and 'local-bone' pose parameterizations, not {param!r} "
+                "(for the regressor: ik_steps=0, or regress --ik-steps 0)"
+            )
         shape = shape.detach().to(device=body.device, dtype=dtype)
         rest = body._rest(model, shape)
         P = rest["rest_bone_poses"]  # (B, nb, 4, 4)

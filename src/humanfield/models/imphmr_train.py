@@ -38,6 +38,7 @@ from humanfield.models.imphmr import (
     crop_heatmaps,
     crop_inputs,
     lift_ik,
+    mirror_landmarks,
     mirror_rotations,
     predict_params,
     MIRROR_JOINTS,
@@ -199,14 +200,14 @@ def mirror_examples(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     and joint rotations mirrored (:func:`~humanfield.models.imphmr.mirror_rotations`), the
     phenotypes kept. Exact for Anny's symmetric skeleton (tested through the body)."""
     L = MIRROR_LANDMARKS
-    flip2, flip3 = torch.tensor([-1.0, 1.0]), torch.tensor([-1.0, 1.0, 1.0])
+    flip2 = torch.tensor([-1.0, 1.0])
     out = dict(b)
     out["mask"] = b["mask"].flip(-1)
     out["keypoints"] = b["keypoints"][:, L] * flip2
     out["confidence"] = b["confidence"][:, L]
     out["kp2d"] = b["kp2d"][:, L] * flip2
     out["visible"] = b["visible"][:, L]
-    out["kp3d"] = b["kp3d"][:, L] * flip3
+    out["kp3d"] = mirror_landmarks(b["kp3d"])
     out["orient"] = mirror_rotations(b["orient"])
     out["pose"] = mirror_rotations(b["pose"][:, MIRROR_JOINTS])
     return out
