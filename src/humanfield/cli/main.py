@@ -690,7 +690,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     with Progress(*cols, redirect_stdout=False) as bar:
         data_task = bar.add_task("training data", total=run.data.shards, terms="")
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
-        train_task = bar.add_task("training", total=stop, terms="") if stop else None  # none: a run of the lifting path alone
+        train_task = bar.add_task("training", total=stop, terms="")
 
         def on_data(stage: str, fraction: float) -> None:
             bar.update(data_task, completed=round(fraction * run.data.shards))
