@@ -753,7 +753,8 @@ def _train_imphmr(args: argparse.Namespace) -> None:
             load_body_model(), run, args.out, data_dir, iterations=args.iterations, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
             on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
         )
-    print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
+    last = pathlib.Path(args.out) / "last.safetensors"
+    print(f"wrote {path}" + (f" (resumable state in {last})" if last.is_file() else " (a run of the lifting path alone: nothing to resume)"))
 
 
 def _train_pose_prior(args: argparse.Namespace) -> None:
