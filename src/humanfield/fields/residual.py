@@ -206,12 +206,20 @@ def train_residual(
     tgt = target.float().clamp(-config.clamp, config.clamp)
     with torch.no_grad():
         enc = mlp.encode(s, c)  # the samples' inputs, encoded once
+        wgt = 1.0 + 4.0 * (tgt.abs() < 0.01).float()
+    n, batch = tgt.shape[0], min(config.batch, tgt.shape[0])
+    # Batches are consecutive slices of one shuffle per epoch (each sample once per epoch):
+    # one gather per epoch instead of four per step.
+    pos, data = n, None
     loss = torch.zeros(())
     for step in range(config.steps):
-        idx = torch.randint(tgt.shape[0], (config.batch,), generator=g)
-        pred = mlp(s[idx], c[idx], enc[idx]).clamp(-config.clamp, config.clamp)
-        w = 1.0 + 4.0 * (tgt[idx].abs() < 0.01).float()
-        loss = (w * (pred - tgt[idx]).abs()).mean()
+        if pos + batch > n:
+            perm = torch.randperm(n, generator=g)
+            data, pos = (s[perm], enc[perm], tgt[perm], wgt[perm]), 0
+        sb, eb, tb, wb = (x[pos : pos + batch] for x in data)
+        pos += batch
+        pred = mlp(sb, None, eb).clamp(-config.clamp, config.clamp)
+        loss = (wb * (pred - tb).abs()).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

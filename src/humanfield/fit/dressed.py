@@ -107,10 +107,13 @@ def outline_offsets(
     camera: Camera,
     mask: np.ndarray,
     config: DressedConfig = DressedConfig(),
+    field=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-vertex outward offsets (V,) in metres from the mask's outline, and the contour
     vertex mask (V,) bool. ``vertices`` (V, 3) posed (world), ``rest_vertices`` (V, 3) the
-    same body at rest, ``mask`` (H, W) at the camera's resolution. Not differentiable."""
+    same body at rest, ``mask`` (H, W) at the camera's resolution; ``field``: the posed body's
+    :class:`~humanfield.fields.MeshField` when the caller has one (made here otherwise). Not
+    differentiable."""
     from scipy.spatial import cKDTree
 
     from humanfield.fields import MeshField
@@ -126,7 +129,7 @@ def outline_offsets(
     h, w = mask.shape
     inside_img = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) & (z > 0)
     # Visible: the first hit along the ray from the camera is (about) the vertex itself.
-    field = MeshField(v, faces)
+    field = field if field is not None else MeshField(v, faces)
     dist = (v - eye).norm(dim=-1)
     t = field.ray_cast(eye.expand_as(v)[None].contiguous(), view[None].contiguous(), (dist + 1.0)[None])[0]
     visible = (t >= dist - 0.01).numpy()
@@ -187,23 +190,26 @@ def dressed_from_mask(
     mask: np.ndarray,
     config: DressedConfig = DressedConfig(),
     progress=None,
+    body_field=None,
 ) -> tuple[ResidualMLP, np.ndarray, dict]:
     """Fit a residual layer so that ``ResidualField(MeshField(body), mlp)`` follows the mask's
-    outline (see module doc). Returns the layer, the per-vertex offsets (V,) and figures."""
+    outline (see module doc). ``body_field``: that MeshField (with semantics) when the caller
+    has made it, so that its tree and sign tables are built once. Returns the layer, the
+    per-vertex offsets (V,) and figures."""
     from scipy.spatial import cKDTree
 
     from humanfield.fields import MeshField
     from humanfield.geometry import sample_surface
 
     t0 = time.perf_counter()
-    offsets, contour = outline_offsets(body_vertices, faces, rest_vertices, part, camera, mask, config)
+    body = body_field if body_field is not None else MeshField(body_vertices.detach().float(), faces, semantics=semantics.float())
+    offsets, contour = outline_offsets(body_vertices, faces, rest_vertices, part, camera, mask, config, body)
     g = torch.Generator().manual_seed(config.train.seed)
     v = body_vertices.detach().double()
     pts, _, _, _ = sample_surface(v, faces, config.samples, generator=g)
     # Samples spread from inside the body to past the furthest offset.
     sigma = torch.cat([torch.full((pts.shape[0] // 2,), 0.01), torch.full((pts.shape[0] - pts.shape[0] // 2,), 0.04)]).double()
     x = (pts + torch.randn(pts.shape, generator=g, dtype=torch.float64) * sigma[:, None]).float()
-    body = MeshField(body_vertices.detach().float(), faces, semantics=semantics.float())
     with torch.no_grad():
         s = body.query(x[None], with_semantics=True)
     bs, bc = s.sdf[0].float(), s.semantics[0].float()

@@ -93,6 +93,12 @@ class PhotoFitConfig:
             directions: a standing start rarely folds into a seated or crouching person.
         iters_global, iters_keypoints, iters_refine, iters_silhouette: Adam steps per stage
             (keypoints: all starts together; refine: the best start alone).
+        iters_keypoints_init, iters_refine_init, iters_silhouette_init: the same stages from
+            a given start (``init``, the regressor's body). Fewer refine steps keep more of the
+            regressor's depth: on the 19 benchmark renders of held-out subjects, 20 / 30 / 40 /
+            60 steps gave PA-MPJPE 37.2 / 36.9 / 37.6 / 38.4 mm, and 30 take 0.4 s less than
+            60. On the real photos, 8 silhouette steps instead of 12 left the ryota IoU and the
+            COCO PCK as they were (benchmarks/run.py --only photo:real:0:hand:phenotypes:regress).
         silhouette_size: long side (pixels) of the silhouette comparison.
         height: the person's height in metres, when known (a metric scale cue).
         robust_scale: Geman-McClure scale of keypoint residuals, in person heights.
@@ -127,7 +133,9 @@ class PhotoFitConfig:
     iters_keypoints: int = 30
     iters_keypoints_init: int = 0
     iters_refine: int = 60
+    iters_refine_init: int = 30
     iters_silhouette: int = 12
+    iters_silhouette_init: int = 8
     silhouette_size: int = 96
     height: float | None = None
     robust_scale: float = 0.05
@@ -440,7 +448,8 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
 
     # The best start; while a confident keypoint stays off by more than ``retry_above`` of the
     # person's size (a wrong basin), the next starts too, keeping the lowest loss.
-    refine = Stage("refine", moving, {"keypoints": 1.0, **extra}, config.iters_refine, lr=config.lr, lr_scale=lrs, options={"scale": (2.0, 1.0)})
+    iters_refine = config.iters_refine if init is None else config.iters_refine_init
+    refine = Stage("refine", moving, {"keypoints": 1.0, **extra}, iters_refine, lr=config.lr, lr_scale=lrs, options={"scale": (2.0, 1.0)})
     tried = []
     for k in range(min(hyp.size, 1 + config.retries)):
         one = stage(refine, hyp.select([k]))
@@ -451,14 +460,15 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
     seconds["keypoints"] = time.perf_counter() - ta
 
     ta = time.perf_counter()
-    if obs.mask is not None and config.iters_silhouette > 0 and config.w_sil > 0:
+    iters_sil = config.iters_silhouette if init is None else config.iters_silhouette_init
+    if obs.mask is not None and iters_sil > 0 and config.w_sil > 0:
         s = config.silhouette_size / max(cam.width, cam.height)
         sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
         data.update(sil_camera=cam.resized(sw, sh), sil_target=torch.from_numpy(_area_resize(obs.mask, sw, sh).copy()),
                     sil_eta=config.sil_eta, sil_outside=config.sil_outside)  # fmt: skip
         # A fine-tuning: fresh Adam moves every parameter by ~lr per step whatever its
         # gradient, so a full learning rate here would first undo the keypoint fit.
-        hyp = stage(Stage("silhouette", moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, config.iters_silhouette,
+        hyp = stage(Stage("silhouette", moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, iters_sil,
                           lr=config.lr_silhouette, lr_scale=lrs, options={"landmarks": "full"}), hyp)  # fmt: skip
     seconds["silhouette"] = time.perf_counter() - ta
 

@@ -150,7 +150,7 @@ def reconstruct(
         t = time.perf_counter()
         if model.name != "anny":
             raise ValueError("the regressor start needs the 'anny' body model (--shape-space phenotypes)")
-        (init,), _ = Regressor.load(model, config.regressor).predict([obs], [camera])
+        (init,), _ = _regressor(Regressor, model, config.regressor).predict([obs], [camera])
         seconds["regress"] = time.perf_counter() - t
     t = time.perf_counter()
     fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init)
@@ -186,10 +186,12 @@ def reconstruct(
             t = time.perf_counter()
             with torch.no_grad():
                 rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+            body_field = MeshField.from_body(output)  # one tree and sign table for both uses
             mlp, offsets, dressed_info = dressed_from_mask(
-                output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress
+                output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress,
+                body_field=body_field,
             )
-            field = ResidualField(MeshField.from_body(output), mlp)
+            field = ResidualField(body_field, mlp)
             dmesh = _extract_dressed(field, output.vertices[0], float(offsets.max()), config.dressed_resolution, progress)
             dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
             dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
@@ -213,6 +215,23 @@ def reconstruct(
         "to_body": {"scale": 1.0, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0]},
     }
     return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res)
+
+
+_REGRESSORS: dict = {}
+
+
+def _regressor(cls, model, path):
+    """``cls.load(model, path)``, kept for the next call with the same model and checkpoint
+    file (unchanged on disk): a warm ``reconstruct`` loop loads the network once."""
+    from humanfield.models.imphmr import default_checkpoint
+
+    f = pathlib.Path(path or default_checkpoint()).resolve()
+    st = f.stat() if f.is_file() else None
+    key = (id(model), str(f), st and (st.st_mtime_ns, st.st_size))
+    if key not in _REGRESSORS or _REGRESSORS[key][0] is not model:
+        _REGRESSORS.clear()  # one network at a time
+        _REGRESSORS[key] = (model, cls.load(model, path))
+    return _REGRESSORS[key][1]
 
 
 def _extract_dressed(field, body_vertices: torch.Tensor, max_offset: float, resolution: int, progress):
