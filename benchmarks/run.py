@@ -224,6 +224,50 @@ def case_imphmr_speed(photos: int = 50) -> dict:
     return res
 
 
+def case_deephuman_speed(runs: int = 3) -> dict:
+    """DeepHuman's networks at batch 1, untrained (timing needs no weights): vol2vol at the
+    paper's 128 x 192 x 128 volume (target <= 1.5 s on this CPU; the paper: 147 ms on a TITAN X)
+    and at the 64 x 96 x 64 training size, with and without the image fusion, and one training
+    step (forward and backward) at 64 x 96 x 64; the normal refinement at 384 x 256. Median
+    seconds of ``runs`` after a warm-up."""
+    import numpy as np
+
+    from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, Vol2Vol, weighted_bce
+
+    def median_s(fn):
+        fn()
+        ts = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+
+    res: dict = {"case": "deephuman-speed", "threads": torch.get_num_threads(), "runs": runs}
+    for vft in (True, False):
+        net = Vol2Vol(DeepHumanConfig(vft=vft)).eval()
+        for X, Y, Z in ((128, 192, 128), (64, 96, 64)):
+            vol, img = torch.zeros(1, 4, Z, Y, X), torch.zeros(1, 4, Y, X)
+            with torch.no_grad():
+                res[f"vol2vol_{'vft' if vft else 'plain'}_{X}x{Y}x{Z}_s"] = median_s(lambda: net(vol, img))
+    net = Vol2Vol(DeepHumanConfig()).train()
+    opt = torch.optim.Adam(net.parameters(), 2e-4)
+    vol, img, y = torch.rand(1, 4, 64, 96, 64), torch.rand(1, 4, 96, 64), torch.rand(1, 64, 96, 64) > 0.9
+
+    def step():
+        loss = weighted_bce(net(vol, img)[:, 0], y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    res["vol2vol_train_step_64x96x64_s"] = median_s(step)
+    full = DeepHuman().eval()
+    with torch.no_grad():
+        res["normal_refiner_384x256_s"] = median_s(lambda: full.refiner(torch.zeros(1, 4, 384, 256), torch.zeros(1, 3, 384, 256)))
+    res["parameters"] = sum(p.numel() for p in full.parameters())
+    return res
+
+
 def case_body(batch: int) -> dict:
     from humanfield.body import load_body_model, sample_bodies
 
@@ -910,6 +954,7 @@ def main() -> None:
             "meshfield": lambda n: case_meshfield(int(n)),
             "signs": lambda n=6: case_signs(int(n)),
             "imphmr-speed": lambda n=50: case_imphmr_speed(int(n)),
+            "deephuman-speed": lambda n=3: case_deephuman_speed(int(n)),
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),

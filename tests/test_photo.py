@@ -256,6 +256,35 @@ def test_outline_offsets_recover_a_known_widening(body_model, posed_output):
     ratio = off[contour] / expect[contour]
     assert 0.8 < np.median(ratio) < 1.4
     assert np.all(off >= -0.0100001) and np.median(off[~contour]) > 0.5 * np.median(expect)
+    # The caller's field of the same body (reconstruct shares one) gives the same offsets.
+    shared, _ = outline_offsets(v, posed_output.faces, body_model.rest_vertices, posed_output.part, cam, mask.astype(np.float32),
+                                field=MeshField(v[None], posed_output.faces))  # fmt: skip
+    np.testing.assert_array_equal(shared, off)
+
+
+def test_reconstruct_loads_the_regressor_once_per_checkpoint_file(tmp_path):
+    import os
+
+    from humanfield.fit.reconstruct import _regressor
+
+    loads = []
+
+    class Counting:
+        @classmethod
+        def load(cls, model, path):
+            loads.append(path)
+            return object()
+
+    ckpt = tmp_path / "net.safetensors"
+    ckpt.write_bytes(b"one")
+    model, other = object(), object()
+    first = _regressor(Counting, model, str(ckpt))
+    assert _regressor(Counting, model, str(ckpt)) is first and len(loads) == 1
+    assert _regressor(Counting, other, str(ckpt)) is not first and len(loads) == 2  # another body model
+    ckpt.write_bytes(b"two, longer")  # a new file at the same path (e.g. a finished training run)
+    os.utime(ckpt, ns=(1, 1))
+    _regressor(Counting, other, str(ckpt))
+    assert len(loads) == 3
 
 
 def test_regressor_weights_recover_a_known_landmark():

@@ -1,0 +1,297 @@
+"""DeepHuman's learned half on Anny: from the semantic volume and the photo to a dressed occupancy
+volume (vol2vol), and a refined normal map of its visible side.
+
+The networks (DeepHuman, Zheng et al. 2019, supplementary Table 1; docs/deephuman.md lists every
+change):
+
+* **Image encoder G**: 5 convolutions (kernel 4, stride 2) with leaky ReLU, features 8-16-32-64-128,
+  on the image resampled onto the volume's columns (:func:`columns_image`): (B, C, Y, X), 192 x
+  128 at the paper's size. The channels are what a real photo also yields (the person mask and
+  the semantic map of the fitted body; see docs/deephuman.md).
+* **vol2vol H**: the semantic volume (B, 4, Z, Y, X) (occupancy + code) through 5 convolutions
+  down (8-16-32-64-128) and 5 transposed convolutions up with skip connections, to occupancy
+  logits (B, 1, Z, Y, X). At every encoder level the matching image level is fused in by the
+  volumetric feature transformation (:class:`VolumetricFeatureTransform`): per pixel a scale and
+  a shift, carried along the depth axis and applied to every voxel of that column.
+* **Normal refinement R**: a U-Net from the image and the normal map of the predicted volume's
+  visible side (:func:`front_depth_normals`), at twice the column grid (384 x 256), to a refined
+  normal map (tanh, then unit length).
+
+Axes: a volume tensor is (B, C, Z, Y, X) with Z the camera's depth (+z away), Y down and X right,
+the layout of :class:`~humanfield.extract.volume.SemanticVolume` ([x, y, z]) permuted so that the
+last two axes are the image's rows and columns (:func:`volume_tensor`). Everything here is
+differentiable unless its docstring says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+ENCODER = (8, 16, 32, 64, 128)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeepHumanConfig:
+    """Network sizes (a shipped checkpoint records the ones it was trained with).
+
+    Attributes:
+        image_channels: channels of the column image (default: mask + semantic map code).
+        volume_channels: channels of the input volume (occupancy + the 3 semantic codes).
+        features: the encoders' widths per level (the paper's 8-16-32-64-128).
+        vft: fuse the image into the volume at every level (False: the image is not used).
+        normal_features: the normal refinement U-Net's widths per level.
+    """
+
+    image_channels: int = 4
+    volume_channels: int = 4
+    features: tuple[int, ...] = ENCODER
+    vft: bool = True
+    normal_features: tuple[int, ...] = (16, 32, 64, 128)
+
+    @property
+    def multiple(self) -> int:
+        """Every volume and image side must be a multiple of this (2 ^ levels)."""
+        return 2 ** len(self.features)
+
+
+# ---------------------------------------------------------------------- pure functions
+def volume_tensor(occupancy: torch.Tensor, semantics: torch.Tensor | None = None) -> torch.Tensor:
+    """(X, Y, Z) occupancy (bool or float) and (X, Y, Z, 3) codes in [0, 1] (or uint8 x 255) ->
+    the network's (1 + 3, Z, Y, X) float32 volume (codes zero outside). Batched inputs
+    (B, X, Y, Z) give (B, 4, Z, Y, X)."""
+    occ = occupancy.float()
+    batched = occ.ndim == 4
+    if not batched:
+        occ = occ[None]
+    chans = [occ[:, None]]
+    if semantics is not None:
+        sem = semantics.float() / 255.0 if semantics.dtype == torch.uint8 else semantics.float()
+        if not batched:
+            sem = sem[None]
+        chans.append(sem.permute(0, 4, 1, 2, 3) * occ[:, None])
+    vol = torch.cat(chans, 1).permute(0, 1, 4, 3, 2).contiguous()  # (B, C, X, Y, Z) -> (B, C, Z, Y, X)
+    return vol if batched else vol[0]
+
+
+def occupancy_xyz(vol: torch.Tensor) -> torch.Tensor:
+    """(B, Z, Y, X) or (Z, Y, X) -> the [x, y, z] layout of SemanticVolume (a view)."""
+    return vol.transpose(-1, -3)
+
+
+def weighted_bce(logits: torch.Tensor, target: torch.Tensor, gamma: float = 0.7) -> torch.Tensor:
+    """DeepHuman's occupancy loss: mean of -(gamma y log p + (1 - gamma) (1 - y) log(1 - p)),
+    p = sigmoid(logits); occupied voxels weigh gamma, empty ones 1 - gamma (a body fills a few
+    percent of its grid). Computed from the logits (stable)."""
+    y = target.float()
+    log_p = nn.functional.logsigmoid(logits)
+    log_q = nn.functional.logsigmoid(-logits)
+    return -(gamma * y * log_p + (1.0 - gamma) * (1.0 - y) * log_q).mean()
+
+
+def soft_projection(p: torch.Tensor, dim: int) -> torch.Tensor:
+    """Silhouette of an occupancy probability volume along ``dim``: 1 - prod (1 - p) (a soft
+    "any voxel on the line"), computed in log space. Equals the max for binary volumes."""
+    return -torch.expm1(torch.log1p(-p.clamp(0.0, 1.0 - 1e-6)).sum(dim))
+
+
+def silhouette_losses(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The front (along depth Z) and side (along X) silhouette losses: binary cross-entropy of
+    the predicted volume's soft projections (B, Y, X) and (B, Z, Y) against the true volume's.
+    ``logits``, ``target``: (B, Z, Y, X)."""
+    p = torch.sigmoid(logits)
+    y = target.float()
+    out = []
+    for dim in (1, 3):
+        sp = soft_projection(p, dim).clamp(1e-6, 1 - 1e-6)
+        st = y.amax(dim)
+        out.append(nn.functional.binary_cross_entropy(sp, st))
+    return out[0], out[1]
+
+
+def front_depth_normals(p: torch.Tensor, voxel: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The visible side of an occupancy probability volume p (B, Z, Y, X), seen along +Z.
+
+    The depth of the first surface is the expectation of each line's first-occupied voxel, with
+    weights w_z = p_z prod_{z' < z} (1 - p_z') (volume rendering's). Returns the depth (B, Y, X)
+    in voxels (times ``voxel``), the coverage (B, Y, X) = sum w, and camera-space unit normals
+    (B, 3, Y, X) of the depth map by central differences (facing the camera: n_z < 0), zero
+    where the coverage is below 0.5."""
+    B, Z, Y, X = p.shape
+    p = p.clamp(0.0, 1.0)
+    trans = torch.cumprod(torch.cat([torch.ones_like(p[:, :1]), 1.0 - p[:, :-1]], 1), 1)
+    w = p * trans
+    cover = w.sum(1)
+    z = torch.arange(Z, dtype=p.dtype, device=p.device)[None, :, None, None]
+    depth = (w * z).sum(1) / cover.clamp_min(1e-6) * voxel
+    pad = nn.functional.pad(depth[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
+    dzdx = 0.5 * (pad[:, 1:-1, 2:] - pad[:, 1:-1, :-2]) / voxel
+    dzdy = 0.5 * (pad[:, 2:, 1:-1] - pad[:, :-2, 1:-1]) / voxel
+    n = torch.stack([dzdx, dzdy, -torch.ones_like(depth)], 1)
+    n = nn.functional.normalize(n, dim=1) * (cover >= 0.5)[:, None].to(n.dtype)
+    return depth, cover, n
+
+
+def normal_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared difference of (B, 3, H, W) normal maps over the (B, H, W) mask's pixels."""
+    m = mask.to(pred.dtype)[:, None]
+    return ((pred - target) ** 2 * m).sum() / (3.0 * m.sum()).clamp_min(1.0)
+
+
+def vft_reference(volume: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """The volumetric feature transformation voxel by voxel (for tests): v * (1 + scale) + shift
+    with the pixel's (B, C, Y, X) scale and shift applied to every depth of its column."""
+    out = torch.empty_like(volume)
+    B, C, Z, Y, X = volume.shape
+    for z in range(Z):
+        out[:, :, z] = volume[:, :, z] * (1.0 + scale) + shift
+    return out
+
+
+# ---------------------------------------------------------------------- networks
+class ImageEncoder(nn.Module):
+    """G: (B, C, Y, X) -> one feature map per level, (B, F_l, Y / 2^(l+1), X / 2^(l+1))."""
+
+    def __init__(self, cfg: DeepHumanConfig) -> None:
+        super().__init__()
+        chans = (cfg.image_channels,) + tuple(cfg.features)
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 4, 2, 1) for a, b in zip(chans[:-1], chans[1:]))
+        self.act = nn.LeakyReLU(0.2)
+
+    def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
+        feats, x = [], image
+        for conv in self.convs:
+            x = self.act(conv(x))
+            feats.append(x)
+        return feats
+
+
+class VolumetricFeatureTransform(nn.Module):
+    """DeepHuman's VFT: a pixel's image feature f gives a per-channel scale and shift (1 x 1
+    convolutions) applied to every voxel of the volume's column under that pixel:
+    v' = v (1 + scale(f)) + shift(f). Starts as the identity (zero-initialised)."""
+
+    def __init__(self, image_features: int, volume_features: int) -> None:
+        super().__init__()
+        self.affine = nn.Conv2d(image_features, 2 * volume_features, 1)
+        nn.init.zeros_(self.affine.weight)
+        nn.init.zeros_(self.affine.bias)
+
+    def forward(self, volume: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """volume (B, C, Z, Y, X), image (B, F, Y, X) -> (B, C, Z, Y, X)."""
+        scale, shift = self.affine(image).chunk(2, dim=1)
+        return volume * (1.0 + scale[:, :, None]) + shift[:, :, None]
+
+
+class Vol2Vol(nn.Module):
+    """H: semantic volume (B, Cv, Z, Y, X) and column image (B, Ci, Y, X) -> occupancy logits
+    (B, 1, Z, Y, X). Sides must be multiples of ``cfg.multiple`` (32)."""
+
+    def __init__(self, cfg: DeepHumanConfig = DeepHumanConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        f = tuple(cfg.features)
+        chans = (cfg.volume_channels,) + f
+        self.down = nn.ModuleList(nn.Conv3d(a, b, 4, 2, 1) for a, b in zip(chans[:-1], chans[1:]))
+        self.image = ImageEncoder(cfg) if cfg.vft else None
+        self.vft = nn.ModuleList(VolumetricFeatureTransform(c, c) for c in f) if cfg.vft else None
+        # Up: level l's output joins the encoder's level l - 1 (U-Net skips).
+        ups = []
+        for lvl in range(len(f) - 1, -1, -1):
+            c_in = f[lvl] if lvl == len(f) - 1 else 2 * f[lvl]
+            c_out = f[lvl - 1] if lvl > 0 else 1
+            ups.append(nn.ConvTranspose3d(c_in, c_out, 4, 2, 1))
+        self.up = nn.ModuleList(ups)
+        self.act = nn.LeakyReLU(0.2)
+
+    def check(self, volume: torch.Tensor, image: torch.Tensor | None) -> None:
+        m = self.cfg.multiple
+        if volume.ndim != 5 or volume.shape[1] != self.cfg.volume_channels:
+            raise ValueError(f"volume must be (B, {self.cfg.volume_channels}, Z, Y, X), got {tuple(volume.shape)}")
+        if any(s % m for s in volume.shape[2:]):
+            raise ValueError(f"volume sides {tuple(volume.shape[2:])} must be multiples of {m}")
+        if self.cfg.vft:
+            if image is None or image.shape[1] != self.cfg.image_channels or tuple(image.shape[2:]) != tuple(volume.shape[3:]):
+                raise ValueError(
+                    f"image must be (B, {self.cfg.image_channels}, Y, X) = {tuple(volume.shape[3:])} matching the volume's columns, "
+                    f"got {None if image is None else tuple(image.shape)}"
+                )
+
+    def forward(self, volume: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        self.check(volume, image)
+        img = self.image(image) if self.image is not None else None
+        skips, x = [], volume
+        for lvl, conv in enumerate(self.down):
+            x = self.act(conv(x))
+            if self.vft is not None:
+                x = self.vft[lvl](x, img[lvl])
+            skips.append(x)
+        n = len(self.up)
+        for k, up in enumerate(self.up):
+            if k > 0:
+                x = torch.cat([x, skips[n - 1 - k]], 1)
+            x = up(x)
+            if k < n - 1:
+                x = torch.relu(x)
+        return x
+
+
+class NormalRefiner(nn.Module):
+    """R: (B, Ci + 3, H, W) image and coarse normal map -> refined unit normals (B, 3, H, W)
+    (a U-Net; H and W multiples of 2 ^ levels). The network predicts a correction of the coarse
+    normals (tanh), so an untrained refiner returns them unchanged where they are defined."""
+
+    def __init__(self, cfg: DeepHumanConfig = DeepHumanConfig()) -> None:
+        super().__init__()
+        f = tuple(cfg.normal_features)
+        chans = (cfg.image_channels + 3,) + f
+        self.down = nn.ModuleList(nn.Conv2d(a, b, 4, 2, 1) for a, b in zip(chans[:-1], chans[1:]))
+        ups = []
+        for lvl in range(len(f) - 1, -1, -1):
+            c_in = f[lvl] if lvl == len(f) - 1 else 2 * f[lvl]
+            c_out = f[lvl - 1] if lvl > 0 else 16
+            ups.append(nn.ConvTranspose2d(c_in, c_out, 4, 2, 1))
+        self.up = nn.ModuleList(ups)
+        self.out = nn.Conv2d(16 + chans[0], 3, 3, 1, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.act = nn.LeakyReLU(0.2)
+        self.multiple = 2 ** len(f)
+
+    def forward(self, image: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
+        if any(s % self.multiple for s in image.shape[2:]):
+            raise ValueError(f"image sides {tuple(image.shape[2:])} must be multiples of {self.multiple}")
+        x0 = torch.cat([image, coarse], 1)
+        skips, x = [], x0
+        for conv in self.down:
+            x = self.act(conv(x))
+            skips.append(x)
+        n = len(self.up)
+        for k, up in enumerate(self.up):
+            if k > 0:
+                x = torch.cat([x, skips[n - 1 - k]], 1)
+            x = torch.relu(up(x))
+        delta = torch.tanh(self.out(torch.cat([x, x0], 1)))
+        return nn.functional.normalize(coarse + delta, dim=1)
+
+
+class DeepHuman(nn.Module):
+    """H and R together: ``forward(volume, image, fine_image=None)`` -> {"logits" (B, Z, Y, X),
+    "coarse_normals" (B, 3, Y, X), and with ``fine_image`` (B, Ci, 2Y, 2X) "normals" (B, 3, 2Y, 2X)}."""
+
+    def __init__(self, cfg: DeepHumanConfig = DeepHumanConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.vol2vol = Vol2Vol(cfg)
+        self.refiner = NormalRefiner(cfg)
+
+    def forward(self, volume: torch.Tensor, image: torch.Tensor | None = None, fine_image: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        logits = self.vol2vol(volume, image)[:, 0]
+        _, _, coarse = front_depth_normals(torch.sigmoid(logits))
+        out = {"logits": logits, "coarse_normals": coarse}
+        if fine_image is not None:
+            up = nn.functional.interpolate(coarse, size=fine_image.shape[2:], mode="bilinear", align_corners=False)
+            out["normals"] = self.refiner(fine_image, up)
+        return out

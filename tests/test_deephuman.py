@@ -1,0 +1,182 @@
+"""DeepHuman's networks and losses (humanfield.models.deephuman) against independent references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from humanfield.models.deephuman import (
+    DeepHuman,
+    DeepHumanConfig,
+    NormalRefiner,
+    Vol2Vol,
+    VolumetricFeatureTransform,
+    front_depth_normals,
+    normal_loss,
+    occupancy_xyz,
+    silhouette_losses,
+    soft_projection,
+    vft_reference,
+    volume_tensor,
+    weighted_bce,
+)
+
+
+def test_volume_tensor_puts_depth_first_and_rows_before_columns():
+    X, Y, Z = 4, 6, 5
+    occ = torch.zeros(X, Y, Z, dtype=torch.bool)
+    occ[1, 2, 3] = True
+    sem = torch.zeros(X, Y, Z, 3, dtype=torch.uint8)
+    sem[1, 2, 3] = torch.tensor([255, 0, 51], dtype=torch.uint8)
+    sem[0, 0, 0] = 255  # outside the body: dropped
+    v = volume_tensor(occ, sem)
+    assert v.shape == (4, Z, Y, X)
+    assert v[0, 3, 2, 1] == 1 and v[0].sum() == 1
+    assert torch.allclose(v[1:, 3, 2, 1], torch.tensor([1.0, 0.0, 0.2]))
+    assert v[1:].sum() == pytest.approx(1.2)
+    assert torch.equal(occupancy_xyz(v[0]).bool(), occ)
+    assert volume_tensor(occ[None].expand(2, -1, -1, -1), sem[None].expand(2, -1, -1, -1, -1)).shape == (2, 4, Z, Y, X)
+
+
+def test_weighted_bce_against_torchs_weighted_cross_entropy():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 3, 4, 5, generator=g) * 3
+    y = torch.rand(2, 3, 4, 5, generator=g) > 0.7
+    w = torch.where(y, 0.7, 0.3)
+    ref = torch.nn.functional.binary_cross_entropy_with_logits(logits, y.float(), weight=w)
+    assert float(weighted_bce(logits, y, 0.7)) == pytest.approx(float(ref), rel=1e-6)
+    # Extreme logits stay finite.
+    assert torch.isfinite(weighted_bce(torch.tensor([80.0, -80.0]), torch.tensor([0.0, 1.0])))
+
+
+def test_soft_projection_is_the_max_of_a_binary_volume_and_a_product_otherwise():
+    g = torch.Generator().manual_seed(1)
+    b = (torch.rand(2, 7, 5, 6, generator=g) > 0.8).float()
+    assert torch.allclose(soft_projection(b, 1), b.amax(1), atol=1e-5)
+    p = torch.rand(2, 7, 5, 6, generator=g) * 0.9
+    naive = torch.ones(2, 5, 6)
+    for z in range(7):
+        naive = naive * (1 - p[:, z])
+    assert torch.allclose(soft_projection(p, 1), 1 - naive, atol=1e-6)
+
+
+def test_silhouette_losses_vanish_for_a_confident_correct_volume():
+    g = torch.Generator().manual_seed(2)
+    y = torch.rand(1, 8, 6, 5, generator=g) > 0.6
+    logits = torch.where(y, 30.0, -30.0)
+    front, side = silhouette_losses(logits, y)
+    assert float(front) < 1e-4 and float(side) < 1e-4
+    empty_front, empty_side = silhouette_losses(torch.full_like(logits, -30.0), y)  # nothing predicted
+    assert float(empty_front) > 5.0 and float(empty_side) > 5.0
+
+
+def test_vft_equals_the_voxel_by_voxel_transformation():
+    g = torch.Generator().manual_seed(3)
+    vft = VolumetricFeatureTransform(5, 3)
+    assert torch.equal(vft(torch.ones(1, 3, 2, 4, 4), torch.randn(1, 5, 4, 4)), torch.ones(1, 3, 2, 4, 4))  # starts as the identity
+    with torch.no_grad():
+        vft.affine.weight.normal_(generator=g)
+        vft.affine.bias.normal_(generator=g)
+    vol = torch.randn(2, 3, 4, 6, 5, generator=g)
+    img = torch.randn(2, 5, 6, 5, generator=g)
+    scale, shift = vft.affine(img).chunk(2, 1)
+    assert torch.allclose(vft(vol, img), vft_reference(vol, scale, shift), atol=1e-6)
+
+
+def test_front_depth_and_normals_of_a_voxelised_sphere():
+    Z = Y = X = 48
+    c = torch.tensor([24.0, 24.0, 24.0])  # (z, y, x) centre, voxels
+    r = 15.0
+    zz, yy, xx = torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in (Z, Y, X)], indexing="ij")
+    occ = (((zz - c[0]) ** 2 + (yy - c[1]) ** 2 + (xx - c[2]) ** 2) <= r * r).float()
+    depth, cover, n = front_depth_normals(occ[None])
+    dy, dx = yy[0] - c[1], xx[0] - c[2]
+    rho2 = dy * dy + dx * dx
+    inner = rho2 <= (0.7 * r) ** 2
+    front = c[0] - torch.sqrt((r * r - rho2).clamp_min(0))  # the analytic front surface
+    assert torch.equal(cover[0] > 0.5, (occ.amax(0) > 0))
+    # The first occupied voxel's centre lies within one voxel behind the true surface.
+    err = depth[0][inner] - front[inner]
+    assert float(err.min()) >= -0.01 and float(err.max()) <= 1.0
+    true_n = torch.stack([dx, dy, front - c[0]], 0) / r  # (x, y, z) of (p - c) / r
+    cos = (n[0] * true_n).sum(0)[inner]
+    assert float(cos.mean()) > 0.96 and float(cos.min()) > 0.9  # a binary staircase: about 13 degrees on average
+    assert torch.all(n[0, 2][inner] < 0)  # facing the camera
+    assert torch.all(n[0][:, ~(cover[0] >= 0.5)] == 0)
+
+
+def test_normal_loss_counts_masked_pixels_only():
+    a = torch.zeros(1, 3, 2, 2)
+    b = torch.zeros(1, 3, 2, 2)
+    b[0, :, 0, 0] = 1.0
+    b[0, :, 1, 1] = 5.0  # outside the mask
+    mask = torch.tensor([[[True, True], [False, False]]])
+    assert float(normal_loss(a, b, mask)) == pytest.approx(3.0 / 6.0)
+
+
+def test_vol2vol_shapes_and_clear_errors():
+    cfg = DeepHumanConfig()
+    net = Vol2Vol(cfg)
+    vol = torch.zeros(1, 4, 32, 64, 32)
+    img = torch.zeros(1, 4, 64, 32)
+    assert net(vol, img).shape == (1, 1, 32, 64, 32)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        net(torch.zeros(1, 4, 32, 48, 32), torch.zeros(1, 4, 48, 32))
+    with pytest.raises(ValueError, match="matching the volume's columns"):
+        net(vol, torch.zeros(1, 4, 32, 32))
+    with pytest.raises(ValueError, match=r"\(B, 4, Z, Y, X\)"):
+        net(torch.zeros(1, 3, 32, 64, 32), img)
+    assert Vol2Vol(DeepHumanConfig(vft=False))(vol).shape == (1, 1, 32, 64, 32)
+
+
+def test_an_untrained_refiner_returns_the_coarse_normals():
+    g = torch.Generator().manual_seed(4)
+    coarse = torch.nn.functional.normalize(torch.randn(1, 3, 32, 16, generator=g), dim=1)
+    out = NormalRefiner()(torch.rand(1, 4, 32, 16, generator=g), coarse)
+    assert torch.allclose(out, coarse, atol=1e-6)
+
+
+def test_deephuman_forward_gives_occupancy_and_both_normal_maps():
+    net = DeepHuman()
+    out = net(torch.zeros(1, 4, 32, 64, 32), torch.zeros(1, 4, 64, 32), torch.zeros(1, 4, 128, 64))
+    assert out["logits"].shape == (1, 32, 64, 32)
+    assert out["coarse_normals"].shape == (1, 3, 64, 32)
+    assert out["normals"].shape == (1, 3, 128, 64)
+
+
+def test_vol2vol_learns_a_clothing_layer_on_two_examples():
+    """The tiny overfit: one body (an ellipsoid) and two truths, the body grown by two voxels on
+    the left or on the right half, as the image marks: only the image tells the two examples
+    apart, so the fusion must carry it."""
+    torch.manual_seed(0)
+    Z, Y, X = 32, 32, 32
+    zz, yy, xx = torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in (Z, Y, X)], indexing="ij")
+
+    def ellipsoid(a, b, c):
+        return (((zz - 16) / a) ** 2 + ((yy - 16) / b) ** 2 + ((xx - 16) / c) ** 2) <= 1
+
+    body = torch.stack([ellipsoid(6, 10, 5)] * 2)
+    grown = torch.stack([ellipsoid(8, 12, 7)] * 2)
+    side = xx[0] < 16  # the image's mark: clothes on the left half (example 0) or the right (1)
+    truth = torch.stack([torch.where(side, grown[0], body[0]), torch.where(~side, grown[1], body[1])])
+    vol = torch.stack([volume_tensor(occupancy_xyz(b.float()), None).expand(1, -1, -1, -1) for b in body])
+    vol = torch.cat([vol, torch.zeros(2, 3, Z, Y, X)], 1)
+    img = torch.zeros(2, 4, Y, X)
+    img[0, 0] = side.float()
+    img[1, 0] = (~side).float()
+    net = Vol2Vol(DeepHumanConfig(features=(4, 8, 8, 16, 16)))  # a tiny one (without the fusion: IoU 0.68)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(100):
+        logits = net(vol, img)[:, 0]
+        loss = weighted_bce(logits, truth, 0.5)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pred = net(vol, img)[:, 0] > 0
+    iou = [float((pred[i] & truth[i]).sum() / (pred[i] | truth[i]).sum()) for i in range(2)]
+    body_iou = [float((body[i] & truth[i]).sum() / (body[i] | truth[i]).sum()) for i in range(2)]
+    assert min(iou) > 0.9 and min(iou) > max(body_iou) + 0.05, (iou, body_iou)
+    assert math.isfinite(float(loss.detach()))
