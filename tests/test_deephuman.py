@@ -180,3 +180,92 @@ def test_vol2vol_learns_a_clothing_layer_on_two_examples():
     body_iou = [float((body[i] & truth[i]).sum() / (body[i] | truth[i]).sum()) for i in range(2)]
     assert min(iou) > 0.9 and min(iou) > max(body_iou) + 0.05, (iou, body_iou)
     assert math.isfinite(float(loss.detach()))
+
+
+# ---------------------------------------------------------------------- training data
+def test_grid_around_holds_the_box_with_its_margin_in_cubic_voxels():
+    from humanfield.models.deephuman_data import grid_around
+
+    v = torch.tensor([[-0.3, -0.9, 2.0], [0.3, 0.8, 2.4]])
+    origin, voxel = grid_around(v, (32, 64, 32), 0.1)
+    far = origin + voxel * (torch.tensor([32.0, 64.0, 32.0]) - 1)
+    pad = 0.1 * 1.7
+    assert torch.all(origin <= v.amin(0) - pad + 1e-5) and torch.all(far >= v.amax(0) + pad - 1e-5)
+    assert voxel == pytest.approx((1.7 + 2 * pad) / 63, rel=1e-5)  # the tallest side fits exactly
+    assert torch.allclose(0.5 * (origin + far), v.mean(0), atol=1e-6)
+
+
+def test_columns_image_samples_where_each_column_projects():
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_data import columns_image
+
+    W, H = 64, 80
+    cam = Camera(torch.tensor([70.0]), torch.tensor([75.0]), torch.tensor([31.5]), torch.tensor([40.0]), torch.eye(3)[None], torch.zeros(1, 3), W, H)
+    vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    image = torch.stack([uu, vv])  # each pixel holds its own coordinates
+    origin, voxel, depth = torch.tensor([-0.4, -0.5, 2.0]), 0.025, 2.5
+    shape = (32, 40, 32)
+    col = columns_image(image, cam, origin, voxel, shape, depth)
+    assert col.shape == (2, 40, 32)
+    x = origin[0] + voxel * torch.arange(32.0)
+    y = origin[1] + voxel * torch.arange(40.0)
+    u = 70.0 * x / depth + 31.5
+    v = 75.0 * y / depth + 40.0
+    inside = ((u >= 0) & (u <= W - 1))[None, :] & ((v >= 0) & (v <= H - 1))[:, None]
+    assert inside.float().mean() > 0.8
+    assert torch.allclose(col[0][inside], u[None, :].expand(40, -1)[inside], atol=1e-3)
+    assert torch.allclose(col[1][inside], v[:, None].expand(-1, 32)[inside], atol=1e-3)
+    fine = columns_image(image, cam, origin, voxel, shape, depth, scale=2)
+    assert fine.shape == (2, 80, 64)
+    # The fine grid's sub-columns straddle each column's centre.
+    assert torch.allclose(fine[0, 0, 0:2].mean(), col[0, 0, 0], atol=1e-3) or not bool(inside[0, 0])
+
+
+def test_examples_put_the_body_inside_its_dressed_truth(body_model):
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.models.deephuman_data import Vol2VolDataConfig, examples_from_engine, network_inputs, pack, unpack
+
+    cfg = Vol2VolDataConfig(volume_shape=(32, 64, 32), body="truth", width=96, height=128, batch=4, dressed=0.5)
+    eng = TrainingDataEngine(body_model, EngineConfig(width=96, height=128, outputs=("mask", "vertices"), batch_size=4, split="test", dressed=0.5), seed=5)
+    rows = examples_from_engine(body_model, eng, 0, cfg)
+    assert {r["dressed"] for r in rows} == {True, False}
+    for r in rows:
+        vol, img, truth = network_inputs(r, cfg.volume_shape, body_model.faces, body_model.semantics)
+        body = vol[0] > 0.5
+        assert vol.shape == (4, 32, 64, 32) and img.shape == (4, 64, 32) and truth.shape == (32, 64, 32)  # (C, Z, Y, X)
+        assert int(body.sum()) > 500
+        if r["dressed"]:  # clothes lie outside the body: the truth holds it
+            assert float((body & truth).sum() / body.sum()) > 0.99 and int(truth.sum()) > int(body.sum())
+        else:
+            assert torch.equal(body, truth)
+        # The mask seen at the columns covers the body's front projection (perspective aside).
+        proj = body.any(0)
+        assert float(((img[0] > 0.5) & proj).sum() / proj.sum()) > 0.6
+        assert torch.all(vol[1:][:, ~body] == 0)
+        assert torch.equal(unpack(pack(truth), truth.shape), truth)
+
+
+def test_a_tiny_vol2vol_run_resumes_and_reports_against_the_floor(tmp_path, body_model):
+    import json
+
+    from humanfield.models.deephuman_data import Vol2VolDataConfig
+    from humanfield.models.deephuman_train import Vol2VolRun, Vol2VolTrainConfig, load_network, train
+
+    data = Vol2VolDataConfig(volume_shape=(32, 64, 32), width=96, height=128, batch=4)
+    run = Vol2VolRun(model=DeepHumanConfig(features=(4, 8, 8, 16, 16)), data=data,
+                     train=Vol2VolTrainConfig(train_examples=4, val_examples=2, steps=6, log_every=2, save_every=3))  # fmt: skip
+    path = train(body_model, run, tmp_path / "run", tmp_path / "data", max_seconds=None)
+    net, meta = load_network(path)
+    assert meta["steps"] == "6"
+    val = json.loads(meta["val"])
+    assert 0.0 < val["body_iou_zshift"] <= 1.0 and 0.0 <= val["iou_zshift"] <= 1.0
+    longer = Vol2VolRun(model=run.model, data=data, train=Vol2VolTrainConfig(train_examples=4, val_examples=2, steps=6, log_every=2, save_every=3, lr=1e-3))
+    with pytest.raises(ValueError, match="another configuration"):
+        train(body_model, longer, tmp_path / "run", tmp_path / "data")
+    # Resuming a finished run keeps its step and weights.
+    again = train(body_model, run, tmp_path / "run", tmp_path / "data")
+    net2, meta2 = load_network(again)
+    assert meta2["steps"] == "6"
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), net2.state_dict().values()))
+    steps = [json.loads(line)["step"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6]

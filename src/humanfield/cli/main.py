@@ -678,8 +678,10 @@ def cmd_train(args: argparse.Namespace) -> None:
         return _train_pose_prior(args)
     if args.what == "imphmr":
         return _train_imphmr(args)
+    if args.what == "deephuman":
+        return _train_deephuman(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman)")
     run = RunConfig.load(args.config) if args.config else RunConfig()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -755,6 +757,48 @@ def _train_imphmr(args: argparse.Namespace) -> None:
         )
     last = pathlib.Path(args.out) / "last.safetensors"
     print(f"wrote {path}" + (f" (resumable state in {last})" if last.is_file() else " (a run of the lifting path alone: nothing to resume)"))
+
+
+def _train_deephuman(args: argparse.Namespace) -> None:
+    """humanfield train deephuman: vol2vol on the engine's dressed people (resumable)."""
+    import dataclasses
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.deephuman_train import Vol2VolRun, train
+    from humanfield.paths import cache_dir
+
+    run = Vol2VolRun()
+    if args.config:
+        try:
+            run = Vol2VolRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        run = dataclasses.replace(run, train=dataclasses.replace(run.train, steps=min(args.iterations, run.train.steps)))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    with Progress(*cols, redirect_stdout=False) as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        train_task = bar.add_task("training", total=run.train.steps, terms="")
+
+        def on_log(rec: dict) -> None:
+            bar.update(train_task, completed=rec["step"], terms=" ".join(f"{k} {rec[k]:.4f}" for k in ("occupancy", "front", "side")))
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+        )
+    val = json.loads((pathlib.Path(args.out) / "model.json").read_text())["val"]
+    print(f"wrote {path}: held-out IoU (z-shift) {val['iou_zshift']:.3f}, the body estimate's {val['body_iou_zshift']:.3f} "
+          f"({val['examples']} examples; resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
 
 def _train_pose_prior(args: argparse.Namespace) -> None:
@@ -869,8 +913,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable)")
-    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr"])
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman"])
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
     p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")

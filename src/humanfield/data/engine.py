@@ -20,7 +20,8 @@ confidence, dropout and left-right swap statistics measured by running mediapipe
 ``scripts/calibrate_detector_noise.py``), ``heatmaps``, ``depth``, ``normals``,
 ``semantic_map``, ``image`` (shaded, skin tone over a background), ``semantic_volume`` and
 ``occupancy`` (DeepHuman's 128 x 192 x 128 camera-space grid: the naked body's occupancy and
-nearest-point semantics, and the true, possibly dressed, occupancy on the same grid).
+nearest-point semantics, and the true, possibly dressed, occupancy on the same grid) and
+``vertices`` (the person's surface in the world, dressed where dressed).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from humanfield.body.params import BodyParams
 from humanfield.body.parts import PART_NAMES
 from humanfield.geometry.camera import Camera
 
-OUTPUTS = ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image", "semantic_volume", "occupancy")
+OUTPUTS = ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image", "semantic_volume", "occupancy", "vertices")
 P = {n: i for i, n in enumerate(PART_NAMES)}
 
 # Garments: part -> thickness (m) at the part (per-vertex offsets, smoothed over the mesh).
@@ -357,6 +358,8 @@ class TrainingDataEngine:
             res["mask"] = mask
         if "depth" in want:
             res["depth"] = ras.depth
+        if "vertices" in want:  # the person's surface (dressed where dressed), world, (B, V, 3)
+            res["vertices"] = dressed_v
         if "normals" in want or "image" in want:
             nc = _vertex_normals(dressed_v, faces) @ cams.R.transpose(1, 2)  # camera-space normals
             normals = torch.nn.functional.normalize(ras.interpolate(nc, faces), dim=-1)

@@ -10,7 +10,8 @@ change):
   the semantic map of the fitted body; see docs/deephuman.md).
 * **vol2vol H**: the semantic volume (B, 4, Z, Y, X) (occupancy + code) through 5 convolutions
   down (8-16-32-64-128) and 5 transposed convolutions up with skip connections, to occupancy
-  logits (B, 1, Z, Y, X). At every encoder level the matching image level is fused in by the
+  logits (B, 1, Z, Y, X), as a correction of the input body's occupancy (an untrained H
+  returns the body). At every encoder level the matching image level is fused in by the
   volumetric feature transformation (:class:`VolumetricFeatureTransform`): per pixel a scale and
   a shift, carried along the depth axis and applied to every voxel of that column.
 * **Normal refinement R**: a U-Net from the image and the normal map of the predicted volume's
@@ -204,6 +205,12 @@ class Vol2Vol(nn.Module):
             c_out = f[lvl - 1] if lvl > 0 else 1
             ups.append(nn.ConvTranspose3d(c_in, c_out, 4, 2, 1))
         self.up = nn.ModuleList(ups)
+        # A correction of the body: the logits start at +-prior on the input's occupancy
+        # (the last layer zero-initialised), so an untrained H returns the body estimate
+        # itself (the floor of the benchmark) and the silhouette losses start small.
+        nn.init.zeros_(self.up[-1].weight)
+        nn.init.zeros_(self.up[-1].bias)
+        self.prior = 6.0
         self.act = nn.LeakyReLU(0.2)
 
     def check(self, volume: torch.Tensor, image: torch.Tensor | None) -> None:
@@ -234,8 +241,8 @@ class Vol2Vol(nn.Module):
                 x = torch.cat([x, skips[n - 1 - k]], 1)
             x = up(x)
             if k < n - 1:
-                x = torch.relu(x)
-        return x
+                x = self.act(x)
+        return x + self.prior * (2.0 * volume[:, :1] - 1.0)
 
 
 class NormalRefiner(nn.Module):
@@ -286,6 +293,12 @@ class DeepHuman(nn.Module):
         self.cfg = cfg
         self.vol2vol = Vol2Vol(cfg)
         self.refiner = NormalRefiner(cfg)
+
+    def metadata(self) -> dict[str, str]:
+        """safetensors metadata: the format and the network's sizes."""
+        import json
+
+        return {"format": "humanfield.deephuman/1", "config": json.dumps(dataclasses.asdict(self.cfg))}
 
     def forward(self, volume: torch.Tensor, image: torch.Tensor | None = None, fine_image: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         logits = self.vol2vol(volume, image)[:, 0]

@@ -1,0 +1,249 @@
+"""Training examples for DeepHuman's vol2vol from the training-data engine (issue 7).
+
+One example is a person of the engine (a real mocap pose on Anny, population shape, dressed or
+not, a phone-like camera) seen through what a real photo's pipeline would give:
+
+* **The body estimate** the pipeline would hand to vol2vol. ``body="perturbed"`` (default) is
+  the true naked body with the errors of a single-view fit: noise on the driven joints'
+  rotations and on the phenotypes, and a scale about the camera centre (which leaves the
+  projection unchanged: single-view depth and size are one unknown). ``body="truth"`` is the
+  true naked body. (The body that the photo pipeline fits to each render is the issue's ask;
+  at 1-2 s a fit, it is left for a later data run: docs/deephuman.md.)
+* **The grid**: camera-space, axis-aligned, cubic voxels around the *estimate*'s box grown by
+  ``margin`` per side (room for clothes), as at inference where the truth is unknown.
+* **The input volume**: the estimate's occupancy and nearest semantics code in that grid.
+* **The column image**: the person mask (the true dressed silhouette) and the estimate's
+  semantic map, rendered by the engine's camera and resampled at the grid's columns
+  (:func:`columns_image`).
+* **The truth**: the dressed person's occupancy in the same grid.
+
+Stored compactly (occupancies bit-packed, the semantics recomputed when loaded from the
+estimate's camera-space vertices at a stride of 2 voxels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+from typing import Callable
+
+import numpy as np
+import torch
+
+from humanfield.geometry.camera import Camera
+
+
+@dataclasses.dataclass(frozen=True)
+class Vol2VolDataConfig:
+    """What :func:`make_examples` makes.
+
+    Attributes:
+        volume_shape: (X, Y, Z) voxels; sides multiples of 32.
+        width, height: the engine's render (pixels) before resampling onto the columns.
+        margin: the grid's padding around the estimate's box (fraction of its largest side).
+        body: "perturbed" or "truth" (see the module doc).
+        pose_noise: rotation noise of the driven joints (radians, per axis).
+        shape_noise: phenotype noise (clamped to [0, 1]).
+        scale_noise: log-normal std of the scale about the camera centre.
+        dressed: share of dressed people.
+        batch: engine batch size.
+    """
+
+    volume_shape: tuple[int, int, int] = (64, 96, 64)
+    width: int = 192
+    height: int = 256
+    margin: float = 0.08
+    body: str = "perturbed"
+    pose_noise: float = 0.08
+    shape_noise: float = 0.05
+    scale_noise: float = 0.03
+    dressed: float = 0.9
+    batch: int = 8
+
+    def __post_init__(self) -> None:
+        if self.body not in ("perturbed", "truth"):
+            raise ValueError(f"body must be 'perturbed' or 'truth', got {self.body!r}")
+        if any(s % 32 for s in self.volume_shape):
+            raise ValueError(f"volume sides {self.volume_shape} must be multiples of 32")
+
+
+# ---------------------------------------------------------------------- pure functions
+def grid_around(vertices_c: torch.Tensor, shape: tuple[int, int, int], margin: float) -> tuple[torch.Tensor, float]:
+    """Origin (3,) (the centre of voxel [0, 0, 0]) and voxel size of a cubic-voxel grid of
+    ``shape`` (X, Y, Z) centred on camera-space vertices' (V, 3) box, the box grown by
+    ``margin`` x its largest side on every side fitting along every axis."""
+    lo, hi = vertices_c.amin(0), vertices_c.amax(0)
+    n = torch.tensor(shape, dtype=torch.float32)
+    pad = margin * float((hi - lo).max())
+    voxel = float(((hi - lo + 2 * pad) / (n - 1)).max())
+    origin = 0.5 * (lo + hi) - 0.5 * (n - 1) * voxel
+    return origin.float(), voxel
+
+
+def columns_image(image: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int],
+                  depth: float, scale: int = 1) -> torch.Tensor:  # fmt: skip
+    """The image's channels (C, H, W) sampled at the grid's columns: (C, Y scale, X scale).
+
+    Column (x, y)'s centre at camera-space depth ``depth`` (the body's mean depth) is
+    projected with ``camera``'s intrinsics and the image is sampled bilinearly there (zero
+    outside). ``scale`` > 1 samples scale x scale points per column (at the sub-column
+    centres), for the normal refinement's finer grid. Differentiable in the image."""
+    X, Y, _ = shape
+    cam = camera.to(dtype=torch.float32)
+    fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
+    sx = (torch.arange(X * scale, dtype=torch.float32) + 0.5) / scale - 0.5  # column index coordinates
+    sy = (torch.arange(Y * scale, dtype=torch.float32) + 0.5) / scale - 0.5
+    px = float(origin[0]) + voxel * sx
+    py = float(origin[1]) + voxel * sy
+    u = fx * px / depth + cx
+    v = fy * py / depth + cy
+    C, H, W = image.shape
+    # grid_sample's normalised coordinates, align_corners=True: -1 at pixel 0, +1 at pixel W - 1.
+    gu = (2 * u / max(W - 1, 1) - 1)[None, :].expand(Y * scale, -1)
+    gv = (2 * v / max(H - 1, 1) - 1)[:, None].expand(-1, X * scale)
+    grid = torch.stack([gu, gv], -1)[None]
+    return torch.nn.functional.grid_sample(image[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
+
+
+def pack(occ: torch.Tensor) -> np.ndarray:
+    """(X, Y, Z) bool -> bit-packed uint8 (X Y Z / 8,)."""
+    return np.packbits(occ.numpy().astype(bool).reshape(-1))
+
+
+def unpack(bits: np.ndarray, shape: tuple[int, int, int]) -> torch.Tensor:
+    n = int(np.prod(shape))
+    return torch.from_numpy(np.unpackbits(bits)[:n].reshape(shape).astype(bool))
+
+
+def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: float, shape_noise: float):
+    """``params`` (BodyParams, batch B) with the errors of a single-view fit: Gaussian
+    rotation-vector noise on ``joints`` and on the root, phenotype noise (clamped)."""
+    from humanfield.body import BodyParams
+
+    B = params.body_pose.shape[0]
+    pose = params.body_pose.clone()
+    pose[:, joints] = pose[:, joints] + pose_noise * torch.randn(B, len(joints), 3, generator=g)
+    orient = params.global_orient + 0.5 * pose_noise * torch.randn(B, 3, generator=g)
+    shape = (params.shape + shape_noise * torch.randn(params.shape.shape, generator=g)).clamp(0, 1)
+    return BodyParams(orient, pose, params.transl, shape)
+
+
+# ---------------------------------------------------------------------- examples
+def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig) -> list[dict]:
+    """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays."""
+    from humanfield.body import BodyParams
+    from humanfield.models.imphmr import POSE_JOINTS
+    from humanfield.render.raster import parity_occupancy, rasterize
+
+    batch = engine.batch(index)
+    g = torch.Generator().manual_seed(1_000_003 * engine.seed + index)
+    params = BodyParams(batch["global_orient"], batch["body_pose"], batch["transl"], batch["shape"])
+    B = params.body_pose.shape[0]
+    cams = _cameras(batch, cfg)
+    with torch.no_grad():
+        true_v = model(params).vertices
+        if cfg.body == "perturbed":
+            joints = [model.joint_names.index(n) for n in POSE_JOINTS]
+            est = perturb_body(params, g, joints, cfg.pose_noise, cfg.shape_noise)
+            est_v = model(est).vertices
+        else:
+            est_v = true_v
+    faces = model.faces
+    dressed = batch["dressed"]
+    dressed_v = batch["vertices"]  # the engine's person, dressed where dressed
+    est_c = cams.world_to_camera(est_v.float())
+    if cfg.body == "perturbed":  # the scale about the camera centre: same projection, other depth
+        s = torch.exp(cfg.scale_noise * torch.randn(B, generator=g))
+        est_c = est_c * s[:, None, None]
+    true_c = cams.world_to_camera(dressed_v.float())
+    # Renders: the person's mask and the estimate's semantic map, in the engine's camera.
+    est_w = (est_c - cams.t[:, None]) @ cams.R  # back to the world (after the scale)
+    ras = rasterize(est_w, faces, cams, attributes=True)
+    sem_map = ras.interpolate(model.semantics.float(), faces)  # (B, H, W, 3)
+    mask = batch["mask"].float()
+    out = []
+    for b in range(B):
+        origin, voxel = grid_around(est_c[b], cfg.volume_shape, cfg.margin)
+        body_occ = parity_occupancy((est_c[b] - origin) / voxel, faces, cfg.volume_shape)
+        true_occ = parity_occupancy((true_c[b] - origin) / voxel, faces, cfg.volume_shape)
+        img = torch.cat([mask[b][None], sem_map[b].permute(2, 0, 1)], 0)
+        col = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, float(est_c[b, :, 2].mean()))
+        out.append({
+            "body": pack(body_occ), "truth": pack(true_occ), "vertices": est_c[b].half().numpy(),
+            "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
+            "voxel": np.float32(voxel), "dressed": bool(dressed[b]),
+        })  # fmt: skip
+    return out
+
+
+def _cameras(batch: dict, cfg: Vol2VolDataConfig) -> Camera:
+    K = batch["K"]
+    return Camera(K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], batch["R"], batch["t"], cfg.width, cfg.height)
+
+
+def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tensor, semantics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A stored example -> (volume (4, Z, Y, X), column image (4, Y, X), truth (Z, Y, X) bool)."""
+    from humanfield.data.engine import volume_semantics
+    from humanfield.models.deephuman import volume_tensor
+
+    occ = unpack(example["body"], shape)
+    v = torch.from_numpy(np.asarray(example["vertices"], dtype=np.float32))
+    origin = torch.from_numpy(np.asarray(example["origin"], dtype=np.float32))
+    sem = volume_semantics(occ, v, faces, semantics, origin, float(example["voxel"]), 2)
+    vol = volume_tensor(occ, sem)
+    truth = unpack(example["truth"], shape).permute(2, 1, 0)
+    img = torch.from_numpy(np.asarray(example["image"])).float() / 255.0
+    return vol, img, truth
+
+
+def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, seed: int, cfg: Vol2VolDataConfig = Vol2VolDataConfig(),
+                  shard: int = 64, progress: Callable[[str, float], None] | None = None) -> list[pathlib.Path]:  # fmt: skip
+    """Write (or reuse) ``count`` examples of ``split``'s subjects in shards (.npz); returns
+    their paths. Resumable: finished shards are kept."""
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.io import atomic_path
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=cfg.batch, split=split,
+                                                 dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
+    X, Y, Z = cfg.volume_shape
+    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}"
+    shards = math.ceil(count / shard)
+    paths = []
+    for s in range(shards):
+        path = out / f"{tag}-{s:04d}.npz"
+        paths.append(path)
+        if path.is_file():
+            try:
+                with np.load(path) as z:
+                    z["body"]
+                continue
+            except Exception:  # cut short by an interrupted run
+                path.unlink()
+        n = min(shard, count - s * shard)
+        rows: list[dict] = []
+        first = s * shard // cfg.batch
+        k = 0
+        while len(rows) < n:
+            rows += examples_from_engine(model, eng, first + k, cfg)
+            k += 1
+        rows = rows[:n]
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **{key: np.stack([r[key] for r in rows]) for key in rows[0]})
+        if progress:
+            progress(f"{split} data", (s + 1) / shards)
+    return paths
+
+
+def load_examples(paths: list[pathlib.Path]) -> list[dict]:
+    """Stored shards -> a list of example dicts."""
+    out = []
+    for p in paths:
+        with np.load(p) as z:
+            cols = {k: z[k] for k in z.files}
+        n = len(cols["body"])
+        out += [{k: v[i] for k, v in cols.items()} for i in range(n)]
+    return out

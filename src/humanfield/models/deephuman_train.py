@@ -1,0 +1,214 @@
+"""Training and evaluation of DeepHuman's vol2vol (:mod:`humanfield.models.deephuman`) on the
+examples of :mod:`humanfield.models.deephuman_data`.
+
+The first stage of the seed's schedule: H alone, with the weighted occupancy loss (gamma) and
+the front and side silhouette losses (lambda_FS, lambda_SS). Adam; resumable (``last.safetensors``
+holds the network, Adam's state and the step); data-parallel under torchrun (each process takes
+its share of every batch, gradients averaged), as for imGHUM and ImpHMR.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Callable
+
+import torch
+
+from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, silhouette_losses, weighted_bce
+from humanfield.models.deephuman_data import Vol2VolDataConfig, load_examples, make_examples, network_inputs
+
+
+@dataclasses.dataclass(frozen=True)
+class Vol2VolTrainConfig:
+    """Attributes: train/val example counts and seeds (validation: the held-out "test" mocap
+    subjects), steps, batch, Adam's learning rate (the paper's 2e-4), the loss weights
+    (gamma, lambda_FS, lambda_SS), the model seed, and how often to log and save."""
+
+    train_examples: int = 2048
+    val_examples: int = 64
+    data_seed: int = 0
+    val_seed: int = 1
+    steps: int = 20000
+    batch: int = 2
+    lr: float = 2e-4
+    gamma: float = 0.7
+    w_front: float = 0.1
+    w_side: float = 0.1
+    seed: int = 0
+    log_every: int = 50
+    save_every: int = 500
+
+
+@dataclasses.dataclass(frozen=True)
+class Vol2VolRun:
+    model: DeepHumanConfig = DeepHumanConfig()
+    data: Vol2VolDataConfig = Vol2VolDataConfig()
+    train: Vol2VolTrainConfig = Vol2VolTrainConfig()
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Vol2VolRun":
+        def tup(x):
+            return tuple(x) if isinstance(x, list) else x
+
+        m = {k: tup(v) for k, v in d.get("model", {}).items()}
+        dd = {k: tup(v) for k, v in d.get("data", {}).items()}
+        return cls(DeepHumanConfig(**m), Vol2VolDataConfig(**dd), Vol2VolTrainConfig(**d.get("train", {})))
+
+
+def loss_terms(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, truth: torch.Tensor, cfg: Vol2VolTrainConfig) -> dict[str, torch.Tensor]:
+    logits = net.vol2vol(vol, img)[:, 0]
+    front, side = silhouette_losses(logits, truth)
+    terms = {"occupancy": weighted_bce(logits, truth, cfg.gamma), "front": front, "side": side}
+    terms["total"] = terms["occupancy"] + cfg.w_front * front + cfg.w_side * side
+    return terms
+
+
+class _Inputs:
+    """Examples -> network tensors, the semantic volumes computed once and kept (uint8)."""
+
+    def __init__(self, examples: list[dict], shape, faces, semantics) -> None:
+        self.rows = []
+        for e in examples:
+            vol, img, truth = network_inputs(e, shape, faces, semantics)
+            self.rows.append(((vol * 255).round().to(torch.uint8), (img * 255).round().to(torch.uint8), truth))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def batch(self, idx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        vs, ims, ts = zip(*(self.rows[int(i)] for i in idx))
+        return torch.stack(vs).float() / 255.0, torch.stack(ims).float() / 255.0, torch.stack(ts)
+
+
+def save_network(path: pathlib.Path, net: DeepHuman, meta: dict) -> None:
+    from safetensors.torch import save_file
+
+    from humanfield.io import atomic_path
+
+    m = net.metadata()
+    m.update({k: str(v) for k, v in meta.items()})
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp), metadata=m)
+
+
+def load_network(path: str | pathlib.Path) -> tuple[DeepHuman, dict]:
+    """A :class:`DeepHuman` and its metadata from a :func:`save_network` file."""
+    from safetensors import safe_open
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no DeepHuman checkpoint there")
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("format") != "humanfield.deephuman/1":
+        raise ValueError(f"{path}: not a DeepHuman checkpoint (format {meta.get('format')!r})")
+    net = DeepHuman(Vol2VolRun.from_dict({"model": json.loads(meta["config"])}).model)
+    net.load_state_dict(tensors)
+    return net.eval(), meta
+
+
+@torch.no_grad()
+def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None) -> dict[str, float]:
+    """Mean IoU with z-shift (:func:`~humanfield.metrics.iou_zshift`) over ``inputs`` of vol2vol's
+    occupancy and of the body estimate's (the floor), against the truth."""
+    from humanfield.metrics import iou_zshift
+
+    net.eval()
+    ious, floor = [], []
+    for i in range(len(inputs)):
+        vol, img, truth = inputs.batch([i])
+        pred = net.vol2vol(vol, img)[0, 0] > 0
+        t = truth[0].permute(2, 1, 0)
+        ious.append(float(iou_zshift(pred.permute(2, 1, 0), t, max_shift)[0]))
+        floor.append(float(iou_zshift((vol[0, 0] > 0.5).permute(2, 1, 0), t, max_shift)[0]))
+    return {"iou_zshift": sum(ious) / len(ious), "body_iou_zshift": sum(floor) / len(floor), "examples": len(ious)}
+
+
+def train(
+    model,
+    run: Vol2VolRun,
+    out_dir: str | pathlib.Path,
+    data_dir: str | pathlib.Path,
+    max_seconds: float | None = None,
+    on_log: Callable[[dict], None] | None = None,
+    on_data: Callable[[str, float], None] | None = None,
+) -> pathlib.Path:
+    """Train (or resume) vol2vol; returns the path of ``model.safetensors``.
+
+    ``out_dir``: ``config.json`` (a resumed run must match), ``last.safetensors`` (resumable
+    state), ``model.safetensors`` (the network, with its provenance and the validation IoUs),
+    ``log.jsonl``."""
+    from humanfield.models.train import _average_gradients, _dist_setup, load_state, save_state
+
+    cfg = run.train
+    rank, world, _ = _dist_setup("cpu")
+    if cfg.batch % world:
+        raise ValueError(f"batch {cfg.batch} is not divisible by {world} processes")
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        if json.loads(cfg_path.read_text()) != run.to_dict():
+            raise ValueError(f"{cfg_path}: this run was started with another configuration; use a new --out")
+    elif rank == 0:
+        cfg_path.write_text(json.dumps(run.to_dict(), indent=2))
+    t0 = time.perf_counter()
+    tr = make_examples(model, data_dir, cfg.train_examples, "train", cfg.data_seed, run.data, progress=on_data if rank == 0 else None)
+    va = make_examples(model, data_dir, cfg.val_examples, "test", cfg.val_seed, run.data, progress=on_data if rank == 0 else None)
+    shape = run.data.volume_shape
+    data = _Inputs(load_examples(tr), shape, model.faces, model.semantics)
+    val = _Inputs(load_examples(va), shape, model.faces, model.semantics)
+    data_seconds = time.perf_counter() - t0
+    torch.manual_seed(cfg.seed)
+    net = DeepHuman(run.model)
+    opt = torch.optim.Adam(net.vol2vol.parameters(), lr=cfg.lr)
+    step = 0
+    last = out / "last.safetensors"
+    if last.is_file():
+        step = load_state(last, net, opt)
+    g = torch.Generator().manual_seed(cfg.seed * 7919 + step)
+    share = cfg.batch // world
+    t_train = time.perf_counter()
+    log = (out / "log.jsonl").open("a") if rank == 0 else None
+    try:
+        while step < cfg.steps:
+            if max_seconds is not None and time.perf_counter() - t_train > max_seconds:
+                break
+            net.train()
+            idx = torch.randint(len(data), (cfg.batch,), generator=g)[rank * share : (rank + 1) * share]
+            vol, img, truth = data.batch(idx)
+            terms = loss_terms(net, vol, img, truth, cfg)
+            opt.zero_grad()
+            terms["total"].backward()
+            if world > 1:
+                _average_gradients(net.vol2vol, world)
+            opt.step()
+            step += 1
+            if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
+                row = {"step": step, "seconds": round(time.perf_counter() - t_train, 1), **{k: round(float(v.detach()), 5) for k, v in terms.items()}}
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                if on_log:
+                    on_log(row)
+            if rank == 0 and step % cfg.save_every == 0:
+                save_state(last, net, opt, step, run)
+    finally:
+        if log:
+            log.close()
+    path = out / "model.safetensors"
+    if rank == 0:
+        save_state(last, net, opt, step, run)
+        figures = evaluate(net, val)
+        meta = {"steps": step, "train_seconds": round(time.perf_counter() - t_train, 1), "data_seconds": round(data_seconds, 1),
+                "train_examples": cfg.train_examples, "val_examples": cfg.val_examples, "data_seed": cfg.data_seed, "val_seed": cfg.val_seed,
+                "run": json.dumps(run.to_dict()), "val": json.dumps(figures)}  # fmt: skip
+        save_network(path, net, meta)
+        (out / "model.json").write_text(json.dumps({**meta, "run": run.to_dict(), "val": figures}, indent=2))
+    return path
