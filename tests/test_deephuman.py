@@ -269,3 +269,67 @@ def test_a_tiny_vol2vol_run_resumes_and_reports_against_the_floor(tmp_path, body
     assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), net2.state_dict().values()))
     steps = [json.loads(line)["step"] for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert steps == [2, 4, 6]
+
+
+def test_an_untrained_detailer_gives_back_the_body_in_the_world_frame(body_model, posed_output, tmp_path):
+    import numpy as np
+
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.render.raster import render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    mask = render_mesh(v, posed_output.faces, cam).hit[0].numpy().astype(np.float32)
+    det = Detailer(DeepHuman(DeepHumanConfig(features=(4, 8, 8, 16, 16))), Vol2VolDataConfig(volume_shape=(64, 96, 64)))
+    res = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask)
+    assert res.probability.shape == (64, 96, 64)
+    assert np.array_equal(res.occupancy, res.body)  # an untrained H is the body itself
+    mesh = res.mesh()
+    d = MeshField(v, posed_output.faces).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
+    assert float(d.max()) < 1.5 * res.voxel and float(d.mean()) < 0.6 * res.voxel
+    res.save(tmp_path / "occupancy.npz")
+    with np.load(tmp_path / "occupancy.npz") as z:
+        assert z["occupancy"].dtype == np.uint8 and z["occupancy"].shape == (64, 96, 64) and "camera space" in str(z["axes"])
+
+
+def test_reconstruct_with_vol2vol_writes_the_detailed_surface(tmp_path, body_model, capsys):
+    """``reconstruct --detail vol2vol`` on the example photo, with an untrained (so: the body's)
+    vol2vol checkpoint: detailed.ply lies on the fitted body, occupancy.npz has the grid; bad
+    requests exit 2 with one line and write nothing."""
+    import json
+    import pathlib
+
+    import numpy as np
+
+    from humanfield.cli.main import main
+    from humanfield.fields import MeshField
+    from humanfield.fit.reconstruct import ReconstructConfig, reconstruct, write_outputs
+    from humanfield.io import load_mesh
+    from humanfield.models.deephuman_data import Vol2VolDataConfig
+    from humanfield.models.deephuman_train import Vol2VolRun, save_network
+    from humanfield.observe.photo import load_photo
+
+    ryota = pathlib.Path(__file__).resolve().parents[1] / "examples" / "ryota.png"
+    run = Vol2VolRun(model=DeepHumanConfig(features=(4, 8, 8, 16, 16)), data=Vol2VolDataConfig(volume_shape=(64, 96, 64)))
+    ckpt = tmp_path / "v2v.safetensors"
+    save_network(ckpt, DeepHuman(run.model), {"run": json.dumps(run.to_dict())})
+    cfg = ReconstructConfig(dressed=False, hands=False, detail="vol2vol", detail_checkpoint=str(ckpt))
+    rec = reconstruct(load_photo(ryota), body_model, config=cfg)
+    names = write_outputs(rec, tmp_path / "out")
+    assert {"detailed.ply", "occupancy.npz"} <= set(names)
+    mesh = load_mesh(tmp_path / "out" / "detailed.ply")
+    d = MeshField.from_body(rec.output).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
+    assert float(d.mean()) < 0.6 * rec.detail.voxel  # in the world frame, on the body
+    assert rec.report["detail"]["occupied"] == rec.report["detail"]["body_occupied"]
+    with np.load(tmp_path / "out" / "occupancy.npz") as z:
+        assert z["occupancy"].shape == (64, 96, 64)
+    with pytest.raises(ValueError, match="not trained yet"):
+        reconstruct(load_photo(ryota), body_model, config=ReconstructConfig(detail="full"))
+    capsys.readouterr()
+    for extra in (["--detail", "full"], ["--detail", "vol2vol", "--detail-checkpoint", str(tmp_path / "none.safetensors")]):
+        assert main(["reconstruct", str(ryota), "--out", str(tmp_path / "o2"), *extra]) == 2
+        assert not (tmp_path / "o2").exists()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and ("not trained yet" in err[0] or "no vol2vol checkpoint" in err[0])

@@ -280,7 +280,8 @@ def test_reconstruct_loads_the_regressor_once_per_checkpoint_file(tmp_path):
     model, other = object(), object()
     first = _regressor(Counting, model, str(ckpt))
     assert _regressor(Counting, model, str(ckpt)) is first and len(loads) == 1
-    assert _regressor(Counting, other, str(ckpt)) is not first and len(loads) == 2  # another body model
+    second = _regressor(Counting, other, str(ckpt))
+    assert second is not first and len(loads) == 2  # another body model
     ckpt.write_bytes(b"two, longer")  # a new file at the same path (e.g. a finished training run)
     os.utime(ckpt, ns=(1, 1))
     _regressor(Counting, other, str(ckpt))

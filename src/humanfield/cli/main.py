@@ -492,9 +492,19 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
             raise UserError(f"--init regress: no regressor checkpoint at {ckpt} (train one: humanfield train imphmr --out RUN)")
         if args.shape_space != "phenotypes":
             raise UserError("--init regress works with --shape-space phenotypes (the regressor predicts Anny's six phenotypes)")
+    if args.detail == "full":
+        raise UserError("--detail full needs DeepHuman's normal refinement, which is not trained yet (use --detail vol2vol)")
+    if args.detail == "vol2vol":
+        from humanfield.fit.reconstruct import default_detail_checkpoint
+
+        dck = pathlib.Path(args.detail_checkpoint) if args.detail_checkpoint else default_detail_checkpoint()
+        if not dck.is_file():
+            raise UserError(f"--detail vol2vol: no vol2vol checkpoint at {dck} (train one: humanfield train deephuman --out RUN, "
+                            "then --detail-checkpoint RUN/model.safetensors)")
     photo = load_photo(args.photo)
     config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
-                              shape_space=args.shape_space, init=args.init, regressor=args.checkpoint)
+                              shape_space=args.shape_space, init=args.init, regressor=args.checkpoint, detail=args.detail,
+                              detail_checkpoint=args.detail_checkpoint)
     try:
         with _progress() as progress:
             rec = reconstruct(photo, config=config, progress=progress, pose_prior=_pose_prior(args.pose_prior))
@@ -969,6 +979,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", default="fit", choices=["fit", "regress"],
                    help="the fit's start: fit (facing and seated starts) or regress (the learned regressor's body, the starts as a fallback)")
     p.add_argument("--checkpoint", help="with --init regress: an ImpHMR model.safetensors (default: the shipped one)")
+    p.add_argument("--detail", default="none", choices=["none", "vol2vol", "full"],
+                   help="vol2vol: DeepHuman's learned dressed occupancy (detailed.ply, occupancy.npz); full: with the normal refinement (not trained yet)")
+    p.add_argument("--detail-checkpoint", help="with --detail vol2vol: a vol2vol model.safetensors (humanfield train deephuman)")
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("regress", help="photos to bodies with the learned regressor alone (ImpHMR; no fitting), in one batch")

@@ -45,6 +45,10 @@ class ReconstructConfig:
             the shipped one).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
+        detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
+            semantic volume and the person mask: ``detailed.ply``, ``occupancy.npz``) or "full"
+            (with the normal refinement; not trained yet, refused); ``detail_checkpoint``: its
+            checkpoint (default: the shipped one).
     """
 
     fov: float | None = None
@@ -58,6 +62,8 @@ class ReconstructConfig:
     regressor: str | None = None
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
+    detail: str = "none"
+    detail_checkpoint: str | None = None
     fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
     dressed_config: DressedConfig = dataclasses.field(default_factory=DressedConfig)
 
@@ -79,6 +85,8 @@ class Reconstruction:
     volume: object
     report: dict
     body_render: object = None  # RenderResult of the body through the (render-sized) camera
+    detail: object = None  # DetailResult (vol2vol) or None
+    detail_mesh: object = None
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -124,6 +132,10 @@ def reconstruct(
     from humanfield.render.raster import render_mesh
 
     progress = progress or (lambda stage, f: None)
+    if config.detail not in ("none", "vol2vol", "full"):
+        raise ValueError(f"detail must be 'none', 'vol2vol' or 'full', got {config.detail!r}")
+    if config.detail == "full":
+        raise ValueError("detail 'full' needs DeepHuman's normal refinement, which is not trained yet; use 'vol2vol'")
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     if model is None:
@@ -197,6 +209,16 @@ def reconstruct(
             dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
             seconds["dressed"] = time.perf_counter() - t
         volume, seconds["semantic_volume"] = volume_job.result()  # its own duration (overlapping)
+    detail = detail_mesh = None
+    if config.detail == "vol2vol" and obs.mask is not None:
+        from humanfield.models.deephuman_data import Detailer
+
+        t = time.perf_counter()
+        detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
+            output.vertices[0], output.faces, output.semantics, camera, obs.mask
+        )
+        detail_mesh = detail.mesh()
+        seconds["detail"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
 
     report = {
@@ -214,7 +236,11 @@ def reconstruct(
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "to_body": {"scale": 1.0, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0]},
     }
-    return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res)
+    if detail is not None:
+        report["detail"] = {"method": "vol2vol", "grid": list(detail.probability.shape), "voxel_size_m": detail.voxel,
+                            "occupied": int(detail.occupancy.sum()), "body_occupied": int(detail.body.sum()),
+                            "network_seconds": round(detail.seconds["network"], 3)}  # fmt: skip
+    return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res, detail, detail_mesh)
 
 
 _REGRESSORS: dict = {}
@@ -225,13 +251,25 @@ def _regressor(cls, model, path):
     file (unchanged on disk): a warm ``reconstruct`` loop loads the network once."""
     from humanfield.models.imphmr import default_checkpoint
 
-    f = pathlib.Path(path or default_checkpoint()).resolve()
+    return _cached(cls, model, path or default_checkpoint())
+
+
+def _cached(cls, model, path):
+    """``cls.load(model, path)`` (or ``cls.load(path)`` for ``model`` None), kept per class for
+    the next call with the same model and unchanged checkpoint file."""
+    f = pathlib.Path(path).resolve()
     st = f.stat() if f.is_file() else None
     key = (id(model), str(f), st and (st.st_mtime_ns, st.st_size))
-    if key not in _REGRESSORS or _REGRESSORS[key][0] is not model:
-        _REGRESSORS.clear()  # one network at a time
-        _REGRESSORS[key] = (model, cls.load(model, path))
-    return _REGRESSORS[key][1]
+    slot = _REGRESSORS.get(cls)
+    if slot is None or slot[0] != key or slot[1] is not model:
+        net = cls.load(path) if model is None else cls.load(model, path)
+        _REGRESSORS[cls] = slot = (key, model, net)  # one network per class at a time
+    return slot[2]
+
+
+def default_detail_checkpoint() -> pathlib.Path:
+    """The shipped vol2vol checkpoint's path (it may not exist: none is shipped yet)."""
+    return pathlib.Path(__file__).resolve().parents[1] / "models" / "data" / "deephuman.safetensors"
 
 
 def _extract_dressed(field, body_vertices: torch.Tensor, max_offset: float, resolution: int, progress):
@@ -281,6 +319,9 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
     if rec.dressed_mesh is not None:
         save_mesh(rec.dressed_mesh, out / "dressed.ply")
         rec.dressed_mlp.save(out / "residual.safetensors")
+    if rec.detail is not None:
+        save_mesh(rec.detail_mesh, out / "detailed.ply")
+        rec.detail.save(out / "occupancy.npz")
 
     body = MeshField.from_body(rec.output)
     rcam = render_camera(rec.camera)
@@ -297,7 +338,8 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
     views = []
     cams = view_cameras(body, [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
     dressed = None if rec.dressed_mesh is None else (rec.dressed_mesh.vertices.float(), rec.dressed_mesh.faces)
-    for mesh_vf, colour in (((out0.vertices[0], out0.faces), None), (dressed, (170, 190, 170))):
+    detailed = None if rec.detail_mesh is None else (rec.detail_mesh.vertices.float(), rec.detail_mesh.faces)
+    for mesh_vf, colour in (((out0.vertices[0], out0.faces), None), (dressed, (170, 190, 170)), (detailed, (190, 175, 150))):
         if mesh_vf is None:
             continue
         r = render_mesh(*mesh_vf, cams)

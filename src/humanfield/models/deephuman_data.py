@@ -247,3 +247,107 @@ def load_examples(paths: list[pathlib.Path]) -> list[dict]:
         n = len(cols["body"])
         out += [{k: v[i] for k, v in cols.items()} for i in range(n)]
     return out
+
+
+# ---------------------------------------------------------------------- inference
+@dataclasses.dataclass
+class DetailResult:
+    """vol2vol's output for one photo.
+
+    Attributes:
+        probability: (X, Y, Z) float32 occupancy probability, index [x, y, z] in camera space
+            (voxel centre = origin + voxel * index), the layout of
+            :class:`~humanfield.extract.volume.SemanticVolume`.
+        body: (X, Y, Z) bool, the body estimate's occupancy on the same grid (the input).
+        origin, voxel: the grid; camera: the photo's camera.
+        seconds: {"inputs", "network", "mesh"}.
+    """
+
+    probability: np.ndarray
+    body: np.ndarray
+    origin: np.ndarray
+    voxel: float
+    camera: Camera
+    seconds: dict
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        return self.probability >= 0.5
+
+    def mesh(self):
+        """The 0.5 level set as a :class:`~humanfield.geometry.mesh.Mesh` in the *world* frame
+        (like ``body.ply``), outward-facing triangles. Not differentiable."""
+        from skimage.measure import marching_cubes
+
+        from humanfield.geometry.mesh import Mesh
+
+        p = np.pad(self.probability, 1)  # closed at the grid's sides
+        verts, faces, _, _ = marching_cubes(p, level=0.5, spacing=(self.voxel,) * 3, gradient_direction="descent")
+        pc = torch.from_numpy(verts.copy()).float() + torch.from_numpy(self.origin).float() - self.voxel
+        cam = self.camera.to(dtype=torch.float32)
+        world = (pc - cam.t[0]) @ cam.R[0]
+        return Mesh(world, torch.from_numpy(faces.astype(np.int64)))
+
+    def save(self, path) -> None:
+        """Compressed .npz like the semantic volume's: occupancy (uint8, p >= 0.5), probability
+        (uint8, x 255), origin, voxel_size, the camera and the axes."""
+        from humanfield.io import atomic_path
+
+        cam = self.camera.to_dict()
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(
+                    fh, occupancy=self.occupancy.astype(np.uint8), probability=np.round(self.probability * 255).astype(np.uint8),
+                    origin=self.origin.astype(np.float64), voxel_size=np.float64(self.voxel), K=np.array(cam["K"]), R=np.array(cam["R"]),
+                    t=np.array(cam["t"]), image_size=np.array([cam["width"], cam["height"]]),
+                    axes=np.array("index [x, y, z]; voxel centre = origin + voxel_size * index, in camera space "
+                                  "(OpenCV: x right, y down, z forward; world = R^T (p - t)); probability = p * 255"),
+                )  # fmt: skip
+
+
+class Detailer:
+    """A trained vol2vol as a function of a fitted body and the photo's person mask:
+    ``predict(vertices, faces, semantics, camera, mask)`` -> :class:`DetailResult`, built the way
+    the training examples are (:func:`examples_from_engine`): the grid around the body, its
+    semantic volume, the mask and the body's semantic map resampled at the grid's columns."""
+
+    def __init__(self, net, data: Vol2VolDataConfig, meta: dict | None = None) -> None:
+        self.net, self.data, self.meta = net.eval(), data, meta or {}
+
+    @classmethod
+    def load(cls, path) -> "Detailer":
+        import json
+
+        from humanfield.models.deephuman_train import Vol2VolRun, load_network
+
+        net, meta = load_network(path)
+        return cls(net, Vol2VolRun.from_dict(json.loads(meta["run"])).data, meta)
+
+    @torch.no_grad()
+    def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray) -> DetailResult:
+        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size."""
+        import time
+
+        from humanfield.data.engine import volume_semantics
+        from humanfield.models.deephuman import volume_tensor
+        from humanfield.render.raster import parity_occupancy, rasterize
+
+        t0 = time.perf_counter()
+        shape = self.data.volume_shape
+        cam = camera.to(dtype=torch.float32)[0:1]
+        v = vertices.detach().float().reshape(-1, 3)
+        pc = cam.world_to_camera(v[None])[0]
+        origin, voxel = grid_around(pc, shape, self.data.margin)
+        occ = parity_occupancy((pc - origin) / voxel, faces, shape)
+        sem = volume_semantics(occ, pc, faces, semantics, origin, voxel, 2)
+        ras = rasterize(v, faces, cam, attributes=True)
+        sem_map = ras.interpolate(semantics.float(), faces)[0]
+        img = torch.cat([torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
+        col = columns_image(img, cam, origin, voxel, shape, float(pc[:, 2].mean()))
+        # The column image as the training examples stored it (uint8).
+        col = (col.clamp(0, 1) * 255).round() / 255
+        t1 = time.perf_counter()
+        logits = self.net.vol2vol(volume_tensor(occ, sem)[None], col[None])[0, 0]  # (Z, Y, X)
+        t2 = time.perf_counter()
+        prob = torch.sigmoid(logits).permute(2, 1, 0).contiguous().numpy()
+        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, {"inputs": t1 - t0, "network": t2 - t1})
