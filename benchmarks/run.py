@@ -224,6 +224,127 @@ def case_imphmr_speed(photos: int = 50) -> dict:
     return res
 
 
+def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000) -> tuple[float, float, float]:
+    """Mean distance both ways (pred -> true, true -> pred; metres) between two camera-frame
+    meshes after the best scale s of the prediction about the camera centre (single-view depth
+    and size are one unknown): golden-section search of s in [0.8, 1.25]. Exact point-to-mesh
+    distances from surface samples; d(t, sP) = s d(t / s, P), so each mesh's field is built once.
+    Returns (pred -> true, true -> pred, s)."""
+    from humanfield.fields import MeshField
+    from humanfield.geometry import sample_surface
+
+    g = torch.Generator().manual_seed(0)
+    pp = sample_surface(pred_v.double(), pred_f, n, generator=g)[0].float()
+    tp = sample_surface(true_v.double(), true_f, n, generator=g)[0].float()
+    ft, fp = MeshField(true_v.float(), true_f), MeshField(pred_v.float(), pred_f)
+
+    def cost(s):
+        a = float(ft.query((s * pp)[None], with_semantics=False).sdf.abs().mean())
+        b = s * float(fp.query((tp / s)[None], with_semantics=False).sdf.abs().mean())
+        return a, b
+
+    lo, hi = 0.8, 1.25
+    r = (5**0.5 - 1) / 2
+    for _ in range(16):
+        m1, m2 = hi - r * (hi - lo), lo + r * (hi - lo)
+        if sum(cost(m1)) < sum(cost(m2)):
+            hi = m2
+        else:
+            lo = m1
+    s = 0.5 * (lo + hi)
+    a, b = cost(s)
+    return a, b, s
+
+
+def case_deephuman(count: int = 32) -> dict:
+    """DeepHuman's vol2vol against the floor and today's outline residual, on held-out dressed
+    people (the engine's "test" mocap subjects, seed 7, the same perturbed body estimates as in
+    training; yaw all round). Per variant: IoU with z-shift on the 64 x 96 x 64 grid, P2S and
+    Chamfer-L1 (cm) to the true dressed surface, and the mean surface distance both ways after
+    the best scale about the camera centre (cm). Checkpoint: $HUMANFIELD_DEEPHUMAN, else the
+    shipped one."""
+    import numpy as np
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+    from humanfield.fit.dressed import dressed_from_mask
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import chamfer_distance, iou_zshift
+    from humanfield.models.deephuman_data import Detailer, examples_from_engine, unpack
+    from humanfield.render.raster import parity_occupancy
+
+    import os
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    det = Detailer.load(ckpt)
+    cfg = det.data
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=cfg.batch,
+                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    dataclasses_replace = __import__("dataclasses").replace
+    cfg_all_dressed = dataclasses_replace(cfg, dressed=1.0)
+    faces = model.faces
+    rows = []
+    k = 0
+    while len(rows) < count:
+        for ex in examples_from_engine(model, eng, k, cfg_all_dressed, extras=True):
+            if len(rows) >= count:
+                break
+            cam = ex["camera"]
+            truth = unpack(ex["truth"], cfg.volume_shape)
+            body = unpack(ex["body"], cfg.volume_shape)
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"])
+            assert np.array_equal(res.body, body.numpy())
+            # Today's outline residual on the same body estimate and mask.
+            with torch.no_grad():
+                ep = ex["estimate_params"]
+                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
+            mlp, offsets, _ = dressed_from_mask(ex["estimate"], faces, model.semantics, rest, model.part, cam, ex["mask"])
+            field = ResidualField(MeshField(ex["estimate"][None].float(), faces, model.semantics.float(), model.part), mlp)
+            origin, voxel = torch.from_numpy(res.origin).float(), res.voxel
+            idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in cfg.volume_shape], indexing="ij"), -1).reshape(-1, 3)
+            pc = origin + voxel * idx
+            pw = (pc - cam.t[0]) @ cam.R[0]
+            with torch.no_grad():
+                sdf = torch.cat([field.query(pw[i : i + 65536][None], with_semantics=False).sdf[0] for i in range(0, pw.shape[0], 65536)])
+            outline = (sdf < 0).reshape(cfg.volume_shape)
+            pred = torch.from_numpy(res.occupancy)
+            tw = ex["truth_vertices"].float()
+            true_c = cam.world_to_camera(tw[None])[0]
+            row = {"seed_batch": k}
+            from skimage.measure import marching_cubes
+
+            def mesh_of(occ):
+                p = np.pad(occ.numpy().astype(np.float32), 1)
+                v, f, _, _ = marching_cubes(p, level=0.5, spacing=(voxel,) * 3)
+                return torch.from_numpy(v.copy()).float() + origin - voxel, torch.from_numpy(f.astype(np.int64))
+
+            est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
+            for name, occ, mesh in (("body", body, (est_c, faces)), ("outline", outline, mesh_of(outline)), ("vol2vol", pred, mesh_of(pred))):
+                row[f"{name}_iou_zshift"] = float(iou_zshift(occ, truth)[0])
+                pv, pf = mesh
+                g = torch.Generator().manual_seed(1)
+                from humanfield.geometry import sample_surface
+
+                ps = sample_surface(pv.double(), pf, 20000, generator=g)[0].float()
+                ts = sample_surface(true_c.double(), faces, 20000, generator=g)[0].float()
+                row[f"{name}_p2s_cm"] = 100 * float(MeshField(pv, pf).query(ts[None], with_semantics=False).sdf.abs().mean())
+                row[f"{name}_chamfer_l1_cm"] = 100 * float(chamfer_distance(ps, ts, norm="l1"))
+                a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces)
+                row[f"{name}_scaled_pred_to_true_cm"], row[f"{name}_scaled_true_to_pred_cm"], row[f"{name}_scale"] = 100 * a, 100 * b, sc
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+        k += 1
+    res = {"case": f"deephuman-{count}", "checkpoint": ckpt, "examples": len(rows)}
+    for key in rows[0]:
+        if key != "seed_batch":
+            res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+    res["per_example"] = rows
+    return res
+
+
 def case_deephuman_speed(runs: int = 3) -> dict:
     """DeepHuman's networks at batch 1, untrained (timing needs no weights): vol2vol at the
     paper's 128 x 192 x 128 volume (target <= 1.5 s on this CPU; the paper: 147 ms on a TITAN X)
@@ -955,6 +1076,7 @@ def main() -> None:
             "signs": lambda n=6: case_signs(int(n)),
             "imphmr-speed": lambda n=50: case_imphmr_speed(int(n)),
             "deephuman-speed": lambda n=3: case_deephuman_speed(int(n)),
+            "deephuman": lambda n=32: case_deephuman(int(n)),
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),

@@ -130,8 +130,10 @@ def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: floa
 
 
 # ---------------------------------------------------------------------- examples
-def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig) -> list[dict]:
-    """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays."""
+def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False) -> list[dict]:
+    """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays.
+    ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), "estimate" (V, 3) and
+    "truth_vertices" (V, 3) in the world, and "estimate_params" (BodyParams)."""
     from humanfield.body import BodyParams
     from humanfield.models.imphmr import POSE_JOINTS
     from humanfield.render.raster import parity_occupancy, rasterize
@@ -174,6 +176,10 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig) -> l
             "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
             "voxel": np.float32(voxel), "dressed": bool(dressed[b]),
         })  # fmt: skip
+        if extras:
+            ep = est if cfg.body == "perturbed" else params
+            out[-1].update({"camera": cams[b], "mask": mask[b].numpy(), "estimate": est_w[b], "truth_vertices": dressed_v[b],
+                            "estimate_params": BodyParams(ep.global_orient[b : b + 1], ep.body_pose[b : b + 1], ep.transl[b : b + 1], ep.shape[b : b + 1])})  # fmt: skip
     return out
 
 
