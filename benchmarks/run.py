@@ -318,7 +318,7 @@ def case_deephuman(count: int = 32) -> dict:
 
             def mesh_of(occ):
                 p = np.pad(occ.numpy().astype(np.float32), 1)
-                v, f, _, _ = marching_cubes(p, level=0.5, spacing=(voxel,) * 3)
+                v, f, _, _ = marching_cubes(p, level=0.5, spacing=(voxel,) * 3, gradient_direction="ascent")
                 return torch.from_numpy(v.copy()).float() + origin - voxel, torch.from_numpy(f.astype(np.int64))
 
             est_c = cam.world_to_camera(ex["estimate"][None].float())[0]

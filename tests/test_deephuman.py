@@ -166,7 +166,7 @@ def test_vol2vol_learns_a_clothing_layer_on_two_examples():
     img = torch.zeros(2, 4, Y, X)
     img[0, 0] = side.float()
     img[1, 0] = (~side).float()
-    net = Vol2Vol(DeepHumanConfig(features=(4, 8, 8, 16, 16)))  # a tiny one (without the fusion: IoU 0.68)
+    net = Vol2Vol(DeepHumanConfig(features=(4, 8, 8, 16, 16)))  # a tiny one (without the fusion: IoU 0.66)
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     for _ in range(100):
         logits = net(vol, img)[:, 0]
@@ -289,6 +289,9 @@ def test_an_untrained_detailer_gives_back_the_body_in_the_world_frame(body_model
     mesh = res.mesh()
     d = MeshField(v, posed_output.faces).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
     assert float(d.max()) < 1.5 * res.voxel and float(d.mean()) < 0.6 * res.voxel
+    tri = mesh.vertices.double()[mesh.faces]
+    volume = float(torch.linalg.det(tri).sum() / 6)  # positive for outward-facing triangles
+    assert volume > 0.04  # a body holds about 0.06-0.09 m^3
     res.save(tmp_path / "occupancy.npz")
     with np.load(tmp_path / "occupancy.npz") as z:
         assert z["occupancy"].dtype == np.uint8 and z["occupancy"].shape == (64, 96, 64) and "camera space" in str(z["axes"])
@@ -315,10 +318,14 @@ def test_reconstruct_with_vol2vol_writes_the_detailed_surface(tmp_path, body_mod
     run = Vol2VolRun(model=DeepHumanConfig(features=(4, 8, 8, 16, 16)), data=Vol2VolDataConfig(volume_shape=(64, 96, 64)))
     ckpt = tmp_path / "v2v.safetensors"
     save_network(ckpt, DeepHuman(run.model), {"run": json.dumps(run.to_dict())})
-    cfg = ReconstructConfig(dressed=False, hands=False, detail="vol2vol", detail_checkpoint=str(ckpt))
+    cfg = ReconstructConfig(hands=False, detail="vol2vol", detail_checkpoint=str(ckpt))
     rec = reconstruct(load_photo(ryota), body_model, config=cfg)
     names = write_outputs(rec, tmp_path / "out")
-    assert {"detailed.ply", "occupancy.npz"} <= set(names)
+    assert {"detailed.ply", "occupancy.npz", "dressed.ply", "residual.safetensors"} <= set(names)
+    # The reposable dressed surface is the residual layer fitted to vol2vol's surface.
+    assert rec.report["dressed"]["source"] == "vol2vol"
+    dd = MeshField(rec.detail_mesh.vertices[None].float(), rec.detail_mesh.faces).query(rec.dressed_mesh.vertices[None].float(), with_semantics=False).sdf[0]
+    assert float(dd.abs().mean()) < 0.01
     mesh = load_mesh(tmp_path / "out" / "detailed.ply")
     d = MeshField.from_body(rec.output).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
     assert float(d.mean()) < 0.6 * rec.detail.voxel  # in the world frame, on the body

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from humanfield.fields.residual import ResidualTrainConfig
 from humanfield.fit.dressed import DressedConfig, dressed_from_mask
 from humanfield.fit.photo import PhotoFit, PhotoFitConfig, fit_photo, photo_camera
 from humanfield.geometry.camera import Camera
@@ -46,7 +47,8 @@ class ReconstructConfig:
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
         detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
-            semantic volume and the person mask: ``detailed.ply``, ``occupancy.npz``) or "full"
+            semantic volume and the person mask: ``detailed.ply``, ``occupancy.npz``; the dressed
+            residual layer is then fitted to that surface instead of the outline) or "full"
             (with the normal refinement; not trained yet, refused); ``detail_checkpoint``: its
             checkpoint (default: the shipped one).
     """
@@ -194,7 +196,7 @@ def reconstruct(
         volume_job = pool.submit(volume_of_body)
         mlp = dmesh = dhit = None
         dressed_info: dict = {}
-        if config.dressed and obs.mask is not None:
+        if config.dressed and obs.mask is not None and config.detail == "none":
             t = time.perf_counter()
             with torch.no_grad():
                 rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
@@ -219,6 +221,20 @@ def reconstruct(
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
+        if config.dressed:
+            # The reposable dressed result: issue 4's residual layer fitted to vol2vol's surface
+            # (instead of to the mask's outline), so that `humanfield repose` works as on scans.
+            from humanfield.fields.residual import fit_residual
+
+            t = time.perf_counter()
+            body_field = MeshField.from_body(output)
+            mlp, dressed_info = fit_residual(body_field, detail_mesh.vertices.float(), detail_mesh.faces, DETAIL_RESIDUAL, progress)
+            field = ResidualField(body_field, mlp)
+            dmesh = _extract_dressed(field, output.vertices[0], 0.1, config.dressed_resolution, progress)
+            dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
+            dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
+            dressed_info = {**dressed_info, "source": "vol2vol"}
+            seconds["dressed"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
 
     report = {
@@ -244,6 +260,10 @@ def reconstruct(
 
 
 _REGRESSORS: dict = {}
+
+# The residual layer fitted to vol2vol's surface: the photo's small, fast layer (fit/dressed.py)
+# on samples of the detailed surface.
+DETAIL_RESIDUAL = ResidualTrainConfig(surface_samples=20000, space_samples=4000, steps=200, batch=1024, width=64, lr=5e-3, fourier=4)
 
 
 def _regressor(cls, model, path):

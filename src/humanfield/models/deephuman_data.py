@@ -288,7 +288,7 @@ class DetailResult:
         from humanfield.geometry.mesh import Mesh
 
         p = np.pad(self.probability, 1)  # closed at the grid's sides
-        verts, faces, _, _ = marching_cubes(p, level=0.5, spacing=(self.voxel,) * 3, gradient_direction="descent")
+        verts, faces, _, _ = marching_cubes(p, level=0.5, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
         pc = torch.from_numpy(verts.copy()).float() + torch.from_numpy(self.origin).float() - self.voxel
         cam = self.camera.to(dtype=torch.float32)
         world = (pc - cam.t[0]) @ cam.R[0]
