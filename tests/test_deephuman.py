@@ -85,6 +85,20 @@ def test_vft_equals_the_voxel_by_voxel_transformation():
     assert torch.allclose(vft(vol, img), vft_reference(vol, scale, shift), atol=1e-6)
 
 
+def test_a_feature_at_one_pixel_reaches_exactly_the_voxels_of_its_column():
+    vft = VolumetricFeatureTransform(2, 3)
+    with torch.no_grad():
+        vft.affine.weight.zero_()
+        vft.affine.weight[3:, 0, 0, 0] = 1.0  # the shift of every channel = feature 0
+    img = torch.zeros(1, 2, 6, 5)
+    img[0, 0, 4, 1] = 0.5
+    vol = torch.randn(1, 3, 7, 6, 5, generator=torch.Generator().manual_seed(1))
+    changed = (vft(vol, img) - vol).abs() > 0
+    expected = torch.zeros_like(changed)
+    expected[:, :, :, 4, 1] = True  # every channel, every depth, only pixel (row 4, column 1)
+    assert torch.equal(changed, expected)
+
+
 def test_front_depth_and_normals_of_a_voxelised_sphere():
     Z = Y = X = 48
     c = torch.tensor([24.0, 24.0, 24.0])  # (z, y, x) centre, voxels
@@ -340,3 +354,89 @@ def test_reconstruct_with_vol2vol_writes_the_detailed_surface(tmp_path, body_mod
         assert not (tmp_path / "o2").exists()
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and ("not trained yet" in err[0] or "no vol2vol checkpoint" in err[0])
+
+
+def test_mask_volume_hands_the_first_convolution_the_mask_along_every_depth():
+    net = Vol2Vol(DeepHumanConfig(features=(4, 8, 8, 16, 16), mask_volume=True))
+    seen = {}
+    net.down[0].register_forward_pre_hook(lambda m, args: seen.setdefault("x", args[0]))
+    g = torch.Generator().manual_seed(0)
+    vol = torch.rand(1, 4, 32, 64, 32, generator=g)
+    img = torch.rand(1, 4, 64, 32, generator=g)
+    net(vol, img)
+    x = seen["x"]
+    assert x.shape == (1, 5, 32, 64, 32)
+    assert torch.equal(x[:, :4], vol)
+    for z in range(32):  # the mask channel, column by column, at every depth
+        assert torch.equal(x[0, 4, z], img[0, 0])
+
+
+def test_learning_rate_is_constant_or_a_cosine_to_its_final_value():
+    from humanfield.models.deephuman_train import Vol2VolTrainConfig, learning_rate
+
+    flat = Vol2VolTrainConfig(lr=1e-3, steps=100)
+    assert learning_rate(flat, 0) == learning_rate(flat, 77) == 1e-3
+    cos = Vol2VolTrainConfig(lr=1e-3, lr_final=1e-4, steps=100)
+    assert learning_rate(cos, 0) == pytest.approx(1e-3)
+    assert learning_rate(cos, 50) == pytest.approx(0.55e-3)  # halfway: the mean of the two
+    assert learning_rate(cos, 100) == pytest.approx(1e-4) and learning_rate(cos, 500) == pytest.approx(1e-4)
+    assert learning_rate(cos, 25) > learning_rate(cos, 50) > learning_rate(cos, 75)
+
+
+def test_evaluate_chooses_the_probability_level_that_recovers_the_truth():
+    """A stand-in network gives p = 0.22 inside a ball and 0.12 elsewhere; the truth is the ball.
+    The levels in (0.12, 0.22] recover it exactly (IoU 1), 0.1 takes everything, 0.25 and above
+    nothing: the first exact level, 0.15, must be chosen."""
+    from humanfield.models.deephuman_train import evaluate
+
+    Z, Y, X = 32, 32, 32
+    zz, yy, xx = torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in (Z, Y, X)], indexing="ij")
+    ball = ((zz - 15.5) ** 2 + (yy - 15.5) ** 2 + (xx - 15.5) ** 2) < 8.0**2
+    p = torch.where(ball, 0.22, 0.12)
+
+    class Net:
+        def eval(self):
+            return self
+
+        def vol2vol(self, vol, img):
+            return torch.logit(p)[None, None]
+
+    class Inputs:
+        def __len__(self):
+            return 2
+
+        def batch(self, idx):
+            body = torch.zeros(1, 4, Z, Y, X)
+            body[0, 0] = ball.float()
+            return body, torch.zeros(1, 4, Y, X), ball[None]
+
+    out = evaluate(Net(), Inputs(), max_shift=2)
+    assert out["threshold"] == 0.15 and out["iou_zshift"] == pytest.approx(1.0)
+    # 0.1 takes the whole grid; shifted by the most allowed (2), it still holds the ball.
+    assert out["iou_by_threshold"]["0.1"] == pytest.approx(float(ball.sum()) / ((Z - 2) * Y * X))
+    assert out["iou_zshift_0.5"] == 0.0 and out["iou_by_threshold"]["0.25"] == 0.0
+    assert out["body_iou_zshift"] == pytest.approx(1.0) and out["examples"] == 2
+
+
+def test_detail_mesh_and_occupancy_follow_the_checkpoints_level_on_an_analytic_ball():
+    """p = 1 - r / R falls linearly from the centre: the level-t surface is the sphere of radius
+    (1 - t) R, and the occupancy holds the voxels inside it."""
+    import numpy as np
+
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_data import DetailResult
+
+    n, R, voxel = 48, 20.0, 0.01
+    idx = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64)] * 3, indexing="ij"), -1)
+    r = np.linalg.norm(idx - 23.5, axis=-1)
+    prob = np.clip(1.0 - r / R, 0.0, 1.0).astype(np.float32)
+    cam = Camera(torch.tensor([100.0]), torch.tensor([100.0]), torch.tensor([50.0]), torch.tensor([50.0]), torch.eye(3)[None], torch.zeros(1, 3), 100, 100)
+    origin = np.array([-0.2, -0.3, 2.0], dtype=np.float32)
+    for t in (0.5, 0.25):
+        res = DetailResult(prob, prob > 0.5, origin, voxel, cam, {}, threshold=t)
+        assert np.array_equal(res.occupancy, prob >= t)
+        mesh = res.mesh()  # world = camera here (R = I, t = 0)
+        centre = torch.from_numpy(origin).double() + 23.5 * voxel
+        radius = (mesh.vertices.double() - centre).norm(dim=1)
+        assert float(radius.mean()) == pytest.approx((1 - t) * R * voxel, rel=0.02)
+        assert float((radius - (1 - t) * R * voxel).abs().max()) < 0.5 * voxel

@@ -43,6 +43,9 @@ class DeepHumanConfig:
         volume_channels: channels of the input volume (occupancy + the 3 semantic codes).
         features: the encoders' widths per level (the paper's 8-16-32-64-128).
         vft: fuse the image into the volume at every level (False: the image is not used).
+        mask_volume: also give H's first convolution the column image's mask channel carried
+            along depth (the visual hull at full resolution; the VFT's first level is at half
+            resolution, where a leg is two voxels wide).
         normal_features: the normal refinement U-Net's widths per level.
     """
 
@@ -50,6 +53,7 @@ class DeepHumanConfig:
     volume_channels: int = 4
     features: tuple[int, ...] = ENCODER
     vft: bool = True
+    mask_volume: bool = False
     normal_features: tuple[int, ...] = (16, 32, 64, 128)
 
     @property
@@ -194,7 +198,7 @@ class Vol2Vol(nn.Module):
         super().__init__()
         self.cfg = cfg
         f = tuple(cfg.features)
-        chans = (cfg.volume_channels,) + f
+        chans = (cfg.volume_channels + int(cfg.mask_volume),) + f
         self.down = nn.ModuleList(nn.Conv3d(a, b, 4, 2, 1) for a, b in zip(chans[:-1], chans[1:]))
         self.image = ImageEncoder(cfg) if cfg.vft else None
         self.vft = nn.ModuleList(VolumetricFeatureTransform(c, c) for c in f) if cfg.vft else None
@@ -219,7 +223,7 @@ class Vol2Vol(nn.Module):
             raise ValueError(f"volume must be (B, {self.cfg.volume_channels}, Z, Y, X), got {tuple(volume.shape)}")
         if any(s % m for s in volume.shape[2:]):
             raise ValueError(f"volume sides {tuple(volume.shape[2:])} must be multiples of {m}")
-        if self.cfg.vft:
+        if self.cfg.vft or self.cfg.mask_volume:
             if image is None or image.shape[1] != self.cfg.image_channels or tuple(image.shape[2:]) != tuple(volume.shape[3:]):
                 raise ValueError(
                     f"image must be (B, {self.cfg.image_channels}, Y, X) = {tuple(volume.shape[3:])} matching the volume's columns, "
@@ -230,6 +234,8 @@ class Vol2Vol(nn.Module):
         self.check(volume, image)
         img = self.image(image) if self.image is not None else None
         skips, x = [], volume
+        if self.cfg.mask_volume:
+            x = torch.cat([volume, image[:, :1, None].expand(-1, -1, volume.shape[2], -1, -1)], 1)
         for lvl, conv in enumerate(self.down):
             x = self.act(conv(x))
             if self.vft is not None:

@@ -215,7 +215,9 @@ def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, se
     eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=cfg.batch, split=split,
                                                  dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
     X, Y, Z = cfg.volume_shape
-    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}"
+    # The noise levels name the shards too: a run with other errors must not reuse these.
+    noise = "" if cfg.body != "perturbed" else f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}"
+    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}"
     shards = math.ceil(count / shard)
     paths = []
     for s in range(shards):
@@ -267,6 +269,8 @@ class DetailResult:
         body: (X, Y, Z) bool, the body estimate's occupancy on the same grid (the input).
         origin, voxel: the grid; camera: the photo's camera.
         seconds: {"inputs", "network", "mesh"}.
+        threshold: the probability level of the surface (the checkpoint's, chosen on its
+            held-out validation subjects; 0.5 when it records none).
     """
 
     probability: np.ndarray
@@ -275,28 +279,29 @@ class DetailResult:
     voxel: float
     camera: Camera
     seconds: dict
+    threshold: float = 0.5
 
     @property
     def occupancy(self) -> np.ndarray:
-        return self.probability >= 0.5
+        return self.probability >= self.threshold
 
     def mesh(self):
-        """The 0.5 level set as a :class:`~humanfield.geometry.mesh.Mesh` in the *world* frame
+        """The ``threshold`` level set as a :class:`~humanfield.geometry.mesh.Mesh` in the *world* frame
         (like ``body.ply``), outward-facing triangles. Not differentiable."""
         from skimage.measure import marching_cubes
 
         from humanfield.geometry.mesh import Mesh
 
         p = np.pad(self.probability, 1)  # closed at the grid's sides
-        verts, faces, _, _ = marching_cubes(p, level=0.5, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
+        verts, faces, _, _ = marching_cubes(p, level=self.threshold, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
         pc = torch.from_numpy(verts.copy()).float() + torch.from_numpy(self.origin).float() - self.voxel
         cam = self.camera.to(dtype=torch.float32)
         world = (pc - cam.t[0]) @ cam.R[0]
         return Mesh(world, torch.from_numpy(faces.astype(np.int64)))
 
     def save(self, path) -> None:
-        """Compressed .npz like the semantic volume's: occupancy (uint8, p >= 0.5), probability
-        (uint8, x 255), origin, voxel_size, the camera and the axes."""
+        """Compressed .npz like the semantic volume's: occupancy (uint8, p >= threshold),
+        probability (uint8, x 255), threshold, origin, voxel_size, the camera and the axes."""
         from humanfield.io import atomic_path
 
         cam = self.camera.to_dict()
@@ -304,6 +309,7 @@ class DetailResult:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(
                     fh, occupancy=self.occupancy.astype(np.uint8), probability=np.round(self.probability * 255).astype(np.uint8),
+                    threshold=np.float64(self.threshold),
                     origin=self.origin.astype(np.float64), voxel_size=np.float64(self.voxel), K=np.array(cam["K"]), R=np.array(cam["R"]),
                     t=np.array(cam["t"]), image_size=np.array([cam["width"], cam["height"]]),
                     axes=np.array("index [x, y, z]; voxel centre = origin + voxel_size * index, in camera space "
@@ -356,4 +362,5 @@ class Detailer:
         logits = self.net.vol2vol(volume_tensor(occ, sem)[None], col[None])[0, 0]  # (Z, Y, X)
         t2 = time.perf_counter()
         prob = torch.sigmoid(logits).permute(2, 1, 0).contiguous().numpy()
-        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, {"inputs": t1 - t0, "network": t2 - t1})
+        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, {"inputs": t1 - t0, "network": t2 - t1},
+                            float(self.meta.get("threshold", 0.5)))

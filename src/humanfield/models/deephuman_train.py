@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import time
 from typing import Callable
@@ -24,8 +25,9 @@ from humanfield.models.deephuman_data import Vol2VolDataConfig, load_examples, m
 @dataclasses.dataclass(frozen=True)
 class Vol2VolTrainConfig:
     """Attributes: train/val example counts and seeds (validation: the held-out "test" mocap
-    subjects), steps, batch, Adam's learning rate (the paper's 2e-4), the loss weights
-    (gamma, lambda_FS, lambda_SS), the model seed, and how often to log and save."""
+    subjects), steps, batch, Adam's learning rate (the paper's 2e-4) and ``lr_final`` (None:
+    constant; else a cosine decay to it at ``steps``), the loss weights (gamma, lambda_FS,
+    lambda_SS), the model seed, and how often to log and save."""
 
     train_examples: int = 2048
     val_examples: int = 64
@@ -34,6 +36,7 @@ class Vol2VolTrainConfig:
     steps: int = 20000
     batch: int = 2
     lr: float = 2e-4
+    lr_final: float | None = None
     gamma: float = 0.7
     w_front: float = 0.1
     w_side: float = 0.1
@@ -114,21 +117,40 @@ def load_network(path: str | pathlib.Path) -> tuple[DeepHuman, dict]:
     return net.eval(), meta
 
 
+def learning_rate(cfg: Vol2VolTrainConfig, step: int) -> float:
+    """Adam's learning rate at ``step``: constant, or cosine from ``lr`` to ``lr_final``."""
+    if cfg.lr_final is None:
+        return cfg.lr
+    t = min(step / max(cfg.steps, 1), 1.0)
+    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + math.cos(math.pi * t))
+
+
+THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+
+
 @torch.no_grad()
-def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None) -> dict[str, float]:
+def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None, thresholds=THRESHOLDS) -> dict:
     """Mean IoU with z-shift (:func:`~humanfield.metrics.iou_zshift`) over ``inputs`` of vol2vol's
-    occupancy and of the body estimate's (the floor), against the truth."""
+    occupancy (probability >= each of ``thresholds``) and of the body estimate's (the floor),
+    against the truth. "threshold" is the best of them and "iou_zshift" its IoU; "iou_zshift_0.5"
+    the plain 0.5 level. (The weighted loss and the data's pose noise leave thin parts below
+    0.5: the level is chosen on these held-out subjects, not on the benchmark's.)"""
     from humanfield.metrics import iou_zshift
 
     net.eval()
-    ious, floor = [], []
+    ious: dict[float, list[float]] = {t: [] for t in thresholds}
+    floor = []
     for i in range(len(inputs)):
         vol, img, truth = inputs.batch([i])
-        pred = net.vol2vol(vol, img)[0, 0] > 0
+        p = torch.sigmoid(net.vol2vol(vol, img)[0, 0]).permute(2, 1, 0)
         t = truth[0].permute(2, 1, 0)
-        ious.append(float(iou_zshift(pred.permute(2, 1, 0), t, max_shift)[0]))
+        for th in thresholds:
+            ious[th].append(float(iou_zshift(p >= th, t, max_shift)[0]))
         floor.append(float(iou_zshift((vol[0, 0] > 0.5).permute(2, 1, 0), t, max_shift)[0]))
-    return {"iou_zshift": sum(ious) / len(ious), "body_iou_zshift": sum(floor) / len(floor), "examples": len(ious)}
+    mean = {th: sum(v) / len(v) for th, v in ious.items()}
+    best = max(mean, key=mean.get)
+    return {"iou_zshift": mean[best], "threshold": best, "iou_zshift_0.5": mean.get(0.5), "iou_by_threshold": {str(k): v for k, v in mean.items()},
+            "body_iou_zshift": sum(floor) / len(floor), "examples": len(floor)}  # fmt: skip
 
 
 def train(
@@ -182,6 +204,8 @@ def train(
             if max_seconds is not None and time.perf_counter() - t_train > max_seconds:
                 break
             net.train()
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(cfg, step)
             idx = torch.randint(len(data), (cfg.batch,), generator=g)[rank * share : (rank + 1) * share]
             vol, img, truth = data.batch(idx)
             terms = loss_terms(net, vol, img, truth, cfg)
@@ -192,7 +216,7 @@ def train(
             opt.step()
             step += 1
             if rank == 0 and (step % cfg.log_every == 0 or step == cfg.steps):
-                row = {"step": step, "seconds": round(time.perf_counter() - t_train, 1), **{k: round(float(v.detach()), 5) for k, v in terms.items()}}
+                row = {"step": step, "lr": float(f"{learning_rate(cfg, step - 1):.3g}"), "seconds": round(time.perf_counter() - t_train, 1), **{k: round(float(v.detach()), 5) for k, v in terms.items()}}
                 log.write(json.dumps(row) + "\n")
                 log.flush()
                 if on_log:
@@ -208,7 +232,7 @@ def train(
         figures = evaluate(net, val)
         meta = {"steps": step, "train_seconds": round(time.perf_counter() - t_train, 1), "data_seconds": round(data_seconds, 1),
                 "train_examples": cfg.train_examples, "val_examples": cfg.val_examples, "data_seed": cfg.data_seed, "val_seed": cfg.val_seed,
-                "run": json.dumps(run.to_dict()), "val": json.dumps(figures)}  # fmt: skip
+                "run": json.dumps(run.to_dict()), "val": json.dumps(figures), "threshold": figures["threshold"]}  # fmt: skip
         save_network(path, net, meta)
         (out / "model.json").write_text(json.dumps({**meta, "run": run.to_dict(), "val": figures}, indent=2))
     return path
