@@ -259,6 +259,42 @@ def test_examples_put_the_body_inside_its_dressed_truth(body_model):
         assert torch.equal(unpack(pack(truth), truth.shape), truth)
 
 
+def test_a_tiny_refiner_run_starts_at_the_coarse_normals_learns_and_resumes(tmp_path, body_model):
+    """R on a frozen, untrained (so: the body's) vol2vol: at step 0 its map is the coarse one
+    (the same error with and without R), the fine examples' true normals face the camera where
+    the mask is, training lowers the normal loss, a resumed run continues from its step, and
+    the checkpoint keeps H's weights and is marked as refined."""
+    import json
+
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig, load_examples, make_examples, refiner_inputs
+    from humanfield.models.deephuman_train import RefinerTrainConfig, Vol2VolRun, load_network, save_network, train_refiner
+
+    data = Vol2VolDataConfig(volume_shape=(32, 64, 32), width=96, height=128, batch=4)
+    run = Vol2VolRun(model=DeepHumanConfig(features=(4, 8, 8, 16, 16), normal_features=(8, 8, 16, 16)), data=data)
+    h = DeepHuman(run.model)
+    ckpt = tmp_path / "h.safetensors"
+    save_network(ckpt, h, {"run": json.dumps(run.to_dict()), "threshold": 0.5})
+    paths = make_examples(body_model, tmp_path / "data", 4, "train", 2, data, fine=True)
+    for e in load_examples(paths):
+        img, n, m = refiner_inputs(e)
+        assert img.shape == (4, 128, 64) and n.shape == (3, 128, 64) and int(m.sum()) > 300
+        assert float((n[2][m] < 0).float().mean()) > 0.95  # visible surfaces face the camera (-z)
+    cfg0 = RefinerTrainConfig(train_examples=4, val_examples=2, steps=0, batch=2)
+    val0 = json.loads(load_network(train_refiner(body_model, ckpt, cfg0, tmp_path / "r0", tmp_path / "data"))[1]["refiner_val"])
+    assert val0["refined_deg"] == pytest.approx(val0["coarse_deg"], abs=1e-3) and val0["pixels"] > 100
+    cfg = RefinerTrainConfig(train_examples=4, val_examples=2, steps=60, batch=2, lr=2e-3, log_every=10, save_every=10)
+    train_refiner(body_model, ckpt, cfg, tmp_path / "r", tmp_path / "data", max_seconds=0.0)  # stops at once: step 0 saved
+    path = train_refiner(body_model, ckpt, cfg, tmp_path / "r", tmp_path / "data")
+    net, meta = load_network(path)
+    assert meta["refiner_steps"] == "60"
+    log = [json.loads(x) for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [10, 20, 30, 40, 50, 60]
+    assert log[-1]["normal"] < log[0]["normal"]
+    for k, v in h.vol2vol.state_dict().items():
+        assert torch.equal(net.vol2vol.state_dict()[k], v)  # H stays frozen
+    assert Detailer.load(path).has_refiner and not Detailer.load(ckpt).has_refiner
+
+
 def test_a_tiny_vol2vol_run_resumes_and_reports_against_the_floor(tmp_path, body_model):
     import json
 
@@ -346,14 +382,25 @@ def test_reconstruct_with_vol2vol_writes_the_detailed_surface(tmp_path, body_mod
     assert rec.report["detail"]["occupied"] == rec.report["detail"]["body_occupied"]
     with np.load(tmp_path / "out" / "occupancy.npz") as z:
         assert z["occupancy"].shape == (64, 96, 64)
-    with pytest.raises(ValueError, match="not trained yet"):
-        reconstruct(load_photo(ryota), body_model, config=ReconstructConfig(detail="full"))
+    with pytest.raises(ValueError, match="trained normal refinement"):
+        reconstruct(load_photo(ryota), body_model, config=ReconstructConfig(detail="full", detail_checkpoint=str(ckpt)))
     capsys.readouterr()
-    for extra in (["--detail", "full"], ["--detail", "vol2vol", "--detail-checkpoint", str(tmp_path / "none.safetensors")]):
+    for extra, why in ((["--detail", "full", "--detail-checkpoint", str(ckpt)], "no trained normal refinement"),
+                       (["--detail", "vol2vol", "--detail-checkpoint", str(tmp_path / "none.safetensors")], "no vol2vol checkpoint")):  # fmt: skip
         assert main(["reconstruct", str(ryota), "--out", str(tmp_path / "o2"), *extra]) == 2
         assert not (tmp_path / "o2").exists()
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and ("not trained yet" in err[0] or "no vol2vol checkpoint" in err[0])
+        assert len(err) == 1 and why in err[0]
+    # --detail full: the visible side moved to agree with the refinement's map (an untrained R:
+    # the volume's own coarse normals, so the surface stays within a voxel of the body).
+    full = tmp_path / "full.safetensors"
+    save_network(full, DeepHuman(run.model), {"run": json.dumps(run.to_dict()), "refiner_val": "{}"})
+    assert main(["reconstruct", str(ryota), "--out", str(tmp_path / "o3"), "--no-hands", "--detail", "full", "--detail-checkpoint", str(full)]) == 0
+    rep = json.loads((tmp_path / "o3" / "report.json").read_text())["detail"]
+    assert rep["method"] == "full" and rep["normal_refinement"]["moved"] > 1000
+    mesh = load_mesh(tmp_path / "o3" / "detailed.ply")
+    d = MeshField.from_body(rec.output).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
+    assert float(d.mean()) < 1.0 * rec.detail.voxel
 
 
 def test_mask_volume_hands_the_first_convolution_the_mask_along_every_depth():
@@ -440,3 +487,35 @@ def test_detail_mesh_and_occupancy_follow_the_checkpoints_level_on_an_analytic_b
         radius = (mesh.vertices.double() - centre).norm(dim=1)
         assert float(radius.mean()) == pytest.approx((1 - t) * R * voxel, rel=0.02)
         assert float((radius - (1 - t) * R * voxel).abs().max()) < 0.5 * voxel
+
+
+def test_refining_a_voxelised_balls_visible_side_with_the_analytic_normals_brings_it_to_the_sphere():
+    """The 0.5 surface of a binary ball is a staircase (about 21 degrees off the sphere's normals
+    on its visible side); moved along depth to agree with the analytic normal map, its faces
+    come within 12 degrees and its vertices nearer the sphere. Hidden vertices do not move."""
+    import numpy as np
+    from skimage.measure import marching_cubes
+
+    from humanfield.models.deephuman import refine_visible_surface
+
+    n, R, voxel = 48, 15.0, 0.01
+    idx = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64)] * 3, indexing="ij"), -1)
+    occ = np.linalg.norm(idx - 23.5, axis=-1) < R  # [x, y, z]
+    origin = torch.tensor([-0.235, -0.235, 2.0])
+    v, f, _, _ = marching_cubes(np.pad(occ.astype(np.float32), 1), 0.5, spacing=(voxel,) * 3, gradient_direction="ascent")
+    v = torch.from_numpy(v.copy()).float() + origin - voxel
+    f = torch.from_numpy(f.astype(np.int64))
+    S = 2  # the map at twice the columns, at the sub-column centres
+    g = (torch.arange(n * S, dtype=torch.float32) + 0.5) / S - 0.5 - 23.5
+    dy, dx = torch.meshgrid(g, g, indexing="ij")
+    h2 = R**2 - dx**2 - dy**2
+    normals = torch.stack([dx, dy, -h2.clamp_min(0).sqrt()], 0) / R * (h2 > 0)  # the front hemisphere's
+    front = torch.from_numpy(np.where(occ.any(2), occ.argmax(2), n).T.copy())  # (Y, X)
+    out, info = refine_visible_surface(v, f, normals, origin, voxel, front)
+    assert info["normal_deg_before"] > 18 and info["normal_deg_after"] < 12
+    moved = (out - v).abs().sum(1) > 0
+    assert torch.equal(out[:, :2], v[:, :2]) and not bool(moved[v[:, 2] > origin[2] + 23.5 * voxel].any())  # only depth, only the front
+    centre = origin + 23.5 * voxel
+    err = lambda p: ((p.double() - centre).norm(dim=1) - R * voxel).abs()[moved].mean()  # noqa: E731
+    assert float(err(out)) < 0.75 * float(err(v))
+    assert float((out - v)[:, 2].abs().max()) <= 1.5 * voxel + 1e-6

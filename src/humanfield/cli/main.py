@@ -492,15 +492,24 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
             raise UserError(f"--init regress: no regressor checkpoint at {ckpt} (train one: humanfield train imphmr --out RUN)")
         if args.shape_space != "phenotypes":
             raise UserError("--init regress works with --shape-space phenotypes (the regressor predicts Anny's six phenotypes)")
-    if args.detail == "full":
-        raise UserError("--detail full needs DeepHuman's normal refinement, which is not trained yet (use --detail vol2vol)")
-    if args.detail == "vol2vol":
+    if args.detail in ("vol2vol", "full"):
         from humanfield.fit.reconstruct import default_detail_checkpoint
 
         dck = pathlib.Path(args.detail_checkpoint) if args.detail_checkpoint else default_detail_checkpoint()
         if not dck.is_file():
-            raise UserError(f"--detail vol2vol: no vol2vol checkpoint at {dck} (train one: humanfield train deephuman --out RUN, "
+            raise UserError(f"--detail {args.detail}: no vol2vol checkpoint at {dck} (train one: humanfield train deephuman --out RUN, "
                             "then --detail-checkpoint RUN/model.safetensors)")
+        if args.detail == "full":
+            from safetensors import safe_open
+
+            try:
+                with safe_open(str(dck), framework="pt") as f:
+                    trained = "refiner_val" in (f.metadata() or {})
+            except Exception as exc:  # not a safetensors file
+                raise UserError(f"--detail-checkpoint {dck}: {exc}") from None
+            if not trained:
+                raise UserError(f"--detail full: {dck} has no trained normal refinement (train one: humanfield train deephuman-normals "
+                                f"--from {dck} --out RUN; or use --detail vol2vol)")
     photo = load_photo(args.photo)
     config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
                               shape_space=args.shape_space, init=args.init, regressor=args.checkpoint, detail=args.detail,
@@ -690,8 +699,10 @@ def cmd_train(args: argparse.Namespace) -> None:
         return _train_imphmr(args)
     if args.what == "deephuman":
         return _train_deephuman(args)
+    if args.what == "deephuman-normals":
+        return _train_deephuman_normals(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman, deephuman-normals)")
     run = RunConfig.load(args.config) if args.config else RunConfig()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -811,6 +822,50 @@ def _train_deephuman(args: argparse.Namespace) -> None:
           f"({val['examples']} examples; resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
 
+def _train_deephuman_normals(args: argparse.Namespace) -> None:
+    """humanfield train deephuman-normals --from VOL2VOL: DeepHuman's normal refinement R on a
+    trained, frozen vol2vol (resumable)."""
+    import dataclasses
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.deephuman_train import RefinerTrainConfig, train_refiner
+    from humanfield.paths import cache_dir
+
+    if not args.from_checkpoint:
+        raise UserError("train deephuman-normals needs --from VOL2VOL.safetensors (a trained vol2vol: humanfield train deephuman)")
+    if not pathlib.Path(args.from_checkpoint).is_file():
+        raise UserError(f"--from {args.from_checkpoint}: no such file")
+    cfg = RefinerTrainConfig()
+    if args.config:
+        try:
+            cfg = dataclasses.replace(cfg, **json.loads(pathlib.Path(args.config).read_text()).get("train", {}))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, steps=min(args.iterations, cfg.steps))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    with Progress(*cols, redirect_stdout=False) as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        train_task = bar.add_task("training", total=cfg.steps, terms="")
+        path = train_refiner(
+            load_body_model(), args.from_checkpoint, cfg, args.out, data_dir, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=lambda rec: bar.update(train_task, completed=rec["step"], terms=f"normal {rec['normal']:.4f}"),
+            on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+        )
+    val = json.loads((pathlib.Path(args.out) / "model.json").read_text())["refiner_val"]
+    print(f"wrote {path}: held-out normal error {val['refined_deg']:.1f} degrees with the refinement, {val['coarse_deg']:.1f} without "
+          f"({val['examples']} examples)")
+
+
 def _train_pose_prior(args: argparse.Namespace) -> None:
     """humanfield train pose-prior: the VAE on the pose set's training subjects."""
     import dataclasses
@@ -923,8 +978,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable)")
-    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman"])
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable; deephuman-normals: its normal refinement, resumable)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman", "deephuman-normals"])
+    p.add_argument("--from", dest="from_checkpoint", help="deephuman-normals: the trained vol2vol checkpoint whose H stays frozen")
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
     p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")
@@ -980,7 +1036,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the fit's start: fit (facing and seated starts) or regress (the learned regressor's body, the starts as a fallback)")
     p.add_argument("--checkpoint", help="with --init regress: an ImpHMR model.safetensors (default: the shipped one)")
     p.add_argument("--detail", default="none", choices=["none", "vol2vol", "full"],
-                   help="vol2vol: DeepHuman's learned dressed occupancy (detailed.ply, occupancy.npz); full: with the normal refinement (not trained yet)")
+                   help="vol2vol: DeepHuman's learned dressed occupancy (detailed.ply, occupancy.npz); full: its visible side moved to agree with the normal refinement")
     p.add_argument("--detail-checkpoint", help="with --detail vol2vol: a vol2vol model.safetensors (humanfield train deephuman)")
     p.set_defaults(func=cmd_reconstruct)
 

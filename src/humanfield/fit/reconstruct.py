@@ -49,7 +49,8 @@ class ReconstructConfig:
         detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
             semantic volume and the person mask: ``detailed.ply``, ``occupancy.npz``; the dressed
             residual layer is then fitted to that surface instead of the outline) or "full"
-            (with the normal refinement; not trained yet, refused); ``detail_checkpoint``: its
+            (then the visible side moved to agree with the normal refinement's map; the
+            checkpoint must have a trained refinement); ``detail_checkpoint``: its
             checkpoint (default: the shipped one).
     """
 
@@ -136,8 +137,12 @@ def reconstruct(
     progress = progress or (lambda stage, f: None)
     if config.detail not in ("none", "vol2vol", "full"):
         raise ValueError(f"detail must be 'none', 'vol2vol' or 'full', got {config.detail!r}")
-    if config.detail == "full":
-        raise ValueError("detail 'full' needs DeepHuman's normal refinement, which is not trained yet; use 'vol2vol'")
+    if config.detail == "full":  # refused before the fit, not after it
+        from humanfield.models.deephuman_data import Detailer
+
+        if not _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).has_refiner:
+            raise ValueError("detail 'full' needs a DeepHuman checkpoint with a trained normal refinement "
+                             "(train one: humanfield train deephuman-normals --from CKPT --out RUN); use 'vol2vol'")  # fmt: skip
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     if model is None:
@@ -212,12 +217,12 @@ def reconstruct(
             seconds["dressed"] = time.perf_counter() - t
         volume, seconds["semantic_volume"] = volume_job.result()  # its own duration (overlapping)
     detail = detail_mesh = None
-    if config.detail == "vol2vol" and obs.mask is not None:
+    if config.detail in ("vol2vol", "full") and obs.mask is not None:
         from humanfield.models.deephuman_data import Detailer
 
         t = time.perf_counter()
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
-            output.vertices[0], output.faces, output.semantics, camera, obs.mask
+            output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full"
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
@@ -253,9 +258,12 @@ def reconstruct(
         "to_body": {"scale": 1.0, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0]},
     }
     if detail is not None:
-        report["detail"] = {"method": "vol2vol", "grid": list(detail.probability.shape), "voxel_size_m": detail.voxel,
+        report["detail"] = {"method": "full" if detail.normals is not None else "vol2vol", "grid": list(detail.probability.shape),
+                            "voxel_size_m": detail.voxel, "threshold": detail.threshold,
                             "occupied": int(detail.occupancy.sum()), "body_occupied": int(detail.body.sum()),
                             "network_seconds": round(detail.seconds["network"], 3)}  # fmt: skip
+        if detail.refine_info:
+            report["detail"]["normal_refinement"] = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in detail.refine_info.items()}
     return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res, detail, detail_mesh)
 
 

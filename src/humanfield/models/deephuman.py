@@ -145,6 +145,83 @@ def normal_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
     return ((pred - target) ** 2 * m).sum() / (3.0 * m.sum()).clamp_min(1.0)
 
 
+def refine_visible_surface(vertices: torch.Tensor, faces: torch.Tensor, normals: torch.Tensor, origin: torch.Tensor, voxel: float,
+                           front: torch.Tensor, steps: int = 150, max_move: float = 1.5, w_smooth: float = 0.2, w_anchor: float = 0.05) -> tuple[torch.Tensor, dict]:  # fmt: skip
+    """Move the visible side of a volume's mesh along depth to agree with a (refined) normal map:
+    DeepHuman's last step, as a small optimisation of the visible vertices' depths.
+
+    Args:
+        vertices: (V, 3) camera-space mesh vertices (m); faces: (F, 3) outward triangles.
+        normals: (3, s Y, s X) camera-space unit normals (zero where undefined) at ``s`` x the
+            grid's columns (sub-column centres, as :func:`columns_image` samples them).
+        origin, voxel: the grid (voxel [0, 0, 0]'s centre, the cubic voxel's side).
+        front: (Y, X) the first occupied voxel's depth index per column (Z where empty):
+            vertices within 1.5 voxels of it, facing the camera, are the visible side.
+        max_move: the largest depth change, in voxels (it refines, it does not reshape).
+        w_smooth, w_anchor: weights of the depth changes' differences along edges and of the
+            changes themselves (both in voxels, squared) against the normal term 1 - cos.
+    Returns:
+        (V, 3) vertices (only visible ones move, along z) and {"moved", "normal_deg_before",
+        "normal_deg_after"} (the mean angle of the visible faces to the map). Not
+        differentiable (an optimisation inside)."""
+    v0 = vertices.detach().float()
+    f = faces.long()
+    S = normals.shape[1] // front.shape[0]
+    Y, X = front.shape
+    idx = (v0 - origin.float()) / voxel  # index coordinates
+    col = idx[:, :2].round().long()
+    inside = (col[:, 0] >= 0) & (col[:, 0] < X) & (col[:, 1] >= 0) & (col[:, 1] < Y)
+    zf = front.float()[col[:, 1].clamp(0, Y - 1), col[:, 0].clamp(0, X - 1)]
+    tri = v0[f]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = torch.zeros_like(v0).index_add_(0, f.reshape(-1), fn.repeat_interleave(3, 0))
+    vn = nn.functional.normalize(vn, dim=1)
+    visible = inside & (idx[:, 2] <= zf + 1.5) & (vn[:, 2] < -0.2)
+    fvis = visible[f].all(1)
+
+    def target_at(points: torch.Tensor) -> torch.Tensor:  # (N, 3) camera -> (N, 3) map normals, bilinear
+        q = (points - origin.float()) / voxel
+        u, w = (q[:, 0] + 0.5) * S - 0.5, (q[:, 1] + 0.5) * S - 0.5  # fine pixel coordinates
+        grid = torch.stack([2 * u / (S * X - 1) - 1, 2 * w / (S * Y - 1) - 1], -1)[None, None]
+        t = nn.functional.grid_sample(normals[None].float(), grid, mode="bilinear", align_corners=True)[0, :, 0].T
+        return t
+
+    centroids = tri.mean(1)
+    target = target_at(centroids)
+    has = fvis & (target.norm(dim=1) > 0.5)
+    target = nn.functional.normalize(target, dim=1)
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])[has.repeat(3)]
+
+    def face_normals(v):
+        t = v[f[has]]
+        return nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), dim=1)
+
+    def mean_deg(v):
+        if not bool(has.any()):
+            return float("nan")
+        return float(torch.rad2deg(torch.acos((face_normals(v) * target[has]).sum(1).clamp(-1, 1))).mean())
+
+    before = mean_deg(v0)
+    if not bool(has.any()):
+        return v0.clone(), {"moved": 0, "normal_deg_before": before, "normal_deg_after": before}
+    dz = torch.zeros(v0.shape[0], requires_grad=True)
+    opt = torch.optim.Adam([dz], lr=0.05)
+    move = visible.float()
+    with torch.enable_grad():
+        for _ in range(steps):
+            z = (max_move * torch.tanh(dz / max_move)) * move  # voxels, bounded
+            v = v0 + torch.stack([torch.zeros_like(z), torch.zeros_like(z), z * voxel], 1)
+            loss = (1.0 - (face_normals(v) * target[has]).sum(1)).mean()
+            loss = loss + w_smooth * ((z[edges[:, 0]] - z[edges[:, 1]]) ** 2).mean() + w_anchor * (z[visible] ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        z = (max_move * torch.tanh(dz / max_move)) * move
+        out = v0 + torch.stack([torch.zeros_like(z), torch.zeros_like(z), z * voxel], 1)
+    return out, {"moved": int(visible.sum()), "normal_deg_before": before, "normal_deg_after": mean_deg(out)}
+
+
 def vft_reference(volume: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """The volumetric feature transformation voxel by voxel (for tests): v * (1 + scale) + shift
     with the pixel's (B, C, Y, X) scale and shift applied to every depth of its column."""

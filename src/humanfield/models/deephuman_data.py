@@ -130,10 +130,13 @@ def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: floa
 
 
 # ---------------------------------------------------------------------- examples
-def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False) -> list[dict]:
+def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False, fine: bool = False) -> list[dict]:
     """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays.
     ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), "estimate" (V, 3) and
-    "truth_vertices" (V, 3) in the world, and "estimate_params" (BodyParams)."""
+    "truth_vertices" (V, 3) in the world, and "estimate_params" (BodyParams). ``fine`` adds,
+    for the normal refinement, "fine_image" (uint8 (4, 2Y, 2X): the column image at twice the
+    columns) and "normals" (int8 (3, 2Y, 2X), x 127: the true dressed surface's camera-space
+    normals there; the engine needs the "normals" output)."""
     from humanfield.body import BodyParams
     from humanfield.models.imphmr import POSE_JOINTS
     from humanfield.render.raster import parity_occupancy, rasterize
@@ -170,12 +173,19 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
         body_occ = parity_occupancy((est_c[b] - origin) / voxel, faces, cfg.volume_shape)
         true_occ = parity_occupancy((true_c[b] - origin) / voxel, faces, cfg.volume_shape)
         img = torch.cat([mask[b][None], sem_map[b].permute(2, 0, 1)], 0)
-        col = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, float(est_c[b, :, 2].mean()))
+        depth = float(est_c[b, :, 2].mean())
+        col = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth)
         out.append({
             "body": pack(body_occ), "truth": pack(true_occ), "vertices": est_c[b].half().numpy(),
             "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
             "voxel": np.float32(voxel), "dressed": bool(dressed[b]),
         })  # fmt: skip
+        if fine:
+            fimg = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
+            nmap = columns_image(batch["normals"][b].permute(2, 0, 1).float(), cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
+            nmap = torch.nn.functional.normalize(nmap, dim=0)  # bilinear blends of unit vectors
+            out[-1].update({"fine_image": (fimg.clamp(0, 1) * 255).round().to(torch.uint8).numpy(),
+                            "normals": (nmap * 127).round().to(torch.int8).numpy()})  # fmt: skip
         if extras:
             ep = est if cfg.body == "perturbed" else params
             out[-1].update({"camera": cams[b], "mask": mask[b].numpy(), "estimate": est_w[b], "truth_vertices": dressed_v[b],
@@ -203,21 +213,31 @@ def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tens
     return vol, img, truth
 
 
+def refiner_inputs(example: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A stored ``fine`` example -> (fine column image (4, 2Y, 2X) in [0, 1], true normals
+    (3, 2Y, 2X) unit or zero, the pixels where they are defined (2Y, 2X) bool: inside the
+    person's mask)."""
+    img = torch.from_numpy(np.asarray(example["fine_image"])).float() / 255.0
+    n = torch.nn.functional.normalize(torch.from_numpy(np.asarray(example["normals"])).float(), dim=0)
+    return img, n, (img[0] >= 0.5) & (n.norm(dim=0) > 0.5)
+
+
 def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, seed: int, cfg: Vol2VolDataConfig = Vol2VolDataConfig(),
-                  shard: int = 64, progress: Callable[[str, float], None] | None = None) -> list[pathlib.Path]:  # fmt: skip
+                  shard: int = 64, progress: Callable[[str, float], None] | None = None, fine: bool = False) -> list[pathlib.Path]:  # fmt: skip
     """Write (or reuse) ``count`` examples of ``split``'s subjects in shards (.npz); returns
-    their paths. Resumable: finished shards are kept."""
+    their paths. Resumable: finished shards are kept. ``fine``: with the normal refinement's
+    fine column image and true normals (:func:`examples_from_engine`)."""
     from humanfield.data.engine import EngineConfig, TrainingDataEngine
     from humanfield.io import atomic_path
 
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=cfg.batch, split=split,
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices") + (("normals",) if fine else ()), batch_size=cfg.batch, split=split,
                                                  dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
     X, Y, Z = cfg.volume_shape
     # The noise levels name the shards too: a run with other errors must not reuse these.
     noise = "" if cfg.body != "perturbed" else f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}"
-    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}"
+    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}"
     shards = math.ceil(count / shard)
     paths = []
     for s in range(shards):
@@ -235,7 +255,7 @@ def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, se
         first = s * shard // cfg.batch
         k = 0
         while len(rows) < n:
-            rows += examples_from_engine(model, eng, first + k, cfg)
+            rows += examples_from_engine(model, eng, first + k, cfg, fine=fine)
             k += 1
         rows = rows[:n]
         with atomic_path(path) as tmp:
@@ -271,6 +291,9 @@ class DetailResult:
         seconds: {"inputs", "network", "mesh"}.
         threshold: the probability level of the surface (the checkpoint's, chosen on its
             held-out validation subjects; 0.5 when it records none).
+        normals: None, or (3, 2Y, 2X) the normal refinement's camera-space normal map of the
+            visible side (``full``); :meth:`mesh` then moves the visible side to agree with it.
+        refine_info: after :meth:`mesh` with normals, what the move did.
     """
 
     probability: np.ndarray
@@ -280,6 +303,8 @@ class DetailResult:
     camera: Camera
     seconds: dict
     threshold: float = 0.5
+    normals: np.ndarray | None = None
+    refine_info: dict = dataclasses.field(default_factory=dict)
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -294,10 +319,18 @@ class DetailResult:
 
         p = np.pad(self.probability, 1)  # closed at the grid's sides
         verts, faces, _, _ = marching_cubes(p, level=self.threshold, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
-        pc = torch.from_numpy(verts.copy()).float() + torch.from_numpy(self.origin).float() - self.voxel
+        origin = torch.from_numpy(self.origin).float()
+        pc = torch.from_numpy(verts.copy()).float() + origin - self.voxel
+        faces_t = torch.from_numpy(faces.astype(np.int64))
+        if self.normals is not None:
+            from humanfield.models.deephuman import refine_visible_surface
+
+            occ = self.occupancy  # [x, y, z]
+            front = torch.from_numpy(np.where(occ.any(2), occ.argmax(2), occ.shape[2]).T.copy())
+            pc, self.refine_info = refine_visible_surface(pc, faces_t, torch.from_numpy(self.normals), origin, self.voxel, front)
         cam = self.camera.to(dtype=torch.float32)
         world = (pc - cam.t[0]) @ cam.R[0]
-        return Mesh(world, torch.from_numpy(faces.astype(np.int64)))
+        return Mesh(world, faces_t)
 
     def save(self, path) -> None:
         """Compressed .npz like the semantic volume's: occupancy (uint8, p >= threshold),
@@ -335,9 +368,19 @@ class Detailer:
         net, meta = load_network(path)
         return cls(net, Vol2VolRun.from_dict(json.loads(meta["run"])).data, meta)
 
+    @property
+    def has_refiner(self) -> bool:
+        """Whether the checkpoint's normal refinement was trained (``train_refiner``)."""
+        return "refiner_val" in self.meta
+
     @torch.no_grad()
-    def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray) -> DetailResult:
-        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size."""
+    def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
+                refine: bool = False) -> DetailResult:  # fmt: skip
+        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
+        ``refine``: also the normal refinement's map (the checkpoint must have a trained one)."""
+        if refine and not self.has_refiner:
+            raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
+                             "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
         import time
 
         from humanfield.data.engine import volume_semantics
@@ -355,12 +398,22 @@ class Detailer:
         ras = rasterize(v, faces, cam, attributes=True)
         sem_map = ras.interpolate(semantics.float(), faces)[0]
         img = torch.cat([torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
-        col = columns_image(img, cam, origin, voxel, shape, float(pc[:, 2].mean()))
+        depth = float(pc[:, 2].mean())
+        col = columns_image(img, cam, origin, voxel, shape, depth)
         # The column image as the training examples stored it (uint8).
         col = (col.clamp(0, 1) * 255).round() / 255
         t1 = time.perf_counter()
-        logits = self.net.vol2vol(volume_tensor(occ, sem)[None], col[None])[0, 0]  # (Z, Y, X)
+        vol = volume_tensor(occ, sem)[None]
+        logits = self.net.vol2vol(vol, col[None])[0, 0]  # (Z, Y, X)
         t2 = time.perf_counter()
         prob = torch.sigmoid(logits).permute(2, 1, 0).contiguous().numpy()
-        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, {"inputs": t1 - t0, "network": t2 - t1},
-                            float(self.meta.get("threshold", 0.5)))
+        seconds = {"inputs": t1 - t0, "network": t2 - t1}
+        normals = None
+        if refine:
+            from humanfield.models.deephuman_train import coarse_and_refined
+
+            fine = (columns_image(img, cam, origin, voxel, shape, depth, scale=2).clamp(0, 1) * 255).round() / 255
+            _, ref = coarse_and_refined(self.net, vol, col[None], fine[None])
+            normals = ref[0].numpy()
+            seconds["refiner"] = time.perf_counter() - t2
+        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, seconds, float(self.meta.get("threshold", 0.5)), normals)

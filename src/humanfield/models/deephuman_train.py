@@ -18,7 +18,7 @@ from typing import Callable
 
 import torch
 
-from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, silhouette_losses, weighted_bce
+from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, normal_loss, silhouette_losses, weighted_bce
 from humanfield.models.deephuman_data import Vol2VolDataConfig, load_examples, make_examples, network_inputs
 
 
@@ -235,4 +235,142 @@ def train(
                 "run": json.dumps(run.to_dict()), "val": json.dumps(figures), "threshold": figures["threshold"]}  # fmt: skip
         save_network(path, net, meta)
         (out / "model.json").write_text(json.dumps({**meta, "run": run.to_dict(), "val": figures}, indent=2))
+    return path
+
+
+# ---------------------------------------------------------------------- the normal refinement
+@dataclasses.dataclass(frozen=True)
+class RefinerTrainConfig:
+    """The seed's pre-training of R on a trained, frozen H: the normal loss between R's refined
+    map and the true dressed surface's normals, over the person's pixels. Attributes: example
+    counts and seeds (validation: held-out subjects), steps, batch, Adam's rate, how often to
+    log and save."""
+
+    train_examples: int = 768
+    val_examples: int = 32
+    data_seed: int = 2
+    val_seed: int = 3
+    steps: int = 6000
+    batch: int = 4
+    lr: float = 2e-4
+    seed: int = 0
+    log_every: int = 50
+    save_every: int = 500
+
+
+def angle_errors_deg(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Angles (degrees) between (3, H, W) unit normal maps at the (H, W) mask's pixels."""
+    cos = (pred * target).sum(0).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.acos(cos[mask]))
+
+
+def coarse_and_refined(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, fine: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """H's coarse normal map (frozen, no gradient) upsampled to the fine grid, and R's refined
+    map (differentiable in R): each (B, 3, 2Y, 2X)."""
+    from humanfield.models.deephuman import front_depth_normals
+
+    with torch.no_grad():
+        p = torch.sigmoid(net.vol2vol(vol, img)[:, 0])
+        _, _, coarse = front_depth_normals(p)
+        up = torch.nn.functional.interpolate(coarse, size=fine.shape[2:], mode="nearest")
+    return up, net.refiner(fine, up)
+
+
+@torch.no_grad()
+def evaluate_refiner(net: DeepHuman, rows: list) -> dict:
+    """Mean normal error (degrees) on held-out ``rows`` of H's coarse map and of R's refined
+    map, over the person's pixels where the coarse map is defined (the comparison with and
+    without R), and of R's map over all the person's pixels."""
+    net.eval()
+    c_err, r_err, r_all = [], [], []
+    for vol, img, fine, n, m in rows:
+        up, ref = coarse_and_refined(net, vol[None], img[None], fine[None])
+        both = m & (up[0].norm(dim=0) > 0.5)
+        c_err.append(angle_errors_deg(up[0], n, both))
+        r_err.append(angle_errors_deg(ref[0], n, both))
+        r_all.append(angle_errors_deg(ref[0], n, m))
+    c, r, a = torch.cat(c_err), torch.cat(r_err), torch.cat(r_all)
+    return {"coarse_deg": float(c.mean()), "refined_deg": float(r.mean()), "refined_all_deg": float(a.mean()),
+            "coarse_median_deg": float(c.median()), "refined_median_deg": float(r.median()), "pixels": int(c.numel()), "examples": len(rows)}  # fmt: skip
+
+
+def train_refiner(
+    model,
+    vol2vol_checkpoint: str | pathlib.Path,
+    cfg: RefinerTrainConfig,
+    out_dir: str | pathlib.Path,
+    data_dir: str | pathlib.Path,
+    max_seconds: float | None = None,
+    on_log: Callable[[dict], None] | None = None,
+    on_data: Callable[[str, float], None] | None = None,
+) -> pathlib.Path:
+    """Train (or resume) R on ``vol2vol_checkpoint``'s frozen H, on examples made with that
+    checkpoint's data configuration; returns ``out_dir/model.safetensors``: H and R together,
+    with H's provenance and R's (the normal errors with and without R in ``refiner_val``)."""
+    from humanfield.models.deephuman_data import refiner_inputs
+    from humanfield.models.train import load_state, save_state
+
+    net, h_meta = load_network(vol2vol_checkpoint)
+    run = Vol2VolRun.from_dict(json.loads(h_meta["run"]))
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {"vol2vol_checkpoint": str(vol2vol_checkpoint), "refiner": dataclasses.asdict(cfg)}
+    cfg_path = out / "config.json"
+    if cfg_path.is_file() and json.loads(cfg_path.read_text()) != record:
+        raise ValueError(f"{cfg_path}: this run was started with another configuration; use a new --out")
+    cfg_path.write_text(json.dumps(record, indent=2))
+    t0 = time.perf_counter()
+    shape = run.data.volume_shape
+
+    def rows_of(count: int, split: str, seed: int) -> list:
+        paths = make_examples(model, data_dir, count, split, seed, run.data, progress=on_data, fine=True)
+        rows = []
+        for e in load_examples(paths):
+            vol, img, _ = network_inputs(e, shape, model.faces, model.semantics)
+            rows.append((vol, img, *refiner_inputs(e)))
+        return rows
+
+    data = rows_of(cfg.train_examples, "train", cfg.data_seed)
+    val = rows_of(cfg.val_examples, "test", cfg.val_seed)
+    data_seconds = time.perf_counter() - t0
+    torch.manual_seed(cfg.seed)
+    for p in net.vol2vol.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(net.refiner.parameters(), lr=cfg.lr)
+    step = 0
+    last = out / "last.safetensors"
+    if last.is_file():
+        step = load_state(last, net, opt)
+    g = torch.Generator().manual_seed(cfg.seed * 7919 + step)
+    t_train = time.perf_counter()
+    with (out / "log.jsonl").open("a") as log:
+        while step < cfg.steps:
+            if max_seconds is not None and time.perf_counter() - t_train > max_seconds:
+                break
+            net.train()
+            idx = torch.randint(len(data), (cfg.batch,), generator=g)
+            vol, img, fine, n, m = (torch.stack(t) for t in zip(*(data[int(i)] for i in idx)))
+            _, ref = coarse_and_refined(net, vol, img, fine)
+            loss = normal_loss(ref, n, m)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                row = {"step": step, "seconds": round(time.perf_counter() - t_train, 1), "normal": round(float(loss.detach()), 5)}
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                if on_log:
+                    on_log(row)
+            if step % cfg.save_every == 0:
+                save_state(last, net, opt, step, run)
+    save_state(last, net, opt, step, run)
+    figures = evaluate_refiner(net, val)
+    meta = {k: v for k, v in h_meta.items() if k not in ("format", "config")}
+    meta.update({"refiner_steps": step, "refiner_train_seconds": round(time.perf_counter() - t_train, 1), "refiner_data_seconds": round(data_seconds, 1),
+                 "refiner_run": json.dumps(record), "refiner_val": json.dumps(figures)})  # fmt: skip
+    path = out / "model.safetensors"
+    save_network(path, net, meta)
+    (out / "model.json").write_text(json.dumps({**{k: v for k, v in meta.items() if k not in ("run", "val", "refiner_run", "refiner_val")},
+                                                "refiner_run": record, "refiner_val": figures, "vol2vol_val": json.loads(h_meta.get("val", "{}"))}, indent=2))  # fmt: skip
     return path
