@@ -261,8 +261,10 @@ def case_deephuman(count: int = 32) -> dict:
     people (the engine's "test" mocap subjects, seed 7, the same perturbed body estimates as in
     training; yaw all round). Per variant: IoU with z-shift on the 64 x 96 x 64 grid, P2S and
     Chamfer-L1 (cm) to the true dressed surface, and the mean surface distance both ways after
-    the best scale about the camera centre (cm). Checkpoint: $HUMANFIELD_DEEPHUMAN, else the
-    shipped one."""
+    the best scale about the camera centre (cm); with a trained normal refinement also "full"
+    (the same occupancy, its visible side moved by the refined normals) and the visible faces'
+    angle to the refined map before and after the move. Checkpoint: $HUMANFIELD_DEEPHUMAN,
+    else the shipped one."""
     import numpy as np
 
     from humanfield.body import BodyParams, load_body_model
@@ -295,7 +297,7 @@ def case_deephuman(count: int = 32) -> dict:
             cam = ex["camera"]
             truth = unpack(ex["truth"], cfg.volume_shape)
             body = unpack(ex["body"], cfg.volume_shape)
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"])
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner)
             # The Detailer re-derives the body's voxels from the world-frame estimate; the round
             # trip through the camera can flip a voxel where a parity ray grazes an edge.
             differ = int((res.body != body.numpy()).sum())
@@ -325,7 +327,12 @@ def case_deephuman(count: int = 32) -> dict:
                 return torch.from_numpy(v.copy()).float() + origin - voxel, torch.from_numpy(f.astype(np.int64))
 
             est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
-            for name, occ, mesh in (("body", body, (est_c, faces)), ("outline", outline, mesh_of(outline)), ("vol2vol", pred, mesh_of(pred))):
+            variants = [("body", body, (est_c, faces)), ("outline", outline, mesh_of(outline)), ("vol2vol", pred, mesh_of(pred))]
+            if det.has_refiner:  # the same occupancy, its visible side moved by the refined normals
+                fm = res.mesh()
+                variants.append(("full", pred, (cam.world_to_camera(fm.vertices[None].float())[0], fm.faces)))
+                row["full_normal_deg_before"], row["full_normal_deg_after"] = res.refine_info["normal_deg_before"], res.refine_info["normal_deg_after"]
+            for name, occ, mesh in variants:
                 row[f"{name}_iou_zshift"] = float(iou_zshift(occ, truth)[0])
                 pv, pf = mesh
                 g = torch.Generator().manual_seed(1)
@@ -340,11 +347,56 @@ def case_deephuman(count: int = 32) -> dict:
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
         k += 1
-    res = {"case": f"deephuman-{count}", "checkpoint": ckpt, "examples": len(rows)}
+    res = {"case": f"deephuman-{count}", "checkpoint": ckpt, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+           "data": __import__("dataclasses").asdict(cfg)}  # fmt: skip
     for key in rows[0]:
         if key != "seed_batch":
             res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
     res["per_example"] = rows
+    return res
+
+
+def case_deephuman_real() -> dict:
+    """DeepHuman on the real photo with a hand-made mask (testdata's ryota): ``reconstruct`` with
+    ``--detail`` none (the outline residual), vol2vol and, with a trained normal refinement,
+    full. Per variant: the silhouette IoU against the hand mask of the dressed layer and of
+    ``detailed.ply``, the stage seconds, and every output ($HUMANFIELD_CACHE_DIR/deephuman_real/VARIANT/).
+    Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import os
+
+    import numpy as np
+    from PIL import Image
+
+    from humanfield.body import load_body_model
+    from humanfield.fit.reconstruct import (ReconstructConfig, _upsample_mask, default_detail_checkpoint, mask_iou, reconstruct, render_camera,
+                                            write_outputs)  # fmt: skip
+    from humanfield.models.deephuman_data import Detailer
+    from humanfield.observe.photo import MediapipeDetector, load_photo
+    from humanfield.render.raster import render_mesh
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    model = load_body_model("anny")
+    det = MediapipeDetector()
+    photo = load_photo(TESTDATA / "photos" / "ryota.png")
+    gt = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png"))
+    gt = (gt[..., 0] if gt.ndim == 3 else gt) > 127
+    from humanfield.paths import cache_dir
+
+    out_dir = cache_dir() / "deephuman_real"
+    res: dict = {"case": "deephuman-real", "checkpoint": ckpt, "photo": "ryota.png"}
+    variants = ["none", "vol2vol"] + (["full"] if Detailer.load(ckpt).has_refiner else [])
+    for detail in variants:
+        t = time.perf_counter()
+        rec = reconstruct(photo, model, det, ReconstructConfig(detail=detail, detail_checkpoint=ckpt))
+        row = {"seconds": time.perf_counter() - t, "stage_seconds": rec.report["seconds"], "dressed_iou_vs_hand_mask": mask_iou(rec.dressed_hit, gt),
+               "body_iou_vs_hand_mask": mask_iou(rec.body_hit, gt)}  # fmt: skip
+        if rec.detail_mesh is not None:
+            hit = render_mesh(rec.detail_mesh.vertices.float(), rec.detail_mesh.faces, render_camera(rec.camera)).hit[0].numpy()
+            row["detailed_iou_vs_hand_mask"] = mask_iou(_upsample_mask(hit, rec.camera.width, rec.camera.height), gt)
+            row["detail"] = rec.report["detail"]
+        write_outputs(rec, out_dir / detail)
+        res[detail] = row
+        print(json.dumps({detail: row}, default=float), file=sys.stderr, flush=True)
     return res
 
 
@@ -1080,6 +1132,7 @@ def main() -> None:
             "imphmr-speed": lambda n=50: case_imphmr_speed(int(n)),
             "deephuman-speed": lambda n=3: case_deephuman_speed(int(n)),
             "deephuman": lambda n=32: case_deephuman(int(n)),
+            "deephuman-real": case_deephuman_real,
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),
