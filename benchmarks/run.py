@@ -356,6 +356,42 @@ def case_deephuman(count: int = 32) -> dict:
     return res
 
 
+def case_deephuman_noise(batches: int = 3) -> dict:
+    """How far vol2vol's perturbed body estimates lie from the truth, per pose-noise level, in the
+    photo benchmark's terms (COCO-17 PA-MPJPE and pelvis-aligned MPJPE, PA-PVE; mm), to match
+    the training data's errors to the photo fit's measured ones: ``batches`` x 8 people of the
+    engine's "test" subjects (seed 7), the phenotype noise fixed at 0.05."""
+    import numpy as np
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.metrics import pa_mpjpe
+    from humanfield.models.deephuman_data import perturb_body
+    from humanfield.models.imphmr import POSE_JOINTS
+
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=192, height=256, outputs=("mask",), batch_size=8, split="test", dressed=0.0, perturb=0.0), seed=7)
+    joints = [model.joint_names.index(n) for n in POSE_JOINTS]
+    data = [eng.batch(k) for k in range(batches)]
+    res: dict = {"case": f"deephuman-noise-{batches}", "people": 8 * batches, "levels": {}}
+    for noise in (0.03, 0.04, 0.05, 0.06, 0.08):
+        g = torch.Generator().manual_seed(0)
+        pa, pel, pv = [], [], []
+        for b in data:
+            p = BodyParams(b["global_orient"], b["body_pose"], b["transl"], b["shape"])
+            with torch.no_grad():
+                o, oe = model(p), model(perturb_body(p, g, joints, noise, 0.05))
+            for i in range(p.body_pose.shape[0]):
+                tj, ej = o.keypoints["coco17"][i].double(), oe.keypoints["coco17"][i].double()
+                pa.append(1000 * float(pa_mpjpe(ej, tj)))
+                pv.append(1000 * float(pa_mpjpe(oe.vertices[i].double(), o.vertices[i].double())))
+                tp, ep = 0.5 * (tj[11] + tj[12]), 0.5 * (ej[11] + ej[12])
+                pel.append(1000 * float(((ej - ep) - (tj - tp)).norm(dim=-1).mean()))
+        res["levels"][str(noise)] = {"pa_mpjpe_mm": float(np.mean(pa)), "mpjpe_pelvis_mm": float(np.mean(pel)), "pa_pve_mm": float(np.mean(pv))}
+        print(json.dumps({str(noise): res["levels"][str(noise)]}), file=sys.stderr, flush=True)
+    return res
+
+
 def case_deephuman_real() -> dict:
     """DeepHuman on the real photo with a hand-made mask (testdata's ryota): ``reconstruct`` with
     ``--detail`` none (the outline residual), vol2vol and, with a trained normal refinement,
@@ -1133,6 +1169,7 @@ def main() -> None:
             "deephuman-speed": lambda n=3: case_deephuman_speed(int(n)),
             "deephuman": lambda n=32: case_deephuman(int(n)),
             "deephuman-real": case_deephuman_real,
+            "deephuman-noise": lambda n=3: case_deephuman_noise(int(n)),
             "body": lambda b: case_body(int(b)),
             "render": lambda n, poses="uniform": case_render(int(n), poses),
             "silhouette": lambda n: case_silhouette(int(n)),
