@@ -319,6 +319,15 @@ def case_deephuman(count: int = 32) -> dict:
             tw = ex["truth_vertices"].float()
             true_c = cam.world_to_camera(tw[None])[0]
             row = {"seed_batch": k, "body_voxels_differ": differ}
+            # The erasure of thin parts (the first run's failure): the share of the input body's
+            # voxels that vol2vol keeps, overall, in the body's lowest 30 % of rows (lower legs,
+            # feet) and its top 10 % (the head). Y points down.
+            ys = torch.nonzero(body.any(0).any(1))[:, 0]
+            y0, y1 = int(ys.min()), int(ys.max())
+            for part, sel in (("all", slice(None)), ("lower", slice(int(y0 + 0.7 * (y1 - y0)), None)), ("head", slice(0, int(y0 + 0.1 * (y1 - y0)) + 1))):
+                b = body[:, sel]
+                for name, occ in (("outline", outline), ("vol2vol", pred)):
+                    row[f"{name}_body_kept_{part}"] = float((b & occ[:, sel]).sum()) / max(int(b.sum()), 1)
             from skimage.measure import marching_cubes
 
             def mesh_of(occ):
