@@ -256,15 +256,18 @@ def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000) -> 
     return a, b, s
 
 
-def case_deephuman(count: int = 32) -> dict:
+def case_deephuman(count: int = 32, fine: bool = False) -> dict:
     """DeepHuman's vol2vol against the floor and today's outline residual, on held-out dressed
     people (the engine's "test" mocap subjects, seed 7, the same perturbed body estimates as in
     training; yaw all round). Per variant: IoU with z-shift on the 64 x 96 x 64 grid, P2S and
     Chamfer-L1 (cm) to the true dressed surface, and the mean surface distance both ways after
     the best scale about the camera centre (cm); with a trained normal refinement also "full"
     (the same occupancy, its visible side moved by the refined normals) and the visible faces'
-    angle to the refined map before and after the move. Checkpoint: $HUMANFIELD_DEEPHUMAN,
-    else the shipped one."""
+    angle to the refined map before and after the move. ``fine`` (``deephuman:N:fine``): the
+    IoU also at the paper's 128 x 192 x 128 on the same box (the truth and the body voxelised
+    there exactly; vol2vol's probability and the outline's signed distance, both sampled on
+    the 64 x 96 x 64 grid, interpolated trilinearly). Checkpoint: $HUMANFIELD_DEEPHUMAN, else
+    the shipped one."""
     import numpy as np
 
     from humanfield.body import BodyParams, load_body_model
@@ -315,6 +318,7 @@ def case_deephuman(count: int = 32) -> dict:
             with torch.no_grad():
                 sdf = torch.cat([field.query(pw[i : i + 65536][None], with_semantics=False).sdf[0] for i in range(0, pw.shape[0], 65536)])
             outline = (sdf < 0).reshape(cfg.volume_shape)
+            outline_sdf = sdf.reshape(cfg.volume_shape)
             pred = torch.from_numpy(res.occupancy)
             tw = ex["truth_vertices"].float()
             true_c = cam.world_to_camera(tw[None])[0]
@@ -336,6 +340,15 @@ def case_deephuman(count: int = 32) -> dict:
                 return torch.from_numpy(v.copy()).float() + origin - voxel, torch.from_numpy(f.astype(np.int64))
 
             est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
+            if fine:  # the 128 grid: voxel / 2, centres at origin - voxel / 4 + j voxel / 2 (trilinear, align_corners=False)
+                shape2 = tuple(2 * n for n in cfg.volume_shape)
+                o2, v2 = origin - 0.25 * voxel, 0.5 * voxel
+                up = lambda a: torch.nn.functional.interpolate(torch.as_tensor(a).float()[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]  # noqa: E731
+                truth2 = parity_occupancy((true_c - o2) / v2, faces, shape2)
+                est_c2 = cam.world_to_camera(ex["estimate"][None].float())[0]
+                for name, occ2 in (("body", parity_occupancy((est_c2 - o2) / v2, faces, shape2)), ("outline", up(outline_sdf) < 0),
+                                   ("vol2vol", up(res.probability) >= res.threshold)):  # fmt: skip
+                    row[f"{name}_iou_zshift_128"] = float(iou_zshift(occ2, truth2)[0])
             variants = [("body", body, (est_c, faces)), ("outline", outline, mesh_of(outline)), ("vol2vol", pred, mesh_of(pred))]
             if det.has_refiner:  # the same occupancy, its visible side moved by the refined normals
                 fm = res.mesh()
@@ -1176,7 +1189,7 @@ def main() -> None:
             "signs": lambda n=6: case_signs(int(n)),
             "imphmr-speed": lambda n=50: case_imphmr_speed(int(n)),
             "deephuman-speed": lambda n=3: case_deephuman_speed(int(n)),
-            "deephuman": lambda n=32: case_deephuman(int(n)),
+            "deephuman": lambda n=32, fine="": case_deephuman(int(n), fine == "fine"),
             "deephuman-real": case_deephuman_real,
             "deephuman-noise": lambda n=3: case_deephuman_noise(int(n)),
             "body": lambda b: case_body(int(b)),
