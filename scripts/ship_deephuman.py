@@ -1,0 +1,64 @@
+"""Ship a DeepHuman run: copy its network (vol2vol H, with the normal refinement R when the run
+has one) into the package and write its provenance beside it: the configurations, the data, the
+steps and seconds of each stage, and the held-out validation figures that the trainers measured.
+
+    .venv/bin/python scripts/ship_deephuman.py .cache/dh_norm [--vol2vol-run .cache/dh_v2] [--note TEXT]
+
+The run is a `humanfield train deephuman-normals --out` directory (H + R) or a
+`humanfield train deephuman --out` directory (H alone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import sys
+
+
+def _last_log(run: pathlib.Path) -> dict | None:
+    path = run / "log.jsonl"
+    if not path.is_file():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return rows[-1] if rows else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", help="the run directory holding model.safetensors and model.json")
+    ap.add_argument("--vol2vol-run", help="the vol2vol run the refinement was trained on (for its last log row)")
+    ap.add_argument("--note", default="", help="free text kept in the provenance")
+    args = ap.parse_args()
+
+    import torch
+
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.models.deephuman_data import Detailer
+
+    run = pathlib.Path(args.run)
+    src = run / "model.safetensors"
+    if not src.is_file():
+        sys.exit(f"error: {src} not found; train first (humanfield train deephuman / deephuman-normals)")
+    det = Detailer.load(src)  # refuses a file that is not a DeepHuman network
+    dest = default_detail_checkpoint()
+    shutil.copyfile(src, dest)
+    prov = {
+        "checkpoint": dest.name,
+        "bytes": dest.stat().st_size,
+        "has_refiner": det.has_refiner,
+        **json.loads((run / "model.json").read_text()),
+        "last_log": _last_log(run),
+        "vol2vol_last_log": _last_log(pathlib.Path(args.vol2vol_run)) if args.vol2vol_run else None,
+        "trained_on": "synthetic dressed Anny people (issue 7's engine) in CMU mocap poses of the training subjects; "
+        "inputs: the person mask and a perturbed body estimate's semantic volume and map (no RGB)",
+        "torch": torch.__version__,
+        "note": args.note,
+    }
+    dest.with_suffix(".json").write_text(json.dumps(prov, indent=2, default=float))
+    print(f"wrote {dest} ({prov['bytes'] / 1e6:.1f} MB) and {dest.with_suffix('.json')}")
+
+
+if __name__ == "__main__":
+    main()
