@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -519,3 +521,32 @@ def test_refining_a_voxelised_balls_visible_side_with_the_analytic_normals_bring
     err = lambda p: ((p.double() - centre).norm(dim=1) - R * voxel).abs()[moved].mean()  # noqa: E731
     assert float(err(out)) < 0.75 * float(err(v))
     assert float((out - v)[:, 2].abs().max()) <= 1.5 * voxel + 1e-6
+
+
+def test_the_shipped_checkpoint_dresses_held_out_bodies_better_than_the_body_itself(body_model):
+    """The shipped vol2vol against the engine's exact truth, on 4 fresh held-out dressed people
+    (the "test" mocap subjects, seed 11: neither the validation's seed 1 nor the benchmark's 7).
+    Its provenance must describe the file that ships."""
+    import json
+
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import iou_zshift
+    from humanfield.models.deephuman_data import Detailer, examples_from_engine, unpack
+
+    path = default_detail_checkpoint()
+    prov = json.loads(path.with_suffix(".json").read_text())
+    assert prov["bytes"] == path.stat().st_size <= 20e6
+    det = Detailer.load(path)
+    assert det.has_refiner == prov["has_refiner"]
+    cfg = dataclasses.replace(det.data, dressed=1.0)
+    eng = TrainingDataEngine(body_model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=4,
+                                                      split="test", dressed=1.0, perturb=0.0), seed=11)  # fmt: skip
+    body_iou, pred_iou = [], []
+    for ex in examples_from_engine(body_model, eng, 0, cfg, extras=True):
+        truth = unpack(ex["truth"], cfg.volume_shape)
+        res = det.predict(ex["estimate"], body_model.faces, body_model.semantics, ex["camera"], ex["mask"])
+        body_iou.append(float(iou_zshift(torch.from_numpy(res.body.astype(bool)), truth)[0]))
+        pred_iou.append(float(iou_zshift(torch.from_numpy(res.probability > res.threshold), truth)[0]))
+    assert len(pred_iou) == 4
+    assert np.mean(pred_iou) >= np.mean(body_iou) + 0.05, (pred_iou, body_iou)
