@@ -35,6 +35,16 @@ def _progress():
     return cm()
 
 
+def _training_progress(done: str = "percent"):
+    """The training commands' rich progress bar (stderr): stage, bar, ``done`` ("percent" or
+    "count" of the total), elapsed and remaining time, and the task's ``terms`` field."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    shown = TextColumn("{task.completed}/{task.total}" if done == "count" else "{task.percentage:>3.0f}%")
+    cols = [TextColumn("{task.description}"), BarColumn(), shown, TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
+    return Progress(*cols, redirect_stdout=False)
+
+
 FIELDS = ("exact", "neural")
 PRIORS = ("hand", "learned")
 
@@ -707,10 +717,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imghum_data"
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
-    with Progress(*cols, redirect_stdout=False) as bar:
+    with _training_progress("count") as bar:
         data_task = bar.add_task("training data", total=run.data.shards, terms="")
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
         train_task = bar.add_task("training", total=stop, terms="")
@@ -750,10 +757,7 @@ def _train_imphmr(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
-    with Progress(*cols, redirect_stdout=False) as bar:
+    with _training_progress("percent") as bar:
         data_task = bar.add_task("training data", total=1.0, terms="")
         stop = min(args.iterations or run.train.iterations, run.train.iterations)
         train_task = bar.add_task("training", total=stop, terms="") if stop else None  # none: a run of the lifting path alone
@@ -803,10 +807,7 @@ def _train_deephuman(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
-    with Progress(*cols, redirect_stdout=False) as bar:
+    with _training_progress("percent") as bar:
         data_task = bar.add_task("training data", total=1.0, terms="")
         train_task = bar.add_task("training", total=run.train.steps, terms="")
 
@@ -850,10 +851,7 @@ def _train_deephuman_normals(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
-    with Progress(*cols, redirect_stdout=False) as bar:
+    with _training_progress("percent") as bar:
         data_task = bar.add_task("training data", total=1.0, terms="")
         train_task = bar.add_task("training", total=cfg.steps, terms="")
         path = train_refiner(
@@ -886,10 +884,7 @@ def _train_pose_prior(args: argparse.Namespace) -> None:
             raise UserError(f"--config {args.config}: {exc}") from None
     if args.iterations:
         cfg = dataclasses.replace(cfg, iterations=args.iterations)
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[terms]}")]
-    with Progress(*cols, redirect_stdout=False) as bar:
+    with _training_progress("count") as bar:
         task = bar.add_task("pose prior", total=cfg.iterations, terms="")
         meta = train_pose_prior(
             load_body_model(), args.out, cfg, max_minutes=args.max_minutes,
