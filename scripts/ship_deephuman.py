@@ -25,6 +25,25 @@ def _last_log(run: pathlib.Path) -> dict | None:
     return rows[-1] if rows else None
 
 
+BODIES = {
+    "perturbed": "a perturbed true body (joint-rotation, phenotype and scale noise)",
+    "truth": "the true naked body",
+    "fitted": "the photo pipeline's own fit of each render (fit_photo on the mask, detector-like keypoints and noisy metric landmarks)",
+}
+
+
+def _trained_on(run: dict) -> str:
+    """What the network's inputs were, in words, from its run configuration."""
+    data, train, mix = run["data"], run.get("train", {}), run.get("mix")
+    text = ("synthetic dressed Anny people (issue 7's engine) in CMU mocap poses of the training subjects; inputs: the person mask and "
+            f"the semantic volume and map of {BODIES[data['body']]} (no RGB)")  # fmt: skip
+    if train.get("init"):
+        text += f"; fine-tuned from {train['init']}"
+    if mix and train.get("mix_examples"):
+        text += f"; {train.get('mix_share', 0.5):.0%} of each batch's examples from {train['mix_examples']} of {BODIES[mix['body']]}"
+    return text
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run", help="the run directory holding model.safetensors and model.json")
@@ -51,8 +70,7 @@ def main() -> None:
         **json.loads((run / "model.json").read_text()),
         "last_log": _last_log(run),
         "vol2vol_last_log": _last_log(pathlib.Path(args.vol2vol_run)) if args.vol2vol_run else None,
-        "trained_on": "synthetic dressed Anny people (issue 7's engine) in CMU mocap poses of the training subjects; "
-        "inputs: the person mask and a perturbed body estimate's semantic volume and map (no RGB)",
+        "trained_on": _trained_on(json.loads(det.meta["run"])),
         "torch": torch.__version__,
         "note": args.note,
     }

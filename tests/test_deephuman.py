@@ -550,3 +550,103 @@ def test_the_shipped_checkpoint_dresses_held_out_bodies_better_than_the_body_its
         pred_iou.append(float(iou_zshift(torch.from_numpy(res.probability > res.threshold), truth)[0]))
     assert len(pred_iou) == 4
     assert np.mean(pred_iou) >= np.mean(body_iou) + 0.05, (pred_iou, body_iou)
+
+
+def test_fitted_examples_are_the_photo_fit_of_each_render_and_the_truth_sits_at_its_depth(body_model):
+    """``body="fitted"``: the estimate is the photo pipeline's fit of the render's mask and
+    detector-like keypoints, so it projects onto the person (the mask, the true keypoints), it
+    is not the true body, and the truth is scaled about the camera centre to the fit's depth:
+    its projection is the render's, its mean depth the fit's."""
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.models.deephuman_data import Vol2VolDataConfig, examples_from_engine, unpack
+    from humanfield.render.raster import rasterize
+
+    cfg = Vol2VolDataConfig(volume_shape=(32, 64, 32), body="fitted", width=96, height=128, batch=2, dressed=1.0)
+    eng = TrainingDataEngine(body_model, EngineConfig(width=96, height=128, outputs=("mask", "vertices", "keypoints"), batch_size=2, split="test",
+                                                      dressed=1.0, detector_noise="none"), seed=3)  # fmt: skip
+    batch = eng.batch(0)
+    rows = examples_from_engine(body_model, eng, 0, cfg, extras=True)
+    for b, r in enumerate(rows):
+        cam = r["camera"]
+        hit = rasterize(r["estimate"][None].float(), body_model.faces, cam).mask[0]
+        mask = torch.from_numpy(r["mask"]) > 0.5
+        assert float((hit & mask).sum() / (hit | mask).sum()) > 0.6  # the body fills the dressed person's outline
+        uv_fit = cam.project(r["estimate"][None].float())[0][0]
+        uv_true = cam.project(batch["vertices"][b : b + 1].float())[0][0]
+        size = float(uv_true[:, 1].max() - uv_true[:, 1].min())
+        assert float((uv_fit - uv_true).norm(dim=-1).median()) < 0.1 * size  # a fit of this person (same topology)
+        assert float((uv_fit - uv_true).norm(dim=-1).median()) > 1e-3 * size  # and not the true body
+        tv = cam.world_to_camera(r["truth_vertices"][None].float())[0]
+        ev = cam.world_to_camera(r["estimate"][None].float())[0]
+        assert float(tv[:, 2].mean()) == pytest.approx(float(ev[:, 2].mean()), rel=1e-4)
+        assert torch.allclose(cam.project(r["truth_vertices"][None].float())[0][0], uv_true, atol=0.02)
+        body, truth = unpack(r["body"], cfg.volume_shape), unpack(r["truth"], cfg.volume_shape)
+        assert float((body & truth).sum() / body.sum()) > 0.7  # most of the fitted body lies in the dressed truth
+
+
+def test_two_data_workers_write_the_same_shards_as_one(tmp_path, body_model):
+    from humanfield.models.deephuman_data import Vol2VolDataConfig, make_examples
+
+    cfg = Vol2VolDataConfig(volume_shape=(32, 64, 32), width=96, height=128, batch=2)
+    one = make_examples(body_model, tmp_path / "one", 4, "train", 4, cfg, shard=2)
+    two = make_examples(body_model, tmp_path / "two", 4, "train", 4, cfg, shard=2, workers=2)
+    assert [p.name for p in one] == [p.name for p in two] and len(one) == 2
+    for a, b in zip(one, two):
+        with np.load(a) as za, np.load(b) as zb:
+            assert za.files == zb.files
+            for k in za.files:
+                assert np.array_equal(za[k], zb[k]), k
+
+
+def test_a_fine_tune_starts_from_its_init_and_mixes_in_the_other_data(tmp_path, body_model):
+    import json
+
+    from humanfield.models.deephuman_data import Vol2VolDataConfig
+    from humanfield.models.deephuman_train import Vol2VolRun, Vol2VolTrainConfig, load_network, save_network, train
+
+    model_cfg = DeepHumanConfig(features=(4, 8, 8, 16, 16))
+    data = Vol2VolDataConfig(volume_shape=(32, 64, 32), width=96, height=128, batch=4, body="truth")
+    mix = dataclasses.replace(data, body="perturbed")
+    torch.manual_seed(5)
+    start = DeepHuman(model_cfg)
+    init = tmp_path / "init.safetensors"
+    save_network(init, start, {"run": json.dumps(Vol2VolRun(model=model_cfg, data=data).to_dict())})
+    tc = Vol2VolTrainConfig(train_examples=4, val_examples=2, steps=0, init=str(init), mix_examples=4, mix_share=0.5)
+    run = Vol2VolRun(model=model_cfg, data=data, train=tc, mix=mix)
+    assert Vol2VolRun.from_dict(run.to_dict()) == run
+    net, _ = load_network(train(body_model, run, tmp_path / "r0", tmp_path / "data"))
+    for k, v in start.vol2vol.state_dict().items():  # no step taken: the init's weights
+        assert torch.equal(net.vol2vol.state_dict()[k], v), k
+    run2 = dataclasses.replace(run, train=dataclasses.replace(tc, steps=3))
+    net2, meta = load_network(train(body_model, run2, tmp_path / "r1", tmp_path / "data"))
+    assert meta["steps"] == "3" and any(not torch.equal(net2.vol2vol.state_dict()[k], v) for k, v in start.vol2vol.state_dict().items())
+    with pytest.raises(ValueError, match="mix"):
+        train(body_model, dataclasses.replace(run, mix=None), tmp_path / "r2", tmp_path / "data")
+    other = tmp_path / "other.safetensors"
+    save_network(other, DeepHuman(DeepHumanConfig(features=(4, 8, 8, 16, 32))), {})
+    with pytest.raises(ValueError, match="network configuration"):
+        train(body_model, dataclasses.replace(run, train=dataclasses.replace(tc, init=str(other))), tmp_path / "r3", tmp_path / "data")
+
+
+def test_a_refiner_fine_tune_starts_from_the_init_r_on_the_chosen_examples(tmp_path, body_model):
+    import json
+
+    from humanfield.models.deephuman_data import Vol2VolDataConfig
+    from humanfield.models.deephuman_train import RefinerTrainConfig, Vol2VolRun, load_network, save_network, train_refiner
+
+    model_cfg = DeepHumanConfig(features=(4, 8, 8, 16, 16), normal_features=(8, 8, 16, 16))
+    data = Vol2VolDataConfig(volume_shape=(32, 64, 32), width=96, height=128, batch=4, body="fitted")
+    run = Vol2VolRun(model=model_cfg, data=data, mix=dataclasses.replace(data, body="perturbed"))
+    h = tmp_path / "h.safetensors"
+    save_network(h, DeepHuman(model_cfg), {"run": json.dumps(run.to_dict()), "threshold": 0.5})
+    torch.manual_seed(3)
+    donor = DeepHuman(model_cfg)
+    for p in donor.refiner.parameters():  # a refiner that is not the zero-initialised identity
+        torch.nn.init.normal_(p, std=0.05)
+    init = tmp_path / "r.safetensors"
+    save_network(init, donor, {"run": json.dumps(run.to_dict())})
+    cfg = RefinerTrainConfig(train_examples=2, val_examples=1, steps=0, init=str(init), body="perturbed")
+    net, _ = load_network(train_refiner(body_model, h, cfg, tmp_path / "r0", tmp_path / "data"))
+    for k, v in donor.refiner.state_dict().items():
+        assert torch.equal(net.refiner.state_dict()[k], v), k
+    assert all("perturbed" in p.name and "fine" in p.name for p in (tmp_path / "data").iterdir())  # not the costly fitted kind

@@ -816,7 +816,7 @@ def _train_deephuman(args: argparse.Namespace) -> None:
 
         path = train(
             load_body_model(), run, args.out, data_dir, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
-            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage), data_workers=max(1, args.data_workers),
         )
     val = json.loads((pathlib.Path(args.out) / "model.json").read_text())["val"]
     print(f"wrote {path}: held-out IoU (z-shift) {val['iou_zshift']:.3f}, the body estimate's {val['body_iou_zshift']:.3f} "
@@ -983,6 +983,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, help="stop after this many steps in total (the schedule keeps the config's length)")
     p.add_argument("--max-minutes", type=float, help="checkpoint and stop after this much wall time")
     p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.add_argument("--data-workers", type=int, default=1, help="deephuman: processes that make the missing training examples (one torch thread each)")
     p.add_argument("--snapshot-every", type=int, help="also keep snapshots/model-STEP.safetensors every N steps (learning curves)")
     p.set_defaults(func=cmd_train)
 

@@ -7,8 +7,14 @@ not, a phone-like camera) seen through what a real photo's pipeline would give:
   the true naked body with the errors of a single-view fit: noise on the driven joints'
   rotations and on the phenotypes, and a scale about the camera centre (which leaves the
   projection unchanged: single-view depth and size are one unknown). ``body="truth"`` is the
-  true naked body. (The body that the photo pipeline fits to each render is the issue's ask;
-  at 1-2 s a fit, it is left for a later data run: docs/deephuman.md.)
+  true naked body. ``body="fitted"`` is the body that the photo pipeline itself
+  (:func:`~humanfield.fit.photo.fit_photo`, the defaults of ``reconstruct``) fits to the
+  render's evidence: the person mask, the engine's detector-like keypoints (the calibrated
+  error, swap and miss statistics) and metric landmarks (the true ones with ``world_noise``
+  metres of Gaussian error per axis; uncalibrated). Its errors are the ones a real photo's fit
+  makes, at 7-10 s a fit. The truth is then scaled about the camera centre to the fit's mean
+  depth: single-view depth and size are one unknown, and the network can only learn the
+  surface relative to the body it is given.
 * **The grid**: camera-space, axis-aligned, cubic voxels around the *estimate*'s box grown by
   ``margin`` per side (room for clothes), as at inference where the truth is unknown.
 * **The input volume**: the estimate's occupancy and nearest semantics code in that grid.
@@ -42,10 +48,11 @@ class Vol2VolDataConfig:
         volume_shape: (X, Y, Z) voxels; sides multiples of 32.
         width, height: the engine's render (pixels) before resampling onto the columns.
         margin: the grid's padding around the estimate's box (fraction of its largest side).
-        body: "perturbed" or "truth" (see the module doc).
+        body: "perturbed", "truth" or "fitted" (see the module doc).
         pose_noise: rotation noise of the driven joints (radians, per axis).
         shape_noise: phenotype noise (clamped to [0, 1]).
         scale_noise: log-normal std of the scale about the camera centre.
+        world_noise: with "fitted", the metric landmarks' error (metres, per axis).
         dressed: share of dressed people.
         batch: engine batch size.
     """
@@ -58,12 +65,13 @@ class Vol2VolDataConfig:
     pose_noise: float = 0.08
     shape_noise: float = 0.05
     scale_noise: float = 0.03
+    world_noise: float = 0.04
     dressed: float = 0.9
     batch: int = 8
 
     def __post_init__(self) -> None:
-        if self.body not in ("perturbed", "truth"):
-            raise ValueError(f"body must be 'perturbed' or 'truth', got {self.body!r}")
+        if self.body not in ("perturbed", "truth", "fitted"):
+            raise ValueError(f"body must be 'perturbed', 'truth' or 'fitted', got {self.body!r}")
         if any(s % 32 for s in self.volume_shape):
             raise ValueError(f"volume sides {self.volume_shape} must be multiples of 32")
 
@@ -129,11 +137,57 @@ def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: floa
     return BodyParams(orient, pose, params.transl, shape)
 
 
+def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: torch.Generator):
+    """The photo pipeline's fits of an engine batch's people (``body="fitted"``): BodyParams
+    (batch B, each in its fit's camera frame: the camera at the origin looking along +Y,
+    levelled) and their camera-space vertices (B, V, 3).
+
+    Each fit sees what a real photo yields: the person mask, the detector-like keypoints and
+    their confidences, and metric landmarks (hip-centred, camera axes) with ``world_noise``.
+    The camera has the engine's intrinsics. A person the "detector" missed (fewer than 8
+    keypoints of confidence >= 0.3; the engine's person misses zero them all) is not fitted:
+    a real photo's pipeline stops there (no person). Returns the fits of the others and
+    ``kept``, their indices in the batch."""
+    from humanfield.body import BodyParams
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo
+    from humanfield.observe.photo import Observation2D
+
+    lm_fn = default_landmarks(model)
+    params = BodyParams(batch["global_orient"], batch["body_pose"], batch["transl"], batch["shape"])
+    with torch.no_grad():
+        lm_c = cams.world_to_camera(lm_fn(model(params)).float())  # (B, 33, 3)
+    hips = [BLAZEPOSE33_NAMES.index("left_hip"), BLAZEPOSE33_NAMES.index("right_hip")]
+    world = lm_c - lm_c[:, hips].mean(1, keepdim=True)
+    world = world + cfg.world_noise * torch.randn(world.shape, generator=g)
+    W, H = cfg.width, cfg.height
+    fit_cfg = PhotoFitConfig(hands=None)  # the fingers stay at rest (no hand crops at this size)
+    rows, verts = [], []
+    kept = [b for b in range(len(batch["dressed"])) if int((batch["keypoint_confidence"][b] >= 0.3).sum()) >= 8]
+    for b in kept:
+        mask = batch["mask"][b].numpy().astype(np.float32)
+        ys, xs = np.nonzero(mask)
+        box = (float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max())) if len(xs) else (0.0, 0.0, W - 1.0, H - 1.0)
+        obs = Observation2D(batch["keypoints"][b].numpy(), batch["keypoint_confidence"][b].numpy(), list(BLAZEPOSE33_NAMES), mask,
+                            world[b].numpy(), box, [box], 0, (W, H), "engine")  # fmt: skip
+        cam = Camera.photo(W, H, float(cams.fx[b]))
+        fit = fit_photo(model, obs, cam, fit_cfg, landmarks=lm_fn)
+        with torch.no_grad():
+            verts.append(fit.camera.world_to_camera(model(fit.params).vertices.float())[0])
+        rows.append(fit.params)
+    if not kept:
+        return None, None, kept
+    est = BodyParams(*(torch.cat([getattr(p, k) for p in rows]) for k in ("global_orient", "body_pose", "transl", "shape")))
+    return est, torch.stack(verts), kept
+
+
 # ---------------------------------------------------------------------- examples
 def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False, fine: bool = False) -> list[dict]:
     """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays.
     ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), "estimate" (V, 3) and
-    "truth_vertices" (V, 3) in the world, and "estimate_params" (BodyParams). ``fine`` adds,
+    "truth_vertices" (V, 3) in the world (``fitted``: scaled to the fit's depth, as the truth's
+    occupancy), and "estimate_params" (BodyParams). ``fine`` adds,
     for the normal refinement, "fine_image" (uint8 (4, 2Y, 2X): the column image at twice the
     columns) and "normals" (int8 (3, 2Y, 2X), x 127: the true dressed surface's camera-space
     normals there; the engine needs the "normals" output)."""
@@ -146,29 +200,41 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
     params = BodyParams(batch["global_orient"], batch["body_pose"], batch["transl"], batch["shape"])
     B = params.body_pose.shape[0]
     cams = _cameras(batch, cfg)
-    with torch.no_grad():
-        true_v = model(params).vertices
-        if cfg.body == "perturbed":
-            joints = [model.joint_names.index(n) for n in POSE_JOINTS]
-            est = perturb_body(params, g, joints, cfg.pose_noise, cfg.shape_noise)
-            est_v = model(est).vertices
-        else:
-            est_v = true_v
     faces = model.faces
     dressed = batch["dressed"]
     dressed_v = batch["vertices"]  # the engine's person, dressed where dressed
-    est_c = cams.world_to_camera(est_v.float())
-    if cfg.body == "perturbed":  # the scale about the camera centre: same projection, other depth
-        s = torch.exp(cfg.scale_noise * torch.randn(B, generator=g))
-        est_c = est_c * s[:, None, None]
     true_c = cams.world_to_camera(dressed_v.float())
+    people = list(range(B))
+    if cfg.body == "fitted":
+        est, est_c, people = fitted_bodies(model, batch, cams, cfg, g)
+        if not people:
+            return []
+        # Back to batch rows (the missed people's, their true surface, are never read).
+        full = true_c.clone()
+        full[people] = est_c
+        est_c = full
+        # The truth at the fit's depth (scaled about the camera centre: the same projection).
+        s = torch.ones(B)
+        s[people] = est_c[people, :, 2].mean(1) / true_c[people, :, 2].mean(1)
+        true_c = true_c * s[:, None, None]
+    else:
+        with torch.no_grad():
+            est_v = model(params).vertices
+            if cfg.body == "perturbed":
+                joints = [model.joint_names.index(n) for n in POSE_JOINTS]
+                est = perturb_body(params, g, joints, cfg.pose_noise, cfg.shape_noise)
+                est_v = model(est).vertices
+        est_c = cams.world_to_camera(est_v.float())
+        if cfg.body == "perturbed":  # the scale about the camera centre: same projection, other depth
+            s = torch.exp(cfg.scale_noise * torch.randn(B, generator=g))
+            est_c = est_c * s[:, None, None]
     # Renders: the person's mask and the estimate's semantic map, in the engine's camera.
     est_w = (est_c - cams.t[:, None]) @ cams.R  # back to the world (after the scale)
     ras = rasterize(est_w, faces, cams, attributes=True)
     sem_map = ras.interpolate(model.semantics.float(), faces)  # (B, H, W, 3)
     mask = batch["mask"].float()
     out = []
-    for b in range(B):
+    for b in people:
         origin, voxel = grid_around(est_c[b], cfg.volume_shape, cfg.margin)
         body_occ = parity_occupancy((est_c[b] - origin) / voxel, faces, cfg.volume_shape)
         true_occ = parity_occupancy((true_c[b] - origin) / voxel, faces, cfg.volume_shape)
@@ -187,9 +253,12 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
             out[-1].update({"fine_image": (fimg.clamp(0, 1) * 255).round().to(torch.uint8).numpy(),
                             "normals": (nmap * 127).round().to(torch.int8).numpy()})  # fmt: skip
         if extras:
-            ep = est if cfg.body == "perturbed" else params
-            out[-1].update({"camera": cams[b], "mask": mask[b].numpy(), "estimate": est_w[b], "truth_vertices": dressed_v[b],
-                            "estimate_params": BodyParams(ep.global_orient[b : b + 1], ep.body_pose[b : b + 1], ep.transl[b : b + 1], ep.shape[b : b + 1])})  # fmt: skip
+            ep = params if cfg.body == "truth" else est  # (fitted: in the fit's own camera frame)
+            j = people.index(b) if cfg.body == "fitted" else b
+            # (fitted: the truth at the fit's depth, as its occupancy was made)
+            tv = (true_c[b] - cams.t[b]) @ cams.R[b]
+            out[-1].update({"camera": cams[b], "mask": mask[b].numpy(), "estimate": est_w[b], "truth_vertices": tv,
+                            "estimate_params": BodyParams(ep.global_orient[j : j + 1], ep.body_pose[j : j + 1], ep.transl[j : j + 1], ep.shape[j : j + 1])})  # fmt: skip
     return out
 
 
@@ -223,47 +292,99 @@ def refiner_inputs(example: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 
 def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, seed: int, cfg: Vol2VolDataConfig = Vol2VolDataConfig(),
-                  shard: int = 64, progress: Callable[[str, float], None] | None = None, fine: bool = False) -> list[pathlib.Path]:  # fmt: skip
+                  shard: int = 64, progress: Callable[[str, float], None] | None = None, fine: bool = False,
+                  workers: int = 1) -> list[pathlib.Path]:  # fmt: skip
     """Write (or reuse) ``count`` examples of ``split``'s subjects in shards (.npz); returns
     their paths. Resumable: finished shards are kept. ``fine``: with the normal refinement's
-    fine column image and true normals (:func:`examples_from_engine`)."""
-    from humanfield.data.engine import EngineConfig, TrainingDataEngine
-    from humanfield.io import atomic_path
-
+    fine column image and true normals (:func:`examples_from_engine`). ``workers`` > 1 writes
+    the missing shards in that many processes (one torch thread each; the same files as one
+    process writes: a shard's examples depend on its index only)."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices") + (("normals",) if fine else ()), batch_size=cfg.batch, split=split,
-                                                 dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
     X, Y, Z = cfg.volume_shape
     # The noise levels name the shards too: a run with other errors must not reuse these.
-    noise = "" if cfg.body != "perturbed" else f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}"
-    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}"
+    noise = {"perturbed": f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}", "fitted": f"-w{cfg.world_noise:g}"}.get(cfg.body, "")
+    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}{'' if shard == 64 else f'-n{shard}'}"
     shards = math.ceil(count / shard)
-    paths = []
-    for s in range(shards):
-        path = out / f"{tag}-{s:04d}.npz"
-        paths.append(path)
-        if path.is_file():
-            try:
-                with np.load(path) as z:
-                    z["body"]
-                continue
-            except Exception:  # cut short by an interrupted run
-                path.unlink()
-        n = min(shard, count - s * shard)
-        rows: list[dict] = []
-        first = s * shard // cfg.batch
-        k = 0
-        while len(rows) < n:
-            rows += examples_from_engine(model, eng, first + k, cfg, fine=fine)
-            k += 1
-        rows = rows[:n]
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **{key: np.stack([r[key] for r in rows]) for key in rows[0]})
+    paths = [out / f"{tag}-{s:04d}.npz" for s in range(shards)]
+    todo = [s for s, p in enumerate(paths) if not _complete(p)]
+    jobs = [(s, paths[s], min(shard, count - s * shard), s * shard // cfg.batch) for s in todo]
+    done = shards - len(todo)
+    if progress and todo:
+        progress(f"{split} data", done / shards)
+    if workers > 1 and len(jobs) > 1:
+        import concurrent.futures
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # warp and torch threads do not survive fork
+        with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
+                                                    initargs=(model.name, split, seed, cfg, fine)) as pool:  # fmt: skip
+            for f in concurrent.futures.as_completed([pool.submit(_worker_shard, job) for job in jobs]):
+                f.result()
+                done += 1
+                if progress:
+                    progress(f"{split} data", done / shards)
+        return paths
+    eng = _engine(model, split, seed, cfg, fine)
+    for job in jobs:
+        _write_shard(model, eng, cfg, fine, *job)
+        done += 1
         if progress:
-            progress(f"{split} data", (s + 1) / shards)
+            progress(f"{split} data", done / shards)
     return paths
+
+
+def _complete(path: pathlib.Path) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        with np.load(path) as z:
+            z["body"]
+        return True
+    except Exception:  # cut short by an interrupted run
+        path.unlink()
+        return False
+
+
+def _engine(model, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool):
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+
+    outputs = ("mask", "vertices") + (("normals",) if fine else ()) + (("keypoints",) if cfg.body == "fitted" else ())
+    return TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=outputs, batch_size=cfg.batch, split=split,
+                                                  dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
+
+
+def _write_shard(model, eng, cfg: Vol2VolDataConfig, fine: bool, s: int, path: pathlib.Path, n: int, first: int) -> None:
+    from humanfield.io import atomic_path
+
+    rows: list[dict] = []
+    k = 0
+    while len(rows) < n:
+        rows += examples_from_engine(model, eng, first + k, cfg, fine=fine)
+        k += 1
+    rows = rows[:n]
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **{key: np.stack([r[key] for r in rows]) for key in rows[0]})
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(model_name: str, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool) -> None:
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+    from humanfield.body import load_body_model
+
+    model = load_body_model(model_name)
+    _WORKER.update(model=model, engine=_engine(model, split, seed, cfg, fine), cfg=cfg, fine=fine)
+
+
+def _worker_shard(job: tuple) -> None:
+    w = _WORKER
+    _write_shard(w["model"], w["engine"], w["cfg"], w["fine"], *job)
 
 
 def load_examples(paths: list[pathlib.Path]) -> list[dict]:

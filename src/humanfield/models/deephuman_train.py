@@ -27,7 +27,13 @@ class Vol2VolTrainConfig:
     """Attributes: train/val example counts and seeds (validation: the held-out "test" mocap
     subjects), steps, batch, Adam's learning rate (the paper's 2e-4) and ``lr_final`` (None:
     constant; else a cosine decay to it at ``steps``), the loss weights (gamma, lambda_FS,
-    lambda_SS), the model seed, and how often to log and save."""
+    lambda_SS), the model seed, and how often to log and save.
+
+    ``init``: a vol2vol checkpoint whose network this run starts from (a fine-tune; its
+    optimiser state is not kept). ``mix_examples`` > 0: that many training examples of the
+    run's ``mix`` data (e.g. the perturbed bodies a first run was trained on) drawn for a
+    ``mix_share`` of each batch's examples, so a fine-tune on a few costly examples keeps what
+    the many cheap ones taught."""
 
     train_examples: int = 2048
     val_examples: int = 64
@@ -43,6 +49,10 @@ class Vol2VolTrainConfig:
     seed: int = 0
     log_every: int = 50
     save_every: int = 500
+    init: str | None = None
+    mix_examples: int = 0
+    mix_seed: int = 0
+    mix_share: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +60,7 @@ class Vol2VolRun:
     model: DeepHumanConfig = DeepHumanConfig()
     data: Vol2VolDataConfig = Vol2VolDataConfig()
     train: Vol2VolTrainConfig = Vol2VolTrainConfig()
+    mix: Vol2VolDataConfig | None = None  # the data of ``train.mix_examples`` (same volume shape)
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -61,7 +72,9 @@ class Vol2VolRun:
 
         m = {k: tup(v) for k, v in d.get("model", {}).items()}
         dd = {k: tup(v) for k, v in d.get("data", {}).items()}
-        return cls(DeepHumanConfig(**m), Vol2VolDataConfig(**dd), Vol2VolTrainConfig(**d.get("train", {})))
+        mix = d.get("mix")
+        mix = None if mix is None else Vol2VolDataConfig(**{k: tup(v) for k, v in mix.items()})
+        return cls(DeepHumanConfig(**m), Vol2VolDataConfig(**dd), Vol2VolTrainConfig(**d.get("train", {})), mix)
 
 
 def loss_terms(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, truth: torch.Tensor, cfg: Vol2VolTrainConfig) -> dict[str, torch.Tensor]:
@@ -161,12 +174,13 @@ def train(
     max_seconds: float | None = None,
     on_log: Callable[[dict], None] | None = None,
     on_data: Callable[[str, float], None] | None = None,
+    data_workers: int = 1,
 ) -> pathlib.Path:
     """Train (or resume) vol2vol; returns the path of ``model.safetensors``.
 
     ``out_dir``: ``config.json`` (a resumed run must match), ``last.safetensors`` (resumable
     state), ``model.safetensors`` (the network, with its provenance and the validation IoUs),
-    ``log.jsonl``."""
+    ``log.jsonl``. ``data_workers``: processes that make the missing examples."""
     from humanfield.models.train import _average_gradients, _dist_setup, load_state, save_state
 
     cfg = run.train
@@ -182,14 +196,28 @@ def train(
     elif rank == 0:
         cfg_path.write_text(json.dumps(run.to_dict(), indent=2))
     t0 = time.perf_counter()
-    tr = make_examples(model, data_dir, cfg.train_examples, "train", cfg.data_seed, run.data, progress=on_data if rank == 0 else None)
-    va = make_examples(model, data_dir, cfg.val_examples, "test", cfg.val_seed, run.data, progress=on_data if rank == 0 else None)
+    if cfg.mix_examples and (run.mix is None or run.mix.volume_shape != run.data.volume_shape):
+        raise ValueError("mix_examples needs the run's 'mix' data configuration, with the same volume_shape")
+    # The costly fitted bodies come in shards of 16 (finer resume, even work for the workers).
+    shard = 16 if run.data.body == "fitted" else 64
+    say = on_data if rank == 0 else None
+    tr = make_examples(model, data_dir, cfg.train_examples, "train", cfg.data_seed, run.data, shard=shard, progress=say, workers=data_workers)
+    va = make_examples(model, data_dir, cfg.val_examples, "test", cfg.val_seed, run.data, shard=shard, progress=say, workers=data_workers)
     shape = run.data.volume_shape
     data = _Inputs(load_examples(tr), shape, model.faces, model.semantics)
     val = _Inputs(load_examples(va), shape, model.faces, model.semantics)
+    mixed = None
+    if cfg.mix_examples:
+        mp = make_examples(model, data_dir, cfg.mix_examples, "train", cfg.mix_seed, run.mix, progress=say, workers=data_workers)
+        mixed = _Inputs(load_examples(mp), shape, model.faces, model.semantics)
     data_seconds = time.perf_counter() - t0
     torch.manual_seed(cfg.seed)
     net = DeepHuman(run.model)
+    if cfg.init:
+        start, _ = load_network(cfg.init)
+        if start.metadata()["config"] != net.metadata()["config"]:
+            raise ValueError(f"init {cfg.init}: its network configuration differs from this run's model")
+        net.vol2vol.load_state_dict(start.vol2vol.state_dict())
     opt = torch.optim.Adam(net.vol2vol.parameters(), lr=cfg.lr)
     step = 0
     last = out / "last.safetensors"
@@ -208,6 +236,12 @@ def train(
                 group["lr"] = learning_rate(cfg, step)
             idx = torch.randint(len(data), (cfg.batch,), generator=g)[rank * share : (rank + 1) * share]
             vol, img, truth = data.batch(idx)
+            if mixed is not None:  # a share of the examples from the mix data, decided per example
+                pick = (torch.rand(cfg.batch, generator=g) < cfg.mix_share)[rank * share : (rank + 1) * share]
+                midx = torch.randint(len(mixed), (cfg.batch,), generator=g)[rank * share : (rank + 1) * share]
+                if pick.any():
+                    mv, mi, mt = mixed.batch(midx)
+                    vol, img, truth = (torch.where(pick.view(-1, *[1] * (a.dim() - 1)), b, a) for a, b in ((vol, mv), (img, mi), (truth, mt)))
             terms = loss_terms(net, vol, img, truth, cfg)
             opt.zero_grad()
             terms["total"].backward()
@@ -244,7 +278,10 @@ class RefinerTrainConfig:
     """The seed's pre-training of R on a trained, frozen H: the normal loss between R's refined
     map and the true dressed surface's normals, over the person's pixels. Attributes: example
     counts and seeds (validation: held-out subjects), steps, batch, Adam's rate, how often to
-    log and save."""
+    log and save. ``init``: a checkpoint with a trained R to start from (its R only: H is the
+    ``--from`` one); ``body``: the examples' body estimate ("perturbed", "truth", "fitted";
+    None: the kind H was trained on), e.g. the cheap perturbed examples for an R fine-tuned
+    on an H that a fitted-body run refined."""
 
     train_examples: int = 768
     val_examples: int = 32
@@ -256,6 +293,8 @@ class RefinerTrainConfig:
     seed: int = 0
     log_every: int = 50
     save_every: int = 500
+    init: str | None = None
+    body: str | None = None
 
 
 def angle_errors_deg(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -321,9 +360,15 @@ def train_refiner(
     cfg_path.write_text(json.dumps(record, indent=2))
     t0 = time.perf_counter()
     shape = run.data.volume_shape
+    data_cfg = run.data if cfg.body is None else dataclasses.replace(run.mix or run.data, body=cfg.body)
+    if data_cfg.volume_shape != shape:
+        raise ValueError(f"the refiner's examples ({data_cfg.volume_shape}) must match H's volume {shape}")
+    if cfg.init:
+        start, _ = load_network(cfg.init)
+        net.refiner.load_state_dict(start.refiner.state_dict())
 
     def rows_of(count: int, split: str, seed: int) -> list:
-        paths = make_examples(model, data_dir, count, split, seed, run.data, progress=on_data, fine=True)
+        paths = make_examples(model, data_dir, count, split, seed, data_cfg, progress=on_data, fine=True)
         rows = []
         for e in load_examples(paths):
             vol, img, _ = network_inputs(e, shape, model.faces, model.semantics)
