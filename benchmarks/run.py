@@ -256,7 +256,7 @@ def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000) -> 
     return a, b, s
 
 
-def case_deephuman(count: int = 32, fine: bool = False, body: str | None = None) -> dict:
+def case_deephuman(count: int = 32, fine: bool = False, body_kind: str | None = None) -> dict:
     """DeepHuman's vol2vol against the floor and today's outline residual, on held-out dressed
     people (the engine's "test" mocap subjects, seed 7, the same perturbed body estimates as in
     training; yaw all round). Per variant: IoU with z-shift on the 64 x 96 x 64 grid, P2S and
@@ -266,7 +266,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body: str | None = None)
     angle to the refined map before and after the move. ``fine`` (``deephuman:N:fine``): the
     IoU also at the paper's 128 x 192 x 128 on the same box (the truth and the body voxelised
     there exactly; vol2vol's probability and the outline's signed distance, both sampled on
-    the 64 x 96 x 64 grid, interpolated trilinearly). ``body`` (``deephuman:N::fitted``): the
+    the 64 x 96 x 64 grid, interpolated trilinearly). ``body_kind`` (``deephuman:N::fitted``): the
     body estimate vol2vol is given, instead of the checkpoint's training kind: "fitted" is the
     photo pipeline's own fit of each render (as on a real photo; the truth then scaled to the
     fit's depth). Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
@@ -286,7 +286,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body: str | None = None)
 
     ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
     det = Detailer.load(ckpt)
-    cfg = det.data if body is None else __import__("dataclasses").replace(det.data, body=body)
+    cfg = det.data if body_kind is None else __import__("dataclasses").replace(det.data, body=body_kind)
     model = load_body_model("anny")
     outputs = ("mask", "vertices") + (("keypoints",) if cfg.body == "fitted" else ())
     eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=outputs, batch_size=cfg.batch,
@@ -372,7 +372,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body: str | None = None)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
         k += 1
-    res = {"case": f"deephuman-{count}" + (f"-{body}" if body else ""), "checkpoint": ckpt, "trained_on": det.data.body, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+    res = {"case": f"deephuman-{count}" + (f"-{body_kind}" if body_kind else ""), "checkpoint": ckpt, "trained_on": det.data.body, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
            "data": __import__("dataclasses").asdict(cfg)}  # fmt: skip
     for key in rows[0]:
         if key != "seed_batch":

@@ -539,8 +539,9 @@ def test_the_shipped_checkpoint_dresses_held_out_bodies_better_than_the_body_its
     assert prov["bytes"] == path.stat().st_size <= 20e6
     det = Detailer.load(path)
     assert det.has_refiner == prov["has_refiner"]
-    cfg = dataclasses.replace(det.data, dressed=1.0)
-    eng = TrainingDataEngine(body_model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices"), batch_size=4,
+    cfg = dataclasses.replace(det.data, dressed=1.0)  # the body estimates of the kind it was trained on (fitted: the photo fit's)
+    outputs = ("mask", "vertices") + (("keypoints",) if cfg.body == "fitted" else ())
+    eng = TrainingDataEngine(body_model, EngineConfig(width=cfg.width, height=cfg.height, outputs=outputs, batch_size=4,
                                                       split="test", dressed=1.0, perturb=0.0), seed=11)  # fmt: skip
     body_iou, pred_iou = [], []
     for ex in examples_from_engine(body_model, eng, 0, cfg, extras=True):
