@@ -12,7 +12,7 @@ not, a phone-like camera) seen through what a real photo's pipeline would give:
   render's evidence: the person mask, the engine's detector-like keypoints (the calibrated
   error, swap and miss statistics) and metric landmarks (the true ones with ``world_noise``
   metres of Gaussian error per axis; uncalibrated). Its errors are the ones a real photo's fit
-  makes, at 7-10 s a fit. The truth is then scaled about the camera centre to the fit's mean
+  makes, at 5-13 s a fit on one core. The truth is then scaled about the camera centre to the fit's mean
   depth: single-view depth and size are one unknown, and the network can only learn the
   surface relative to the body it is given.
 * **The grid**: camera-space, axis-aligned, cubic voxels around the *estimate*'s box grown by
@@ -219,11 +219,12 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
         true_c = true_c * s[:, None, None]
     else:
         with torch.no_grad():
-            est_v = model(params).vertices
             if cfg.body == "perturbed":
                 joints = [model.joint_names.index(n) for n in POSE_JOINTS]
                 est = perturb_body(params, g, joints, cfg.pose_noise, cfg.shape_noise)
                 est_v = model(est).vertices
+            else:
+                est_v = model(params).vertices
         est_c = cams.world_to_camera(est_v.float())
         if cfg.body == "perturbed":  # the scale about the camera centre: same projection, other depth
             s = torch.exp(cfg.scale_noise * torch.randn(B, generator=g))
