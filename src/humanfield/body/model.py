@@ -117,11 +117,9 @@ class AnnyBody(BodyModel):
         """``local_changes``: MakeHuman local modifiers (anny's ``local_changes``, e.g.
         ``LOCAL_SHAPE``) added as shape dimensions after the six phenotypes; the model is then
         named ``name`` (default "anny-local"). Every variant has the same mesh and skeleton."""
-        import warp
+        from humanfield.fields._warp import warp
 
-        from humanfield.fields._warp import quiet_warp
-
-        quiet_warp(warp)  # anny initialises warp; keep its banner off the console
+        warp()  # anny initialises warp; do it first, quietly (banner, no-GPU warning)
         import anny
         import anny.paths
 

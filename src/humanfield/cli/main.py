@@ -17,22 +17,11 @@ class UserError(Exception):
 
 
 def _progress():
-    """A rich progress bar on stderr, as a ``(stage, fraction)`` callback."""
-    from rich.progress import Progress
+    """The library's ``(stage, fraction)`` callback for one command: a bar per stage on a
+    terminal, one plain line per finished stage otherwise (:func:`humanfield.console.stage_reporter`)."""
+    from humanfield.console import stage_reporter
 
-    @contextlib.contextmanager
-    def cm():
-        with Progress(transient=True, redirect_stdout=False) as bar:
-            tasks: dict[str, int] = {}
-
-            def update(stage: str, fraction: float) -> None:
-                if stage not in tasks:
-                    tasks[stage] = bar.add_task(stage, total=1.0)
-                bar.update(tasks[stage], completed=fraction)
-
-            yield update
-
-    return cm()
+    return stage_reporter()
 
 
 def _training_progress(done: str = "percent"):
@@ -524,13 +513,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> None:
     config = ReconstructConfig(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
                               shape_space=args.shape_space, init=args.init, regressor=args.checkpoint, detail=args.detail,
                               detail_checkpoint=args.detail_checkpoint)
-    try:
-        with _progress() as progress:
+    with _progress() as progress:
+        try:
             rec = reconstruct(photo, config=config, progress=progress, pose_prior=_pose_prior(args.pose_prior))
-    except NoPersonError as exc:
-        raise UserError(f"{args.photo}: {exc}") from None
-    with _output_dir(args.out) as tmp:
-        names = write_outputs(rec, tmp)
+        except NoPersonError as exc:
+            raise UserError(f"{args.photo}: {exc}") from None
+        progress("write files", 0.0)
+        with _output_dir(args.out) as tmp:
+            names = write_outputs(rec, tmp)
+        progress("write files", 1.0)
     r = rec.report
     iou = r["mask_iou_vs_detector"]
     person = r["person"]
@@ -1146,12 +1137,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution")
     p.add_argument("--frame", choices=["data", "body"], default="data", help="write in the input's frame and units (data) or the body world (metres, Z up)")
     p.set_defaults(func=cmd_repose)
+    verbose = dict(action="store_true", default=argparse.SUPPRESS,
+                   help="also show what warp, mediapipe and TensorFlow Lite print (hidden by default)")  # fmt: skip
+    parser.add_argument("--verbose", **verbose)
+    for p in sub.choices.values():
+        p.add_argument("--verbose", **verbose)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    import os
+
+    from humanfield.console import quiet_native_logs, set_verbose
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    before = os.environ.get("HUMANFIELD_VERBOSE")
+    if getattr(args, "verbose", False):
+        set_verbose(True)
+    else:
+        quiet_native_logs()
+    try:
+        return _run(args)
+    finally:  # main() called in-process (tests, notebooks): --verbose ends with the call
+        if before is None:
+            os.environ.pop("HUMANFIELD_VERBOSE", None)
+        else:
+            os.environ["HUMANFIELD_VERBOSE"] = before
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         args.func(args)
     except (UserError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:

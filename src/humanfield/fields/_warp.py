@@ -17,14 +17,22 @@ def warp():
     os.environ.setdefault("WARP_CACHE_PATH", str(_kernel_cache()))
     import warp as wp
 
+    from humanfield.console import native_quiet
+
     quiet_warp(wp)
-    wp.init()
+    with native_quiet():  # its C++ runtime prints "Warp CUDA warning: ..." without a GPU driver
+        wp.init()
     return wp
 
 
 def quiet_warp(wp) -> None:
-    """Keep warp's banner, module-load lines and its no-CUDA-driver warning off the console
-    (``config.quiet`` until warp 1.x, ``config.log_level`` since; errors still print)."""
+    """Keep warp's banner and module-load lines off the console (``config.quiet`` until warp
+    1.x, ``config.log_level`` since; errors still print), unless ``HUMANFIELD_VERBOSE``. The
+    no-CUDA-driver warning comes from C++ at ``wp.init()``: :func:`warp` silences it."""
+    from humanfield.console import verbose
+
+    if verbose():
+        return
     wp.config.quiet = True
     if hasattr(wp.config, "log_level"):
         wp.config.log_level = getattr(wp, "LOG_ERROR", 40)

@@ -145,20 +145,26 @@ def reconstruct(
                              "(train one: humanfield train deephuman-normals --from CKPT --out RUN); use 'vol2vol'")  # fmt: skip
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
+    progress("load body model", 0.0)
     if model is None:
         if config.shape_space not in ("phenotypes", "proportions"):
             raise ValueError(f"shape_space must be 'phenotypes' or 'proportions', got {config.shape_space!r}")
         model = load_body_model("anny-proportions" if config.shape_space == "proportions" else "anny")
     seconds["load_model"] = time.perf_counter() - t0
+    progress("load body model", 1.0)
     t = time.perf_counter()
+    progress("detect person", 0.0)
     obs = observe_photo(photo, detector, bbox=config.bbox)
     seconds["detect"] = time.perf_counter() - t
+    progress("detect person", 1.0)
     if config.hands:
         from humanfield.observe.hands import observe_hands
 
         t = time.perf_counter()
+        progress("detect hands", 0.0)
         obs.hands = observe_hands(photo.rgb, obs)
         seconds["detect_hands"] = time.perf_counter() - t
+        progress("detect hands", 1.0)
     camera, focal_source = photo_camera(photo, config.fov, config.focal)
     fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
     landmarks = landmarks or default_landmarks(model)
@@ -215,17 +221,21 @@ def reconstruct(
             dres = render_mesh(dmesh.vertices.float(), dmesh.faces, rcam)
             dhit = _upsample_mask(dres.hit[0].numpy(), camera.width, camera.height)
             seconds["dressed"] = time.perf_counter() - t
+        progress("semantic volume", 0.0)
         volume, seconds["semantic_volume"] = volume_job.result()  # its own duration (overlapping)
+        progress("semantic volume", 1.0)
     detail = detail_mesh = None
     if config.detail in ("vol2vol", "full") and obs.mask is not None:
         from humanfield.models.deephuman_data import Detailer
 
         t = time.perf_counter()
+        progress("vol2vol", 0.0)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
             output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full"
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
+        progress("vol2vol", 1.0)
         if config.dressed:
             # The reposable dressed result: issue 4's residual layer fitted to vol2vol's surface
             # (instead of to the mask's outline), so that `humanfield repose` works as on scans.

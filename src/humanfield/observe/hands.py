@@ -11,7 +11,6 @@ else, or the other hand held close, is not taken for this one.
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import numpy as np
 
@@ -59,15 +58,19 @@ class MediapipeHands:
 
     def detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float] | None:
         """(H, W, 3) uint8 -> ((21, 2) pixels, (21, 3) world metres or None, score), or None."""
+        from humanfield.console import native_quiet, quiet_native_logs
+
         if self._hands is None:
-            os.environ.setdefault("GLOG_minloglevel", "2")
+            quiet_native_logs()
             import mediapipe as mp
 
-            self._hands = mp.solutions.hands.Hands(
-                static_image_mode=True, max_num_hands=1, model_complexity=1, min_detection_confidence=self.min_confidence
-            )
+            with native_quiet():
+                self._hands = mp.solutions.hands.Hands(
+                    static_image_mode=True, max_num_hands=1, model_complexity=1, min_detection_confidence=self.min_confidence
+                )
         h, w = rgb.shape[:2]
-        res = self._hands.process(np.ascontiguousarray(rgb))
+        with native_quiet():
+            res = self._hands.process(np.ascontiguousarray(rgb))
         if not res.multi_hand_landmarks:
             return None
         lm = res.multi_hand_landmarks[0].landmark

@@ -223,8 +223,9 @@ class MediapipeDetector:
 
     def _solution(self):
         if self._pose is None:
-            os.environ.setdefault("GLOG_minloglevel", "2")
-            os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+            from humanfield.console import native_quiet, quiet_native_logs
+
+            quiet_native_logs()
             try:
                 import mediapipe as mp
             except ImportError as exc:  # pragma: no cover - a dependency of the package
@@ -233,12 +234,13 @@ class MediapipeDetector:
                 ) from exc
             if not hasattr(mp, "solutions"):  # pragma: no cover - mediapipe >= 0.10.30 removed it
                 raise RuntimeError(f"mediapipe {mp.__version__} has no pose solution; install mediapipe==0.10.21")
-            self._pose = mp.solutions.pose.Pose(
-                static_image_mode=True,
-                model_complexity=self.model_complexity,
-                enable_segmentation=True,
-                min_detection_confidence=self.min_confidence,
-            )
+            with native_quiet():  # TensorFlow Lite's "Created delegate" and absl's W0000 lines
+                self._pose = mp.solutions.pose.Pose(
+                    static_image_mode=True,
+                    model_complexity=self.model_complexity,
+                    enable_segmentation=True,
+                    min_detection_confidence=self.min_confidence,
+                )
         return self._pose
 
     def detect(self, rgb: np.ndarray) -> Detection | None:
@@ -274,7 +276,11 @@ class MediapipeDetector:
 
     def _detect_once(self, rgb: np.ndarray) -> Detection | None:
         h, w = rgb.shape[:2]
-        res = self._solution().process(np.ascontiguousarray(rgb))
+        from humanfield.console import native_quiet
+
+        pose = self._solution()
+        with native_quiet():
+            res = pose.process(np.ascontiguousarray(rgb))
         if res.pose_landmarks is None:
             return None
         lm = res.pose_landmarks.landmark
