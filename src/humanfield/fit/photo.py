@@ -284,6 +284,9 @@ PHOTO_TERMS = {
 }  # fmt: skip
 
 
+MIN_KEYPOINTS = 6  # the torso's four and two more: fewer leave the body's size and facing unknown
+
+
 def fit_photo(
     model,
     obs: Observation2D,
@@ -300,7 +303,17 @@ def fit_photo(
     replaces the facing and seated starts; when its refined fit still leaves a confident
     keypoint farther than ``config.retry_above`` of the person's size, the usual starts are fitted
     too and the lower loss is kept (``report["init"]`` says which won).
+
+    Raises :class:`~humanfield.observe.photo.NoPersonError` (a ValueError) when fewer than
+    ``MIN_KEYPOINTS`` keypoints reach ``config.min_confidence``: too little of a person to fit.
     """
+    from humanfield.observe.photo import NoPersonError
+
+    conf = np.asarray(obs.confidence, dtype=np.float64).reshape(-1)
+    seen = int((np.nan_to_num(conf, nan=0.0) >= config.min_confidence).sum())
+    if seen < MIN_KEYPOINTS:
+        raise NoPersonError(f"only {seen} of {len(conf)} keypoints are confident (>= {config.min_confidence:g}); "
+                            f"a body fit needs {MIN_KEYPOINTS} (is the person mostly hidden or cut off?)")  # fmt: skip
     if init is None:
         return _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, None)
     fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init)

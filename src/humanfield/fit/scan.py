@@ -251,6 +251,11 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(),
     if units not in _UNITS:
         raise ValueError(f"units must be one of {', '.join(_UNITS)}, got {units!r}")
     scale = _UNITS[units]
+    size = float(ext.max()) * scale
+    if not 0.25 <= size <= 3.0:  # from a hand-sized part of a person to a tall one with arms raised
+        across = f"{size:.3g} m" if units == "m" else f"{float(ext.max()):.3g} {units} ({size:.3g} m)"
+        raise ValueError(f"{obs.source or 'the data'}: {across} across is not the size of a person "
+                         f"(0.25-3 m){'' if config.units else '; give --units if the guess is wrong'}")  # fmt: skip
     poses, pose_names = start_poses(model, config.pose_starts)
     tv, th = _template_bodies(model, poses, template)
     sub = _subsample(pts * scale, 300, g)

@@ -28,6 +28,7 @@ import numpy as np
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 
 MIN_SIZE = 16  # pixels; anything smaller holds no person
+MAX_PIXELS = 100_000_000  # larger than any camera's photo (a 100 MP medium format); refused before decoding
 DETECT_MAX = 1024  # long side used for detection (mediapipe works at 256 internally)
 DETECT_MIN = 256
 
@@ -105,11 +106,26 @@ def load_photo(path: str | os.PathLike) -> Photo:
     """
     from PIL import Image, ImageOps, UnidentifiedImageError
 
+    import warnings
+
     path = pathlib.Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: a folder, not a photo")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings():  # Pillow's bomb warning: the size is checked below, before decoding
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
+    except Image.DecompressionBombError:
+        raise ValueError(f"{path}: the image declares more than {MAX_PIXELS // 10**6} megapixels (a decompression bomb?)") from None
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+    if im.width * im.height > MAX_PIXELS:
+        im.close()
+        raise ValueError(f"{path}: {im.width}x{im.height} pixels is over the {MAX_PIXELS // 10**6}-megapixel limit (a decompression bomb?)")
+    try:
+        with im:
             mode = im.mode
             exif = im.getexif()
             im = ImageOps.exif_transpose(im)

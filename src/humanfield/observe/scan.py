@@ -76,13 +76,38 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, source: str = "") -> tup
     return Mesh(torch.from_numpy(v[used]), torch.from_numpy(remap[f])), notes
 
 
+MIN_FACES = 100  # a decimated body still has thousands; a handful of triangles is not a scan
+
+
+def check_person_like(points, source: str = "", what: str = "points") -> None:
+    """Refuse data that cannot be a person whatever its units and frame (ValueError, one line):
+    fewer than ``MIN_POINTS`` distinct points, or points along a line or in a plane. Scale-free:
+    the standard deviations along the principal axes, s1 >= s2 >= s3, must have s2 >= 0.02 s1 and
+    s3 >= 0.005 s1 (a standing person seen from one side: about 0.3 and 0.1)."""
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else points, dtype=np.float64).reshape(-1, 3)
+    span = float(np.ptp(p, axis=0).max()) if len(p) else 0.0
+    distinct = len(np.unique(np.round(p / max(span, 1e-300) * 1e6), axis=0)) if span > 0 else min(len(p), 1)
+    if distinct < MIN_POINTS:
+        raise ValueError(f"{source}: {distinct} distinct {what}; a person needs at least {MIN_POINTS}")
+    s = np.sqrt(np.clip(np.linalg.eigvalsh(np.cov((p - p.mean(0)).T))[::-1], 0.0, None))
+    if s[1] < 0.02 * s[0]:
+        raise ValueError(f"{source}: the {what} lie along a line, not on a person")
+    if s[2] < 0.005 * s[0]:
+        raise ValueError(f"{source}: the {what} lie in a plane, not on a person")
+
+
 def scan_observation(mesh: Mesh, samples: int = 20000, seed: int = 0, source: str = "") -> Observation3D:
-    """Points and normals sampled uniformly (by area) on a mesh (any frame, any units)."""
+    """Points and normals sampled uniformly (by area) on a mesh (any frame, any units). Refuses
+    (ValueError) a mesh of fewer than ``MIN_FACES`` triangles or one that is a line or a plane
+    (:func:`check_person_like` on its samples)."""
     from humanfield.geometry import sample_surface
 
     v, f = mesh.vertices.double(), mesh.faces
+    if len(f) < MIN_FACES:
+        raise ValueError(f"{source}: a mesh of {len(f)} triangle{'s' if len(f) != 1 else ''} is not a scan of a person (at least {MIN_FACES})")
     g = torch.Generator().manual_seed(seed)
     pts, n, _, _ = sample_surface(v, f, samples, generator=g)
+    check_person_like(pts, source, "surface points")
     return Observation3D(pts, n, Mesh(v, f), source)
 
 
@@ -114,6 +139,7 @@ def points_observation(points: torch.Tensor, normals: torch.Tensor | None = None
     p = p[keep]
     if len(p) < MIN_POINTS:
         raise ValueError(f"{source}: {len(p)} usable points; fitting needs at least {MIN_POINTS}")
+    check_person_like(p, source)
     if normals is None:
         n = estimate_normals(p)
         notes.append("normals estimated from the points (PCA of 16 neighbours), oriented during fitting")
