@@ -166,7 +166,10 @@ def _make(d: pathlib.Path) -> dict[str, pathlib.Path]:
     put("words.json").write_text(json.dumps({"global_orient": "up", "body_pose": [], "transl": [[0, 0, 0]], "shape": [[0.5] * 6]}))
     put("short_pose.json").write_text(json.dumps({"global_orient": [[0, 0, 0]], "body_pose": [[[0, 0, 0]] * 5], "transl": [[0, 0, 0]], "shape": [[0.5] * 6]}))
     put("nan_shape.json").write_text(json.dumps({"global_orient": [[0, 0, 0]], "body_pose": [[[0, 0, 0]] * 103], "transl": [[0, 0, 0]], "shape": [[float("nan")] * 6]}))
-    # Motion clips.
+    # A fit directory (for animate) and motion clips.
+    put("fit").mkdir()
+    zero = {"global_orient": [[0, 0, 0]], "body_pose": [[[0, 0, 0]] * 103], "transl": [[0, 0, 0]], "shape": [[0.5] * 6]}
+    (p["fit"] / "params.json").write_text(json.dumps({"body": zero}))
     put("empty.bvh").write_text("")
     put("image.bvh").write_bytes(raw[:2000])
     put("no_motion.bvh").write_text(BVH_HEAD)
@@ -239,8 +242,10 @@ REFUSED = [
     ("motion: NaN offset", "mocap import {nan_offset.bvh} --out {out}"),
     ("motion: negative fps", f"mocap import {CLIP} --out {{out}} --fps -1"),
     ("repose: not a fit directory", "repose {d} --shape {{}} --out {out}"),
+    ("animate: not a fit directory", f"animate {{d}} --motion {CLIP} --out {{out}}"),
+    ("animate: an image for a motion", "animate {fit} --motion {image.bvh} --out {out}"),
 ]
-OUT_SUFFIX = {"render": "x.png", "mesh": "x.ply", "mocap": "m.npz", "repose": "x.ply"}
+OUT_SUFFIX = {"render": "x.png", "mesh": "x.ply", "mocap": "m.npz", "repose": "x.ply", "animate": "a.glb"}
 
 
 def _argv(template: str, odd: dict[str, pathlib.Path], out: pathlib.Path) -> list[str]:
@@ -254,7 +259,7 @@ def _argv(template: str, odd: dict[str, pathlib.Path], out: pathlib.Path) -> lis
 def test_the_suite_covers_every_command_with_at_least_40_cases():
     commands = {t.split()[0] for _, t in REFUSED}
     assert len(REFUSED) + len(DECODED) + 2 >= 40
-    assert {"reconstruct", "fit-scan", "fit-points", "render", "mesh", "mocap", "repose"} <= commands
+    assert {"reconstruct", "fit-scan", "fit-points", "render", "mesh", "mocap", "repose", "animate"} <= commands
 
 
 @pytest.mark.parametrize("case,template", REFUSED, ids=[c for c, _ in REFUSED])
@@ -302,3 +307,26 @@ def test_the_size_check_reads_the_given_units(odd, tmp_path, capsys):
     out = tmp_path / "o"
     rc, lines = _run(["fit-scan", str(odd["house.obj"]), "--out", str(out), "--units", "mm"], capsys)
     assert rc == 2 and "not the size of a person" in lines[0] and not out.exists()
+
+
+def test_a_photo_fit_without_confident_keypoints_is_refused_at_once(body_model):
+    """The library path the CLI never reaches (detection stops first): fit_photo on an
+    observation whose keypoints are all below the confidence threshold used to run for over
+    ten minutes; it must refuse before any optimisation."""
+    from humanfield.fit.photo import MIN_KEYPOINTS, fit_photo
+    from humanfield.fit.photo import photo_camera
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, load_photo, observe_photo
+
+    photo = load_photo(RYOTA)
+    obs = observe_photo(photo, MediapipeDetector())
+    camera, _ = photo_camera(photo, None, None)
+    conf = obs.confidence.copy()
+    obs.confidence = conf * 0.0
+    stages = []
+    with pytest.raises(NoPersonError, match="keypoints are confident"):
+        fit_photo(body_model, obs, camera, progress=lambda stage, f: stages.append(stage))
+    keep = np.argsort(-conf)[: MIN_KEYPOINTS - 1]  # one short of enough
+    obs.confidence = np.where(np.isin(np.arange(len(conf)), keep), conf, 0.0)
+    with pytest.raises(NoPersonError):
+        fit_photo(body_model, obs, camera, progress=lambda stage, f: stages.append(stage))
+    assert stages == []  # refused before the first optimisation step

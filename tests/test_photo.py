@@ -445,7 +445,7 @@ def test_cli_reconstruct_writes_every_file(tmp_path, ryota_rec, monkeypatch):
     assert main(["reconstruct", str(RYOTA), "--out", str(tmp_path / "o2"), "--no-hands", "--shape-space", "proportions"]) == 0
     assert not seen[-1].hands and seen[-1].shape_space == "proportions"
     names = {p.name for p in out.iterdir()}
-    need = {"params.json", "body.ply", "body.glb", "dressed.ply", "overlay.png", "views.png", "silhouette.png",
+    need = {"params.json", "body.ply", "body.glb", "dressed.ply", "dressed.glb", "overlay.png", "views.png", "silhouette.png",
             "keypoints_2d.json", "semantic_map.png", "semantic_volume.npz", "report.json"}
     assert need <= names
     sil = np.asarray(Image.open(out / "silhouette.png"))
@@ -459,8 +459,12 @@ def test_cli_reconstruct_writes_every_file(tmp_path, ryota_rec, monkeypatch):
     params = BodyParams.load_json(out / "params.json")
     cam = Camera.from_dict(json.loads((out / "params.json").read_text())["camera"])
     assert params.batch_size == 1 and cam.width == 512
-    glb = trimesh.load(out / "body.glb", force="mesh")
+    glb = trimesh.load(out / "body.glb", force="mesh")  # the bind pose (trimesh does not skin)
     assert len(glb.vertices) > 10000
+    import pygltflib
+
+    rig = pygltflib.GLTF2().load_binary(str(out / "dressed.glb"))
+    assert len(rig.skins[0].joints) == 104 and rig.meshes[0].name == "dressed"
     sem = np.asarray(Image.open(out / "semantic_map.png"))
     assert sem.shape[:2] == (512, 512) and sem[sil == 0].max() == 0 and sem[sil > 0].max() > 100
     report = json.loads((out / "report.json").read_text())

@@ -132,7 +132,8 @@ def test_pcd_reader_matches_open3d_files(tmp_path, mode):
 
 
 def test_pcd_viewpoint_and_bad_files(tmp_path):
-    rows = "\n".join(f"{x:.3f} {y:.3f} 1.0" for x in range(20) for y in range(20))
+    # A bumpy sheet (a flat one is refused as "not a person" by the loader).
+    rows = "\n".join(f"{x:.3f} {y:.3f} {1.0 + 0.5 * ((x + 2 * y) % 5):.3f}" for x in range(20) for y in range(20))
     head = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 400\nHEIGHT 1\n"
     path = tmp_path / "v.pcd"
     path.write_text(head + "VIEWPOINT 0.5 -1 2 1 0 0 0\nPOINTS 400\nDATA ascii\n" + rows + "\n")

@@ -7,6 +7,7 @@ Anny (Apache-2.0 code, CC0 MakeHuman assets) is built once (~50 s) and cached by
 from __future__ import annotations
 
 import abc
+import dataclasses
 import functools
 import threading
 
@@ -99,6 +100,53 @@ def _largest_component(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(num_vertices, num_vertices))
     _, label = connected_components(graph, directed=False)
     return np.flatnonzero(label == np.bincount(label).argmax())
+
+
+@dataclasses.dataclass
+class Skinning:
+    """A posed body's linear-blend-skinning rig (float64; body world, metres, Z up).
+
+    bone_names, bone_parents: J bones (the root first; parent -1 for it).
+    rest_bones: (J, 4, 4) bone-to-world transforms of the shaped body at rest (the bind pose).
+    posed_bones: (B, J, 4, 4) the same bones posed.
+    rest_vertices: (V, 3) the shaped body at rest.
+    indices, weights: (V, K) each vertex's bones and weights (rows sum to 1; zeros pad).
+    """
+
+    bone_names: list[str]
+    bone_parents: list[int]
+    rest_bones: torch.Tensor
+    posed_bones: torch.Tensor
+    rest_vertices: torch.Tensor
+    indices: torch.Tensor
+    weights: torch.Tensor
+
+    def skin(self, bones: torch.Tensor | None = None, influences: int | None = None) -> torch.Tensor:
+        """(V, 3) vertices posed by ``bones`` ((J, 4, 4); default the first posed frame), with
+        each vertex's ``influences`` largest weights renormalised (default: all of them)."""
+        idx, w = limit_influences(self.indices, self.weights, influences)
+        bones = self.posed_bones[0] if bones is None else bones
+        M = (bones.double() @ torch.linalg.inv(self.rest_bones))[idx]  # (V, K, 4, 4)
+        A = (w[..., None, None] * M).sum(1)
+        return (A[:, :3, :3] @ self.rest_vertices[..., None])[..., 0] + A[:, :3, 3]
+
+
+def limit_influences(indices: torch.Tensor, weights: torch.Tensor, influences: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep each vertex's ``influences`` largest weights (all when None), renormalised to sum
+    to 1; (V, n) bone indices and weights, the largest first, zero weights padded with bone 0."""
+    w, order = torch.sort(weights.double(), dim=1, descending=True)
+    idx = indices.long().gather(1, order)
+    if influences is not None:
+        if influences < 1:
+            raise ValueError(f"influences must be at least 1, got {influences}")
+        w, idx = w[:, :influences], idx[:, :influences]
+        if w.shape[1] < influences:
+            pad = influences - w.shape[1]
+            w = torch.cat([w, torch.zeros(len(w), pad, dtype=w.dtype)], 1)
+            idx = torch.cat([idx, torch.zeros(len(idx), pad, dtype=idx.dtype)], 1)
+    w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+    idx = torch.where(w > 0, idx, torch.zeros_like(idx))
+    return idx, w
 
 
 class AnnyBody(BodyModel):
@@ -388,6 +436,33 @@ class AnnyBody(BodyModel):
         return torch.cat([r.points(joints, out["vertices"], row) for r in rigs], dim=1)
 
     # ---------------------------------------------------------------- forward
+    def skinning(self, params: BodyParams) -> "Skinning":
+        """The rig behind :meth:`forward`, for exporting a skinned body (float64, no gradient):
+        the shaped rest (bind) body and bone poses, the posed bone poses, and the sparse
+        skinning weights. ``forward``'s vertices are exactly the linear blend
+        ``sum_k w_k posed[i_k] rest[i_k]^-1 rest_vertex`` (tested). A batch is one person in
+        B poses (the shapes must agree)."""
+        self.check_params(params)
+        p = params.to(device=self.device, dtype=torch.float64)
+        if not bool((p.shape == p.shape[:1]).all()):
+            raise ValueError("skinning: every frame must have the same shape (one person, many poses)")
+        model = self._model(torch.float64)
+        with torch.no_grad():
+            rest = self._rest(model, p.shape[:1])  # one rest body for all B poses
+            root = rigid_to_homogeneous(rotvec_to_rotmat(p.global_orient), p.transl)
+            local = rigid_to_homogeneous(rotvec_to_rotmat(p.body_pose))
+            bones = rest["rest_bone_poses"].expand(p.batch_size, -1, -1, -1)
+            _, posed = model.get_bone_transforms(torch.cat([root[:, None], local], dim=1), bones)
+        return Skinning(
+            bone_names=list(self.bone_labels),
+            bone_parents=list(self.bone_parents),
+            rest_bones=rest["rest_bone_poses"][0].cpu(),
+            posed_bones=posed.cpu(),
+            rest_vertices=rest["rest_vertices"][0][self._keep].cpu(),
+            indices=model.vertex_bone_indices[self._keep].long().cpu(),
+            weights=model.vertex_bone_weights[self._keep].double().cpu(),
+        )
+
     def forward(self, params: BodyParams) -> BodyOutput:
         """Pose and shape Anny. Differentiable w.r.t. all parameters, float32 or float64."""
         self.check_params(params)

@@ -366,8 +366,12 @@ def cmd_fit(args: argparse.Namespace) -> None:
         bm = body_mesh(out, 0)
         bm.vertices = to_data.apply(bm.vertices.double()).float()
         save_mesh(bm, tmp / "body.ply")
+        from humanfield.io.gltf import write_rigged_body
+
+        write_rigged_body(tmp / "body.glb", model, fit.fit.params)  # rigged, in the body world (metres, glTF's Y up)
         if fit.dressed is not None:
             save_mesh(Mesh(to_data.apply(fit.dressed.vertices.double()).float(), fit.dressed.faces), tmp / "dressed.ply")
+            write_rigged_body(tmp / "dressed.glb", model, fit.fit.params, dressed=fit.dressed, body=False)
             fit.mlp.save(tmp / "residual.safetensors")
         frame = fit.fit.to_body
         data_field = MeshField(frame.apply(obs.mesh.vertices.double()).float(), obs.mesh.faces) if obs.mesh is not None else None
@@ -376,7 +380,8 @@ def cmd_fit(args: argparse.Namespace) -> None:
         report = dict(fit.report)
         report["input"] = str(args.input)
         report["kind"] = "points" if points_mode else "scan"
-        report["units_note"] = "metrics in metres in the body world; body.ply and dressed.ply in the input's frame and units"
+        report["units_note"] = ("metrics in metres in the body world; body.ply and dressed.ply in the input's frame and units; "
+                                "body.glb and dressed.glb rigged, in the body world (metres, glTF's Y up)")
         save_json(report, tmp / "report.json")
     s = fit.report["seconds"]["total"]
     m = fit.report["body_vs_data"]
@@ -1128,6 +1133,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holes", type=int, default=0, help="number of holes")
     p.add_argument("--frame", default="random", choices=["random", "body"], help="random units / up axis / yaw / offset, or the body world")
     p.set_defaults(func=cmd_synthetic_scan)
+
+    from humanfield.cli import animate
+
+    animate.add_parser(sub)
 
     p = sub.add_parser("repose", help="repose or reshape a dressed fit (a fit-scan / fit-points directory)")
     p.add_argument("dir", help="directory written by fit-scan or fit-points")

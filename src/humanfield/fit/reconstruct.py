@@ -353,9 +353,16 @@ def write_outputs(rec: Reconstruction, out: pathlib.Path) -> list[str]:
     save_json(data, out / "params.json")
     mesh = body_mesh(rec.output)
     save_mesh(mesh, out / "body.ply")
-    save_mesh(mesh, out / "body.glb")
+    # Rigged and skinned: Anny's skeleton in the fitted pose (glTF axes, Y up), for Blender,
+    # game engines and `humanfield animate`.
+    from humanfield.body import load_body_model
+    from humanfield.io.gltf import write_rigged_body
+
+    model = load_body_model(params.model)
+    write_rigged_body(out / "body.glb", model, params)
     if rec.dressed_mesh is not None:
         save_mesh(rec.dressed_mesh, out / "dressed.ply")
+        write_rigged_body(out / "dressed.glb", model, params, dressed=rec.dressed_mesh, body=False)
         rec.dressed_mlp.save(out / "residual.safetensors")
     if rec.detail is not None:
         save_mesh(rec.detail_mesh, out / "detailed.ply")
