@@ -1134,9 +1134,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", default="random", choices=["random", "body"], help="random units / up axis / yaw / offset, or the body world")
     p.set_defaults(func=cmd_synthetic_scan)
 
-    from humanfield.cli import animate
+    from humanfield.cli import animate, batch
 
     animate.add_parser(sub)
+    batch.add_parser(sub)
 
     p = sub.add_parser("repose", help="repose or reshape a dressed fit (a fit-scan / fit-points directory)")
     p.add_argument("dir", help="directory written by fit-scan or fit-points")
