@@ -153,7 +153,7 @@ def test_pcd_viewpoint_and_bad_files(tmp_path):
 
 
 def test_the_cli_takes_the_sensor_from_the_flag_then_the_file_then_the_cloud():
-    from humanfield.cli.main import _sensor
+    from humanfield.cli.fit import _sensor
     from humanfield.observe import points_observation
 
     cap = torch.from_numpy(_seen(*LAYERS, SENSOR))

@@ -23,7 +23,7 @@ def cmd_animate(args: argparse.Namespace) -> None:
     import pathlib
 
     from humanfield.body import BodyParams, load_body_model
-    from humanfield.cli.main import UserError
+    from humanfield.cli.common import UserError
     from humanfield.data import mocap
     from humanfield.geometry.mesh import Mesh
     from humanfield.io import atomic_path, load_mesh

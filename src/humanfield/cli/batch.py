@@ -21,7 +21,8 @@ def cmd_batch(args: argparse.Namespace) -> None:
     import shlex
 
     from humanfield.batch import find_jobs, run_batch
-    from humanfield.cli.main import UserError, _progress, build_parser
+    from humanfield.cli.common import UserError, _progress
+    from humanfield.cli.main import build_parser
 
     if args.workers is not None and args.workers < 1:
         raise UserError("--workers must be at least 1")

@@ -1,0 +1,312 @@
+"""The learned models: train, eval."""
+
+from __future__ import annotations
+
+import argparse
+
+from humanfield.cli.common import UserError, _progress, _training_progress
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    """humanfield train imghum: train (or resume) the network; data are generated when missing."""
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.train import RunConfig, train
+    from humanfield.paths import cache_dir
+
+    if args.what == "pose-prior":
+        return _train_pose_prior(args)
+    if args.what == "imphmr":
+        return _train_imphmr(args)
+    if args.what == "deephuman":
+        return _train_deephuman(args)
+    if args.what == "deephuman-normals":
+        return _train_deephuman_normals(args)
+    if args.what != "imghum":
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman, deephuman-normals)")
+    run = RunConfig.load(args.config) if args.config else RunConfig()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imghum_data"
+    with _training_progress("count") as bar:
+        data_task = bar.add_task("training data", total=run.data.shards, terms="")
+        stop = min(args.iterations or run.train.iterations, run.train.iterations)
+        train_task = bar.add_task("training", total=stop, terms="")
+
+        def on_data(stage: str, fraction: float) -> None:
+            bar.update(data_task, completed=round(fraction * run.data.shards))
+
+        def on_log(rec: dict) -> None:
+            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("o1", "o2", "e", "l", "s", "d"))
+            bar.update(train_task, completed=rec["step"], terms=terms)
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, device=args.device, iterations=args.iterations,
+            max_seconds=args.max_minutes * 60 if args.max_minutes else None, on_log=on_log, on_data=on_data,
+            snapshot_every=args.snapshot_every,
+        )
+    print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
+
+
+def _train_imphmr(args: argparse.Namespace) -> None:
+    """humanfield train imphmr: the regressor on the engine's synthetic people (resumable)."""
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.imphmr_train import ImpHMRRun, train
+    from humanfield.paths import cache_dir
+
+    run = ImpHMRRun()
+    if args.config:
+        try:
+            run = ImpHMRRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
+    with _training_progress("percent") as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        stop = min(args.iterations or run.train.iterations, run.train.iterations)
+        train_task = bar.add_task("training", total=stop, terms="") if stop else None  # none: a run of the lifting path alone
+
+        lift_task = None
+
+        def on_log(rec: dict) -> None:
+            nonlocal lift_task
+            if "lift_step" in rec:  # the lifting path trained alone first
+                if lift_task is None:
+                    lift_task = bar.add_task("lifting path", total=run.train.lift_pretrain, terms="")
+                val = f" val {rec['lift_val']:.4f}" if "lift_val" in rec else ""
+                bar.update(lift_task, completed=rec["lift_step"], terms=f"lift {rec['lift']:.4f}{val}")
+                return
+            terms = " ".join(f"{k} {rec[k]:.4f}" for k in ("kp2d", "kp3d", "pose", "shape", "silhouette", "unseen", "lift"))
+            if train_task is not None:
+                bar.update(train_task, completed=rec["step"], terms=terms)
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, iterations=args.iterations, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+        )
+    last = pathlib.Path(args.out) / "last.safetensors"
+    print(f"wrote {path}" + (f" (resumable state in {last})" if last.is_file() else " (a run of the lifting path alone: nothing to resume)"))
+
+
+def _train_deephuman(args: argparse.Namespace) -> None:
+    """humanfield train deephuman: vol2vol on the engine's dressed people (resumable)."""
+    import dataclasses
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.deephuman_train import Vol2VolRun, train
+    from humanfield.paths import cache_dir
+
+    run = Vol2VolRun()
+    if args.config:
+        try:
+            run = Vol2VolRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        run = dataclasses.replace(run, train=dataclasses.replace(run.train, steps=min(args.iterations, run.train.steps)))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
+    with _training_progress("percent") as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        train_task = bar.add_task("training", total=run.train.steps, terms="")
+
+        def on_log(rec: dict) -> None:
+            bar.update(train_task, completed=rec["step"], terms=" ".join(f"{k} {rec[k]:.4f}" for k in ("occupancy", "front", "side")))
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage), data_workers=max(1, args.data_workers),
+        )
+    val = json.loads((pathlib.Path(args.out) / "model.json").read_text())["val"]
+    print(f"wrote {path}: held-out IoU (z-shift) {val['iou_zshift']:.3f}, the body estimate's {val['body_iou_zshift']:.3f} "
+          f"({val['examples']} examples; resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
+
+
+def _train_deephuman_normals(args: argparse.Namespace) -> None:
+    """humanfield train deephuman-normals --from VOL2VOL: DeepHuman's normal refinement R on a
+    trained, frozen vol2vol (resumable)."""
+    import dataclasses
+    import json
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.deephuman_train import RefinerTrainConfig, train_refiner
+    from humanfield.paths import cache_dir
+
+    if not args.from_checkpoint:
+        raise UserError("train deephuman-normals needs --from VOL2VOL.safetensors (a trained vol2vol: humanfield train deephuman)")
+    if not pathlib.Path(args.from_checkpoint).is_file():
+        raise UserError(f"--from {args.from_checkpoint}: no such file")
+    cfg = RefinerTrainConfig()
+    if args.config:
+        try:
+            cfg = dataclasses.replace(cfg, **json.loads(pathlib.Path(args.config).read_text()).get("train", {}))
+        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, steps=min(args.iterations, cfg.steps))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "deephuman_data"
+    with _training_progress("percent") as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        train_task = bar.add_task("training", total=cfg.steps, terms="")
+        path = train_refiner(
+            load_body_model(), args.from_checkpoint, cfg, args.out, data_dir, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=lambda rec: bar.update(train_task, completed=rec["step"], terms=f"normal {rec['normal']:.4f}"),
+            on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+        )
+    val = json.loads((pathlib.Path(args.out) / "model.json").read_text())["refiner_val"]
+    print(f"wrote {path}: held-out normal error {val['refined_deg']:.1f} degrees with the refinement, {val['coarse_deg']:.1f} without "
+          f"({val['examples']} examples)")
+
+
+def _train_pose_prior(args: argparse.Namespace) -> None:
+    """humanfield train pose-prior: the VAE on the pose set's training subjects."""
+    import dataclasses
+    import json
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.pose_prior import PosePriorConfig, train_pose_prior
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = PosePriorConfig()
+    if args.config:
+        try:
+            cfg = dataclasses.replace(cfg, **json.loads(open(args.config).read()))
+        except (OSError, json.JSONDecodeError, TypeError) as exc:
+            raise UserError(f"--config {args.config}: {exc}") from None
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, iterations=args.iterations)
+    with _training_progress("count") as bar:
+        task = bar.add_task("pose prior", total=cfg.iterations, terms="")
+        meta = train_pose_prior(
+            load_body_model(), args.out, cfg, max_minutes=args.max_minutes,
+            progress=lambda step, r: bar.update(task, completed=step, terms=f"rec {r['rec']:.3f} kl {r['kl']:.2f} val_rec {r['val_rec']:.3f}"),
+        )
+    print(f"wrote {args.out}/pose_prior.safetensors: {meta['steps']} steps, {meta['seconds']:.0f} s, sigma {meta['sigma']:.4f}")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    """humanfield eval imghum: the network's meshes against the exact bodies of held-out samples."""
+    from humanfield.io import save_json
+    from humanfield.models.evaluate import evaluate_imghum, summary_lines
+
+    if args.what == "pose-prior":
+        from humanfield.body import load_body_model
+        from humanfield.models.pose_prior import evaluate_pose_prior, load_pose_prior
+
+        model = load_body_model()
+        prior = load_pose_prior(model, args.checkpoint)
+        report = {s: evaluate_pose_prior(model, prior, s) for s in ("val", "test")}
+        if args.report:
+            save_json(report, args.report)
+        for s, r in report.items():
+            m = r["mpjpe_mm"]
+            print(f"{s} subjects ({r['poses']} poses): AUC vs uniform sampler {r['auc_vs_uniform_sampler']:.4f}, "
+                  f"encode-decode MPJPE {m['mean']:.1f} mm mean, {m['p95']:.1f} mm p95")
+        return
+    if args.what == "imphmr":
+        return _eval_imphmr(args)
+    if args.what != "imghum":
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr)")
+    if args.bodies < 1:
+        raise UserError("--bodies must be at least 1")
+    if not 16 <= args.resolution <= 1024:
+        raise UserError("--resolution must lie in [16, 1024]")
+    with _progress() as progress:
+        report = evaluate_imghum(args.checkpoint, bodies=args.bodies, seed=args.seed, resolution=args.resolution, progress=progress)
+    if args.report:
+        save_json(report, args.report)
+    for line in summary_lines(report):
+        print(line)
+
+
+def _eval_imphmr(args: argparse.Namespace) -> None:
+    """humanfield eval imphmr: the regressor on the validation shards (held-out mocap subjects)."""
+    import json
+    import pathlib
+
+    from humanfield.body import load_body_model
+    from humanfield.io import save_json
+    from humanfield.models.imphmr import default_checkpoint
+    from humanfield.models.imphmr_train import BodyHead, evaluate_regressor, load, load_network
+    from humanfield.paths import cache_dir
+
+    ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()
+    if not ckpt.is_file():
+        raise UserError(f"no regressor checkpoint at {ckpt}")
+    net, meta = load_network(ckpt)
+    data = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
+    model = load_body_model()
+    paths = sorted(data.glob(f"val-*-{net.cfg.input_size}-*.safetensors"))
+    if not paths:
+        if args.data:
+            raise UserError(f"no validation shards in {data} (humanfield train imphmr makes them)")
+        # Make the checkpoint's own validation set (held-out subjects, its data seed + 1).
+        from humanfield.models.imphmr_train import ImpHMRRun, generate
+
+        run = ImpHMRRun.from_dict(json.loads(meta["run"])) if "run" in meta else ImpHMRRun()
+        print(f"making {run.train.val_examples} validation examples of the held-out subjects in {data} (once)")
+        paths = generate(model, data, run.train, net.cfg.input_size, splits=("val",))["val"]
+    report = {}
+    for flip in (False, True) if args.flip else (False,):
+        r = evaluate_regressor(net, BodyHead(model), load(paths), esv_subjects=args.esv_subjects, flip=flip)
+        report["flip" if flip else "plain"] = r
+        print(f"{'mirror-averaged' if flip else 'plain'}: PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm (median {r['median_pa_mpjpe_mm']:.1f}), "
+              f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
+              f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else "")
+              + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else "")
+              + (f"; the body after inverse kinematics onto them (what `regress` gives) {r['ik_pa_mpjpe_mm']:.1f} mm, about the hips {r['ik_mpjpe_hips_mm']:.1f} mm" if "ik_pa_mpjpe_mm" in r else "")
+              + (f"; the body with the feature map hidden {r['view_hidden_pa_mpjpe_mm']:.1f} mm" if "view_hidden_pa_mpjpe_mm" in r else ""))  # fmt: skip
+    if args.report:
+        save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
+
+
+def add_parsers(sub) -> None:
+    """Add this group's commands to the ``humanfield`` subparsers."""
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable; deephuman-normals: its normal refinement, resumable)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman", "deephuman-normals"])
+    p.add_argument("--from", dest="from_checkpoint", help="deephuman-normals: the trained vol2vol checkpoint whose H stays frozen")
+    p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
+    p.add_argument("--data", help="training-data cache (default: $HUMANFIELD_CACHE_DIR/imghum_data)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (under torchrun: one GPU per process)")
+    p.add_argument("--iterations", type=int, help="stop after this many steps in total (the schedule keeps the config's length)")
+    p.add_argument("--max-minutes", type=float, help="checkpoint and stop after this much wall time")
+    p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.add_argument("--data-workers", type=int, default=1, help="deephuman: processes that make the missing training examples (one torch thread each)")
+    p.add_argument("--snapshot-every", type=int, help="also keep snapshots/model-STEP.safetensors every N steps (learning curves)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a learned model (imghum: IoU, Chamfer, NC, semantics on held-out bodies; pose-prior: AUC and MPJPE on held-out subjects; imphmr: 3D errors on held-out subjects' renders)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr"])
+    p.add_argument("--data", help="imphmr: the training-data cache holding the validation shards (default: $HUMANFIELD_CACHE_DIR/imphmr_data)")
+    p.add_argument("--flip", action="store_true", help="imphmr: also evaluate the mirror-averaged prediction")
+    p.add_argument("--esv-subjects", type=int, default=0, help="imphmr: ESV over the phenotypes from 360 rendered views of this many examples")
+    p.add_argument("--checkpoint", help="model.safetensors / pose_prior.safetensors (default: the shipped checkpoint)")
+    p.add_argument("--bodies", type=int, default=100)
+    p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
+    p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
+    p.add_argument("--report", help="write the full report (per body, per part) as JSON")
+    p.set_defaults(func=cmd_eval)
