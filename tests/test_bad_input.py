@@ -183,7 +183,8 @@ def _make(d: pathlib.Path) -> dict[str, pathlib.Path]:
 
 
 @pytest.fixture(scope="module")
-def odd(tmp_path_factory) -> dict[str, pathlib.Path]:
+def odd(tmp_path_factory, body_model) -> dict[str, pathlib.Path]:
+    # body_model: Anny is built (about a minute on a fresh cache) before any case's time limit runs.
     return _make(tmp_path_factory.mktemp("odd"))
 
 
