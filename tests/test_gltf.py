@@ -188,6 +188,8 @@ def test_dressed_surface_rides_on_the_nearest_body_weights(body_model, tmp_path)
 def _validator():
     node = shutil.which("node")
     if node is None:
+        # CI installs node (scripts/install.sh): there the validator must run, never be skipped.
+        assert not os.environ.get("CI"), "node is missing in CI: scripts/install.sh should have installed Debian's nodejs"
         pytest.skip("node is not installed (scripts/install.sh installs it with Debian's nodejs)")
     modules = ROOT / ".tools" / "node_modules"
     assert (modules / "gltf-validator").is_dir(), "the glTF validator is missing: run scripts/install.sh (npm install --prefix .tools gltf-validator)"
