@@ -10,12 +10,16 @@ fi
 python3.11 -m venv .venv 2>/dev/null || python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q "torch==2.13.0"
-.venv/bin/pip install -q -e ".[test]"
+.venv/bin/pip install -q -e ".[test,app]"
 # The Khronos glTF validator (npm) checks the rigged exports in the tests; node from Debian.
 if ! command -v npm >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   (apt-get update -qq && apt-get install -y -qq nodejs npm) >/dev/null
 fi
 if command -v npm >/dev/null; then
   npm install --silent --no-audit --no-fund --prefix .tools gltf-validator@2.0.0-dev.3.10 >/dev/null
+fi
+# The web app's end-to-end test runs in Debian's Chromium (driven by playwright, no browser download).
+if ! command -v chromium >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+  (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null
 fi
 echo "installed: $(.venv/bin/humanfield --help | head -1)"

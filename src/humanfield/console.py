@@ -7,12 +7,14 @@ that make it. ``HUMANFIELD_VERBOSE=1`` (the CLI's ``--verbose``) lets all of it 
 
 :func:`stage_reporter` is the ``(stage, fraction)`` progress callback the library's long calls
 take: a progress bar per stage on a terminal (rich), one plain line per finished stage
-otherwise (logs, pipes, CI).
+otherwise (logs, pipes, CI). Inside :func:`progress_sink` (the web app's jobs) it hands the
+calls to the given callback instead and prints nothing.
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
 import sys
 import threading
@@ -24,6 +26,7 @@ Progress = Callable[[str, float], None]
 _lock = threading.Lock()
 _depth = 0
 _saved_fd: int | None = None
+_sink: contextvars.ContextVar[Progress | None] = contextvars.ContextVar("humanfield_progress_sink", default=None)
 
 
 def verbose() -> bool:
@@ -110,10 +113,27 @@ class _PlainStages:
 
 
 @contextlib.contextmanager
+def progress_sink(callback: Progress | None) -> Iterator[None]:
+    """Within the block (this thread / context only), :func:`stage_reporter` yields ``callback``
+    instead of drawing bars or printing: how the web app shows a command's stages. ``None``
+    leaves the reporter as it is."""
+    token = _sink.set(callback) if callback is not None else None
+    try:
+        yield
+    finally:
+        if token is not None:
+            _sink.reset(token)
+
+
+@contextlib.contextmanager
 def stage_reporter(stream: TextIO | None = None, interactive: bool | None = None) -> Iterator[Progress]:
     """A ``(stage, fraction)`` callback for the duration of the block: rich bars (one line per
     stage, kept at the end, with the time each took) when ``stream`` is a terminal, else plain
     lines (:class:`_PlainStages`). ``interactive`` overrides the terminal test."""
+    sink = _sink.get()
+    if sink is not None:
+        yield sink
+        return
     stream = stream or sys.stderr
     if interactive is None:
         interactive = bool(getattr(stream, "isatty", lambda: False)())

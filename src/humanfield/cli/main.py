@@ -11,11 +11,11 @@ import sys
 
 from humanfield.cli.common import UserError
 
-__all__ = ["UserError", "build_parser", "main"]
+__all__ = ["UserError", "build_parser", "main", "run_command"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from humanfield.cli import animate, batch, body, fit, learn, motion, photo
+    from humanfield.cli import animate, batch, body, fit, learn, motion, photo, serve
 
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -23,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         group.add_parsers(sub)
     animate.add_parser(sub)
     batch.add_parser(sub)
+    serve.add_parser(sub)
     verbose = dict(action="store_true", default=argparse.SUPPRESS,
                    help="also show what warp, mediapipe and TensorFlow Lite print (hidden by default)")  # fmt: skip
     parser.add_argument("--verbose", **verbose)
@@ -53,16 +54,44 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    rc, msg = _execute(args)
+    if msg is not None:
+        print(f"humanfield {args.command}: error: {msg}" if rc == 2 else f"humanfield: {msg}", file=sys.stderr)
+    return rc
+
+
+def _execute(args: argparse.Namespace) -> tuple[int, str | None]:
+    """Run a parsed command: ``(0, None)``, ``(2, one-line message)`` for bad input, or
+    ``(130, "interrupted")``. Anything else (a bug) propagates."""
     try:
         args.func(args)
     except (UserError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"humanfield {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        return 2, (str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
     except KeyboardInterrupt:
-        print("humanfield: interrupted", file=sys.stderr)
-        return 130
-    return 0
+        return 130, "interrupted"
+    return 0, None
+
+
+def run_command(argv: list[str], progress=None) -> tuple[int, str | None]:
+    """One command in this process, for callers that show results themselves (the web app):
+    returns ``(status, message)`` as :func:`_execute`, never printing an error. ``progress``:
+    a ``(stage, fraction)`` callback that receives the command's stages instead of stderr.
+    A malformed ``argv`` is ``(2, argparse's message)``."""
+    import contextlib
+    import io
+
+    from humanfield.console import progress_sink, quiet_native_logs
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = build_parser().parse_args(argv)
+    except SystemExit:
+        lines = [ln.split("error:", 1)[1].strip() for ln in err.getvalue().splitlines() if "error:" in ln]
+        return 2, lines[-1] if lines else "bad arguments"
+    quiet_native_logs()
+    with progress_sink(progress):
+        return _execute(args)
 
 
 if __name__ == "__main__":

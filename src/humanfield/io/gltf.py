@@ -217,6 +217,8 @@ def write_rigged_body(
     motion=None,
     fps: float = 30.0,
     body: bool = True,
+    pose=None,
+    semantic_colors: bool = True,
 ) -> dict:
     """The fitted person as a rigged .glb: Anny's skeleton holding the fitted pose, the body
     skinned by Anny's weights (``influences`` per vertex, renormalised) with its semantic
@@ -227,6 +229,10 @@ def write_rigged_body(
     nearest body vertex's weights, its bind pose found by inverting that blend.
     motion: BodyParams (T frames, ``params``' shape is used) written as one animation at ``fps``.
     body: include the body mesh (False: the dressed surface alone on the skeleton).
+    pose: BodyParams (batch 1) whose pose the joint nodes hold instead of ``params``' (the
+    shape stays ``params``'); the skin and its binding are still those of ``params``, so the
+    dressed surface follows the body into that pose (the web app's repose).
+    semantic_colors: the body's part colours as ``COLOR_0`` (False: none; viewers show grey).
     Returns figures for a report: vertices, joints, influences, frames and the largest distance
     (m) between the file's skinned body at the fitted pose and the model's own vertices.
     """
@@ -241,7 +247,7 @@ def write_rigged_body(
     idx, w = limit_influences(sk.indices, sk.weights, influences)
     with torch.no_grad():
         out = model(params.to(dtype=torch.float64))
-    colors = body_mesh(out).colors
+    colors = body_mesh(out).colors if semantic_colors else None
     posed = sk.posed_bones[0]
     skin_mats = posed @ torch.linalg.inv(sk.rest_bones)  # (J, 4, 4)
     figures = {"vertices": int(len(sk.rest_vertices)), "joints": len(sk.bone_names), "influences": int(influences),
@@ -277,6 +283,10 @@ def write_rigged_body(
     for e in meshes:
         e["joints"], e["weights"] = pad(e["joints"]), pad(e["weights"])
     main = meshes[0]
+    if pose is not None:
+        if pose.batch_size != 1:
+            raise ValueError(f"pose takes one body, got {pose.batch_size}")
+        posed = model.skinning(type(params)(pose.global_orient, pose.body_pose, pose.transl, params.shape, params.model)).posed_bones[0]
     write_skinned_glb(path, main["bind_vertices"], main["faces"], sk.bone_names, sk.bone_parents, sk.rest_bones.numpy(), posed.numpy(),
                       main["joints"], main["weights"], colors=main["colors"], animation=anim, fps=fps, name=main["name"],
                       extra_meshes=meshes[1:])  # fmt: skip
