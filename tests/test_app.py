@@ -418,3 +418,34 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
         assert not sessions[0].exists(), "the session folder outlived its tab"
         browser.close()
     assert not any("Traceback" in ln for ln in server["lines"]), "".join(server["lines"])
+
+
+def test_oversize_upload_is_refused_before_its_bytes_arrive(body_model, monkeypatch):
+    """On the size the browser declares: the file is never assembled (nothing reaches the
+    upload checks) and nothing stays buffered."""
+    _browser_or_skip()
+    from playwright.sync_api import sync_playwright
+
+    from humanfield.app import server as app_server
+
+    calls = []
+    real = app_server.classify
+    monkeypatch.setattr(app_server, "classify", lambda name, data, *a, **k: (calls.append(name), real(name, data, *a, **k))[1])
+    app = app_server.App(app_server.AppConfig(port=_free_port(), limits=uploads.Limits(max_bytes=2**20)))
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=BROWSER_ARGS)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{app.port}")
+            _wait_text(page, "Waiting for a file", 60)
+            page.locator("input[type=file]").set_input_files({"name": "big.png", "mimeType": "image/png", "buffer": os.urandom(12 * 2**20)})
+            _wait_text(page, "big.png is 12.0 MB; the limit is 1 MB", 30, fail_on=None)
+            time.sleep(3.0)  # the rest of the parts arrive and are dropped
+            (session,) = app.sessions.values()
+            assert calls == [] and session.client.gui._current_file_upload_states == {}
+            page.locator("input[type=file]").set_input_files({"name": "small.png", "mimeType": "image/png", "buffer": b"tiny"})
+            _wait_text(page, "small.png cannot be read as an image", 30, fail_on=None)
+            assert calls == ["small.png"]
+            browser.close()
+    finally:
+        app.stop()

@@ -198,15 +198,19 @@ class Session:
             self.download.disabled = self.download_all.disabled = False
             self._refresh_files()
         self._show_input()
+        self._place_ground()
         self.request_view(wait=True)
         self._set_camera()
         r = self.result.report
         if kind == PHOTO:
             iou = r["mask_iou_vs_detector"]
             return f"Mask IoU with the detector: body {iou['body']:.3f}" + (f", dressed {iou['dressed']:.3f}" if iou.get("dressed") is not None else "") + "."
-        fit = r.get("fit", {})
-        d = fit.get("mean_distance_mm") or fit.get("distance_mm")
-        return f"Mean distance to the data: {d} mm." if d is not None else ""
+        text = f"Body to data (P2S): {1000 * r['body_vs_data']['p2s_m']:.1f} mm" if "body_vs_data" in r else ""
+        if r.get("dressed_vs_data"):
+            text += f", dressed {1000 * r['dressed_vs_data']['p2s_m']:.1f} mm"
+        if r.get("converged") is False:
+            text += f". The fit did not converge: {r.get('failure')}"
+        return text + "." if text else ""
 
     def _refresh_files(self) -> None:
         names = self.result.files() + (["anim.glb"] if self.anim_path and self.anim_path.is_file() else [])
@@ -303,6 +307,19 @@ class Session:
             v = self.result.to_body.apply(pts.double()).float().numpy() if self.result.to_body else pts.numpy()
             self._nodes["/input"] = self.client.scene.add_point_cloud("/input", v, colors=(40, 90, 200), point_size=0.006)
         self._apply_visibility()
+
+    def _place_ground(self) -> None:
+        """A floor grid under the fitted person's feet (the body world's origin is the photo's
+        camera, or the scan's own frame, not the floor)."""
+        import torch
+
+        with torch.no_grad():
+            v = self.app.model(self.result.params).vertices[0].numpy()
+        old = self._nodes.pop("/ground", None)
+        if old is not None:
+            old.remove()
+        centre = (float(v[:, 0].mean()), float(v[:, 1].mean()), float(v[:, 2].min()))
+        self._nodes["/ground"] = self.client.scene.add_grid("/ground", width=3.0, height=3.0, cell_size=0.25, section_size=1.0, position=centre)
 
     def _apply_visibility(self) -> None:
         anim = "/person/anim" in self._nodes
@@ -423,7 +440,6 @@ class App:
         with contextlib.redirect_stdout(io.StringIO()):  # viser's own address panel: serve() prints one line
             self.server = viser.ViserServer(host=config.host, port=config.port, label="humanfield", verbose=False)
         self.server.scene.set_up_direction("+z")
-        self.server.scene.add_grid("/ground", width=4.0, height=4.0, cell_size=0.25, section_size=1.0, plane_color=(245, 245, 245))
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
