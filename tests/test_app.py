@@ -449,3 +449,34 @@ def test_oversize_upload_is_refused_before_its_bytes_arrive(body_model, monkeypa
             browser.close()
     finally:
         app.stop()
+
+
+def test_input_overlay_and_static_glb_land_in_the_body_world(tmp_path):
+    """The scan or cloud drawn over a result goes through the report's ``to_body`` (file frame
+    and units to the body world); a static mesh's GLB, turned by GLB_TO_WORLD_WXYZ, is back
+    in the body world."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from humanfield.geometry.mesh import Mesh
+    from humanfield.geometry.transform import Similarity
+
+    rng = np.random.default_rng(1)
+    box = trimesh.creation.box(extents=(400.0, 300.0, 1700.0))  # millimetres
+    box.export(tmp_path / "scan.ply")
+    pts = rng.random((500, 3)) * [400.0, 300.0, 1700.0]
+    np.savetxt(tmp_path / "cloud.xyz", pts)
+    R = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    to_body = Similarity.from_dict({"scale": 0.001, "R": R.tolist(), "t": [0.1, -0.2, 0.9]})
+    v, f = scene.input_overlay(tmp_path / "scan.ply", "scan", to_body)
+    assert f is not None and len(f) == 12
+    assert np.allclose(v, 0.001 * np.asarray(box.vertices) @ R.T + [0.1, -0.2, 0.9], atol=1e-6)
+    v, f = scene.input_overlay(tmp_path / "cloud.xyz", "points", to_body)
+    assert f is None and np.allclose(v, 0.001 * pts @ R.T + [0.1, -0.2, 0.9], atol=1e-6)
+
+    mesh = Mesh(torch.as_tensor(rng.random((50, 3))).float(), torch.as_tensor(rng.integers(0, 50, (30, 3))), colors=torch.rand(50, 3))
+    back = trimesh.load(io.BytesIO(scene.mesh_glb(mesh)), file_type="glb", force="mesh", process=False)
+    w, x, y, z = scene.GLB_TO_WORLD_WXYZ
+    world = np.asarray(back.vertices) @ Rotation.from_quat([x, y, z, w]).as_matrix().T
+    assert np.allclose(world, mesh.vertices.numpy(), atol=1e-6)
+    assert np.asarray(back.visual.vertex_colors).shape == (50, 4)

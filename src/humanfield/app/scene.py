@@ -129,6 +129,24 @@ def load_result(folder: str | pathlib.Path, kind: str) -> Result:
     return Result(d, kind, params, report, to_body, mesh("dressed.ply"), mesh("detailed.ply"))
 
 
+def input_overlay(path: str | pathlib.Path, kind: str, to_body=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The uploaded scan or cloud in the body world, to draw over the result: ``(vertices
+    (N, 3) float32, faces (F, 3) or None for a cloud)``. ``to_body``: the report's Similarity
+    (file frame and units -> body world); None keeps the file's coordinates."""
+    if kind == "scan":
+        from humanfield.io import load_mesh
+
+        m = load_mesh(path)
+        v, f = m.vertices.double(), m.faces.cpu().numpy()
+    else:
+        from humanfield.observe.scan import load_observation
+
+        v, f = load_observation(path, as_points=True).points.double(), None
+    if to_body is not None:
+        v = to_body.apply(v)
+    return v.float().cpu().numpy(), f
+
+
 def with_shape(params, shape_names: list[str], values: dict[str, float]):
     """``params`` with the named phenotypes set (0..1, clipped); the others kept."""
     import torch

@@ -69,6 +69,7 @@ class Session:
         self._pending_view = False
         self._view_running = False
         self._nodes: dict[str, object] = {}
+        self.closed = False  # the tab has gone: a job still running finishes without showing anything
         self._build_gui()
 
     # ---- GUI ---------------------------------------------------------------------------
@@ -159,16 +160,23 @@ class Session:
 
         def run(progress):
             rc, msg = run_command(argv, progress=progress)
+            if self.closed:  # whatever the command wrote after the tab closed goes too
+                shutil.rmtree(self.dir, ignore_errors=True)
+                return None
             if rc != 0:
                 raise JobError(msg or f"exit status {rc}")
             return then()
 
         def progress(stage: str, fraction: float) -> None:
+            if self.closed:
+                return
             self.bar.visible = True
             self.bar.value = float(min(max(fraction, 0.0), 1.0) * 100.0)
             self.say(f"**{label}**: {stage} ...")
 
         def done(job: Job) -> None:
+            if self.closed:
+                return
             self.bar.visible = False
             if job.state == "failed":
                 self.error(f"{label}: {job.error}")
@@ -294,18 +302,12 @@ class Session:
         old = self._nodes.pop("/input", None)
         if old is not None:
             old.remove()
-        if self.input_kind == SCAN:
-            from humanfield.io import load_mesh
-
-            m = load_mesh(self.input_path)
-            v = self.result.to_body.apply(m.vertices.double()).float().numpy() if self.result.to_body else m.vertices.numpy()
-            self._nodes["/input"] = self.client.scene.add_mesh_simple("/input", v, m.faces.numpy(), color=(120, 160, 220), opacity=0.45)
-        elif self.input_kind == POINTS:
-            from humanfield.observe.scan import load_points
-
-            pts = load_points(self.input_path).points
-            v = self.result.to_body.apply(pts.double()).float().numpy() if self.result.to_body else pts.numpy()
-            self._nodes["/input"] = self.client.scene.add_point_cloud("/input", v, colors=(40, 90, 200), point_size=0.006)
+        if self.input_kind in (SCAN, POINTS):
+            v, f = scene.input_overlay(self.input_path, self.input_kind, self.result.to_body)
+            if f is not None:
+                self._nodes["/input"] = self.client.scene.add_mesh_simple("/input", v, f, color=(120, 160, 220), opacity=0.45)
+            else:
+                self._nodes["/input"] = self.client.scene.add_point_cloud("/input", v, colors=(40, 90, 200), point_size=0.006)
         self._apply_visibility()
 
     def _place_ground(self) -> None:
@@ -417,6 +419,7 @@ class Session:
         self.client.send_file_download("humanfield_result.zip", buf.getvalue(), save_immediately=True)
 
     def close(self) -> None:
+        self.closed = True
         self.app.queue.cancel_session(self.id)
         shutil.rmtree(self.dir, ignore_errors=True)
 
