@@ -137,7 +137,7 @@ def test_job_queue_position_and_cancel():
     time.sleep(0.1)
     second = q.submit(jobs.Job("b", "second", lambda p: 2))
     third = q.submit(jobs.Job("c", "third", lambda p: 3))
-    assert first.state == "running" and q.position(second) == 0 and q.position(third) == 1
+    assert first.state == "running" and q.position(first) == 0 and q.position(second) == 1 and q.position(third) == 2
     assert q.busy("c") and q.cancel_session("c") == 1 and third.state == "cancelled" and not q.busy("c")
     gate.set()
     t0 = time.time()
@@ -328,8 +328,22 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
         # The example photo: progress, then the body in the 3D view.
         _upload(page, str(PHOTO))
         _wait_text(page, "reconstruct ryota.png", 30)
+        # Meanwhile a second tab (its own session) sends a photo with nobody in it: it waits
+        # its turn behind the first, then gets the command's one-line refusal.
+        other = browser.new_page(viewport={"width": 900, "height": 700})
+        other.goto(server["url"])
+        _wait_text(other, "Waiting for a file", 60)
+        from PIL import Image
+
+        noise = io.BytesIO()
+        Image.fromarray(np.random.default_rng(0).integers(0, 256, (384, 256, 3), dtype=np.uint8)).save(noise, "PNG")
+        other.locator("input[type=file]").set_input_files({"name": "noise.png", "mimeType": "image/png", "buffer": noise.getvalue()})
+        _wait_text(other, "queued, 1 job ahead", 30)
         text = _wait_text(page, "done in", 300, fail_on="Refused: reconstruct")
         assert "Mask IoU with the detector" in text
+        refusal = _wait_text(other, "Refused: reconstruct noise.png", 120, fail_on=None)
+        assert "Traceback" not in refusal
+        other.close()
         time.sleep(3.0)  # the view's last frames
         after = _shot(page)
 
@@ -406,6 +420,7 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
 
         # Uploads and results lived in the session's folder only, which goes with the tab.
         tmp = server["base"] / "tmp"
+        time.sleep(1.0)  # the second tab's folder goes with it
         sessions = list(tmp.glob("humanfield-session-*"))
         assert len(sessions) == 1
         inputs = [q for q in tmp.rglob("input*") if q.is_file()]
@@ -480,3 +495,18 @@ def test_input_overlay_and_static_glb_land_in_the_body_world(tmp_path):
     world = np.asarray(back.vertices) @ Rotation.from_quat([x, y, z, w]).as_matrix().T
     assert np.allclose(world, mesh.vertices.numpy(), atol=1e-6)
     assert np.asarray(back.visual.vertex_colors).shape == (50, 4)
+
+
+def test_serve_refuses_bad_options_in_one_line(capsys):
+    from humanfield.cli.main import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = {("--port", "70000"): "is not a port", ("--port", str(port)): "choose another --port",
+                 ("--max-upload-mb", "0"): "must be positive", ("--workers", "0"): "at least 1"}  # fmt: skip
+        for argv, words in cases.items():
+            assert main(["serve", *argv]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and err[0].startswith("humanfield serve: error:") and words in err[0], err

@@ -72,12 +72,12 @@ class JobQueue:
         return job
 
     def position(self, job: Job) -> int:
-        """Jobs that will start before ``job`` (0: it is next, or running)."""
+        """Jobs ahead of a queued ``job``: those running and those queued before it (0 once it
+        runs)."""
         with self._cv:
-            if job.state != "queued":
+            if job.state != "queued" or job not in self._pending:
                 return 0
-            ahead = self._pending[: self._pending.index(job)] if job in self._pending else []
-            return len(ahead)
+            return len(self._running) + self._pending.index(job)
 
     def cancel_session(self, session: str) -> int:
         """Drop a session's queued jobs (its running job finishes); returns how many."""
