@@ -409,6 +409,17 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
         light = area_after("Home")
         assert heavy > 1.1 * light, f"weight 1 covers {heavy:.0%} of the box, weight 0 {light:.0%}"
 
+        # Repose: the 'Clip frame' slider puts the person in a pose from the chosen clip.
+        still = _shot(page)
+        frame = page.get_by_role("slider").nth(len(body_model.shape_names) + 1)
+        frame.focus()
+        frame.press("End")
+        t0 = time.time()
+        while (np.abs(_shot(page) - still).max(2)[:, :900] > 40).mean() < 0.005:
+            assert time.time() - t0 < 90, "the clip-frame pose never showed"
+            time.sleep(1.0)
+        assert "could not show" not in _status(page)
+
         # A shipped motion clip, played on the person; the animated file is downloadable.
         page.get_by_role("button", name="Play on the person").click()
         _wait_text(page, "Playing", 180, fail_on="Refused: animate")

@@ -90,7 +90,8 @@ class Session:
             self.show_detailed = gui.add_checkbox("Detailed", True)
             self.show_input = gui.add_checkbox("Input (scan / cloud)", True)
             self.colours = gui.add_dropdown("Colours", ("semantic", "plain"), initial_value="semantic")
-            self.pose = gui.add_dropdown("Pose", ("fitted", "rest (A-pose)"), initial_value="fitted")
+            self.pose = gui.add_dropdown("Pose", ("fitted", "rest (A-pose)", "clip frame"), initial_value="fitted",
+                                         hint="clip frame: the pose at 'Clip frame' of the motion clip chosen below")  # fmt: skip
             self.reset_camera = gui.add_button("Reset camera")
         with gui.add_folder("Shape"):
             self.sliders = {}
@@ -101,6 +102,7 @@ class Session:
             clips = [label for label, _ in self.app.clips] or ["(no clips shipped)"]
             self.clip = gui.add_dropdown("Clip", tuple(["uploaded BVH"] + clips), initial_value=clips[0] if self.app.clips else "uploaded BVH")
             self.fps = gui.add_slider("Frames per second", 5.0, 30.0, 5.0, 10.0)
+            self.frame = gui.add_slider("Clip frame (%)", 0.0, 100.0, 1.0, 0.0, disabled=True, hint="repose the person at this point of the clip")
             self.play = gui.add_button("Play on the person", disabled=True)
             self.stop = gui.add_button("Stop", disabled=True)
         with gui.add_folder("Files"):
@@ -113,6 +115,8 @@ class Session:
             h.on_update(lambda e: self._apply_visibility())
         self.colours.on_update(lambda e: self.request_view())
         self.pose.on_update(lambda e: self.request_view())
+        self.frame.on_update(lambda e: self._on_frame())
+        self.clip.on_update(lambda e: self.request_view() if self.pose.value == "clip frame" else None)
         for s in self.sliders.values():
             s.on_update(lambda e: self.request_view())
         self.reset_shape.on_click(lambda e: self._reset_shape())
@@ -202,7 +206,7 @@ class Session:
             for k, s in self.sliders.items():
                 s.value, s.disabled = round(float(shape[k]), 2), False
             self.reset_shape.disabled = False
-            self.play.disabled = False
+            self.play.disabled = self.frame.disabled = False
             self.download.disabled = self.download_all.disabled = False
             self._refresh_files()
         self._show_input()
@@ -268,7 +272,7 @@ class Session:
     def _rebuild_body(self) -> None:
         model, res = self.app.model, self.result
         params = self._current_params()
-        pose = scene.rest_pose(params) if self.pose.value.startswith("rest") else None
+        pose = scene.rest_pose(params) if self.pose.value.startswith("rest") else self._clip_pose(params) if self.pose.value == "clip frame" else None
         semantic = self.colours.value == "semantic"
         dressed = res.dressed
         if dressed is not None and not np.allclose(params.shape.numpy(), res.params.shape.numpy()):
@@ -353,6 +357,39 @@ class Session:
             v = self.app.model(res.params).vertices[0].numpy()
         return scene.front_view(v, scene.body_facing(res.params.global_orient[0].numpy()))
 
+    def _motion_choice(self) -> tuple[pathlib.Path | None, str]:
+        if self.clip.value == "uploaded BVH":
+            return self.motion_path, "the uploaded clip"
+        return dict(self.app.clips).get(self.clip.value), self.clip.value.split(" ", 1)[0]
+
+    def _on_frame(self) -> None:
+        if self.pose.value != "clip frame":
+            self.pose.value = "clip frame"  # its own update rebuilds the view
+        else:
+            self.request_view()
+
+    def _clip_pose(self, params):
+        """The clip's pose at 'Clip frame', started where the person stands (None without a clip)."""
+        from humanfield.data import mocap
+
+        path, label = self._motion_choice()
+        if path is None:
+            self.say("Choose a shipped clip or upload a BVH to pose the person from it.")
+            return None
+        key = (str(path), float(self.fps.value), tuple(round(x, 4) for x in params.shape[0].tolist()))
+        if getattr(self, "_clip_cache", (None,))[0] != key:
+            try:
+                clip = mocap.parse_bvh(path)
+                clip = clip.subsample(max(1, int(round(clip.fps / float(self.fps.value)))))
+                frames = mocap.retarget(clip, self.app.model, shape=params.shape[0].double()).params
+            except ValueError as exc:  # a BVH that is not a usable clip
+                self.error(f"{label}: {str(exc).splitlines()[0]}")
+                return None
+            self._clip_cache = (key, frames)
+        frames = mocap.start_at(self._clip_cache[1], self.result.params)
+        i = int(round(float(self.frame.value) / 100.0 * (frames.batch_size - 1)))
+        return frames[i]
+
     def _reset_shape(self) -> None:
         with self.client.atomic():
             for k, s in self.sliders.items():
@@ -363,14 +400,10 @@ class Session:
     def _on_play(self) -> None:
         if self.result is None:
             return
-        if self.clip.value == "uploaded BVH":
-            if self.motion_path is None:
-                self.error("upload a BVH clip first, or choose one of the shipped clips")
-                return
-            motion, label = self.motion_path, "the uploaded clip"
-        else:
-            motion = dict(self.app.clips)[self.clip.value]
-            label = self.clip.value.split(" ", 1)[0]
+        motion, label = self._motion_choice()
+        if motion is None:
+            self.error("upload a BVH clip first, or choose one of the shipped clips")
+            return
         out = self.dir / "view" / "anim.glb"
         argv = ["animate", str(self.result.folder), "--motion", str(motion), "--out", str(out), "--fps", f"{self.fps.value:g}", "--in-place"]
 

@@ -47,16 +47,7 @@ def cmd_animate(args: argparse.Namespace) -> None:
     motion = mocap.retarget(clip, model, shape=person.shape[0].double())
     frames = motion.params
     if args.in_place:
-        # The clip's path relative to its first frame, started at the fitted body's root; its
-        # heading relative to the first frame, turned to the fitted body's facing.
-        from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
-
-        R0 = rotvec_to_rotmat(frames.global_orient[:1].double())[0]
-        Rp = rotvec_to_rotmat(person.global_orient.double())[0]
-        turn = Rp @ R0.T
-        R = turn @ rotvec_to_rotmat(frames.global_orient.double())
-        t = (frames.transl.double() - frames.transl[:1].double()) @ turn.T + person.transl.double()
-        frames = BodyParams(rotmat_to_rotvec(R).float(), frames.body_pose, t.float(), frames.shape, frames.model)
+        frames = mocap.start_at(frames, person)
     dressed = None
     if not args.no_dressed and (d / "dressed.ply").is_file():
         from humanfield.geometry.transform import Similarity

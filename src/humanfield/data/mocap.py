@@ -640,6 +640,20 @@ def retarget(
     return Motion(params=params, fps=clip.fps, joint_names=list(model.joint_names), driven=skeleton.driven(model), scale=scale)
 
 
+def start_at(frames: BodyParams, person: BodyParams) -> BodyParams:
+    """A retargeted motion moved to start where ``person`` (batch 1) stands: its root path
+    relative to its first frame, begun at the person's root, and its heading relative to the
+    first frame, turned to the person's facing (``animate --in-place``, the web app)."""
+    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    R0 = rotvec_to_rotmat(frames.global_orient[:1].double())[0]
+    Rp = rotvec_to_rotmat(person.global_orient.double())[0]
+    turn = Rp @ R0.T
+    R = turn @ rotvec_to_rotmat(frames.global_orient.double())
+    t = (frames.transl.double() - frames.transl[:1].double()) @ turn.T + person.transl.double()
+    return BodyParams(rotmat_to_rotvec(R).float(), frames.body_pose, t.float(), frames.shape, frames.model)
+
+
 def lowest_point(model, params: BodyParams, chunk: int = 256) -> float:
     """The lowest skin height (m) over all bodies of ``params`` (batched, no gradient)."""
     low = math.inf
