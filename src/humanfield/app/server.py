@@ -187,14 +187,17 @@ class Session:
             elif job.state == "done":
                 self.say(f"**{label}**: done in {job.seconds:.1f} s. {job.result or ''}")
 
+        self.bar.visible, self.bar.value, self.bar.animated = True, 0.0, True
+        self.say(f"**{label}**: starting ...")
         try:
             self.job = self.app.queue.submit(Job(self.id, label, run, on_progress=progress, on_done=done))
         except JobError as exc:
+            self.bar.visible = False
             self.error(str(exc))
             return
         ahead = self.app.queue.position(self.job)
-        self.bar.visible, self.bar.value, self.bar.animated = True, 0.0, True
-        self.say(f"**{label}**: queued" + (f", {ahead} job{'s' if ahead != 1 else ''} ahead" if ahead else "") + ".")
+        if self.job.state == "queued":  # not when it has already started (or ended) on a free worker
+            self.say(f"**{label}**: queued" + (f", {ahead} job{'s' if ahead != 1 else ''} ahead" if ahead else "") + ".")
 
     def _show_result(self, out: pathlib.Path, kind: str, path: pathlib.Path) -> str:
         self.result = scene.load_result(out, kind)

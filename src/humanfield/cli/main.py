@@ -15,7 +15,7 @@ __all__ = ["UserError", "build_parser", "main", "run_command"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from humanfield.cli import animate, batch, body, fit, learn, motion, photo, serve
+    from humanfield.cli import animate, batch, body, daemon, fit, learn, motion, photo, serve
 
     parser = argparse.ArgumentParser(prog="humanfield", description="3D humans as signed-distance fields (Anny body model).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -24,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     animate.add_parser(sub)
     batch.add_parser(sub)
     serve.add_parser(sub)
+    daemon.add_parser(sub)
     verbose = dict(action="store_true", default=argparse.SUPPRESS,
                    help="also show what warp, mediapipe and TensorFlow Lite print (hidden by default)")  # fmt: skip
     parser.add_argument("--verbose", **verbose)
@@ -33,7 +34,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line. Called with no ``argv`` (the ``humanfield`` program), a file command
+    goes to ``humanfield daemon`` when one is running (:mod:`humanfield.cli.daemon`); with an
+    ``argv`` (tests, batch workers, the daemon itself) it always runs in this process."""
     import os
+
+    if argv is None:
+        from humanfield.cli.daemon import forward
+
+        rc = forward(sys.argv[1:])
+        if rc is not None:
+            return rc
 
     from humanfield.console import quiet_native_logs, set_verbose
 
