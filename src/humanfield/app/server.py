@@ -500,7 +500,10 @@ class App:
         self.queue.close()
         for s in list(self.sessions.values()):
             s.close()
-        self.server.stop()
+        import contextlib
+
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's "(viser) Server stopped"
+            self.server.stop()
 
 
 def _refuse_large_uploads(client, session: Session) -> None:
