@@ -51,9 +51,22 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
 
+def _run_config(cls, path: str | None):
+    """A training run's settings: ``cls()``, or ``cls.from_dict`` of the JSON file ``--config``
+    names; a file that cannot be read or does not fit is one line (UserError)."""
+    import json
+    import pathlib
+
+    if not path:
+        return cls()
+    try:
+        return cls.from_dict(json.loads(pathlib.Path(path).read_text()))
+    except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
+        raise UserError(f"--config {path}: {exc}") from None
+
+
 def _train_imphmr(args: argparse.Namespace) -> None:
     """humanfield train imphmr: the regressor on the engine's synthetic people (resumable)."""
-    import json
     import pathlib
 
     import torch
@@ -62,12 +75,7 @@ def _train_imphmr(args: argparse.Namespace) -> None:
     from humanfield.models.imphmr_train import ImpHMRRun, train
     from humanfield.paths import cache_dir
 
-    run = ImpHMRRun()
-    if args.config:
-        try:
-            run = ImpHMRRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
-        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
-            raise UserError(f"--config {args.config}: {exc}") from None
+    run = _run_config(ImpHMRRun, args.config)
     if args.threads:
         torch.set_num_threads(args.threads)
     data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
@@ -110,12 +118,7 @@ def _train_deephuman(args: argparse.Namespace) -> None:
     from humanfield.models.deephuman_train import Vol2VolRun, train
     from humanfield.paths import cache_dir
 
-    run = Vol2VolRun()
-    if args.config:
-        try:
-            run = Vol2VolRun.from_dict(json.loads(pathlib.Path(args.config).read_text()))
-        except (OSError, json.JSONDecodeError, TypeError, ValueError) as exc:
-            raise UserError(f"--config {args.config}: {exc}") from None
+    run = _run_config(Vol2VolRun, args.config)
     if args.iterations:
         run = dataclasses.replace(run, train=dataclasses.replace(run.train, steps=min(args.iterations, run.train.steps)))
     if args.threads:
