@@ -116,12 +116,10 @@ def rebuild_seconds(repeats: int = 5) -> float:
 
     from humanfield.app import scene
     from humanfield.body import load_body_model
-    from humanfield.cli.main import run_command
+    from humanfield.jobs import reconstruct
 
     with tempfile.TemporaryDirectory() as d:
-        rc, msg = run_command(["reconstruct", str(ROOT / "examples" / "ryota.png"), "--out", f"{d}/r"])
-        if rc:
-            raise SystemExit(f"benchmark: reconstruct failed: {msg}")
+        reconstruct(ROOT / "examples" / "ryota.png").write(f"{d}/r")
         model = load_body_model()
         res = scene.load_result(f"{d}/r", "photo")
         times = []

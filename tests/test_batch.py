@@ -34,15 +34,28 @@ def test_jobs_walk_the_folder_and_name_each_result(tmp_path):
 
 
 def test_a_crashing_input_becomes_a_log_line(tmp_path, monkeypatch):
-    import humanfield.cli.main as cli
     from humanfield.batch import Job, run_job
+    from humanfield.jobs import runner
 
-    def boom(argv):
+    def boom(request, progress=None, echo=None):
         raise RuntimeError("kaboom\nsecond line")
 
-    monkeypatch.setattr(cli, "main", boom)
-    r = run_job("reconstruct", Job(str(RYOTA), str(tmp_path / "o")), [])
+    monkeypatch.setattr(runner, "run", boom)
+    r = run_job("reconstruct", Job(str(RYOTA), str(tmp_path / "o")))
     assert r["status"] == "error" and r["error"] == "RuntimeError: kaboom" and not (tmp_path / "o").exists()
+
+
+def test_the_batch_runner_stands_on_the_jobs_not_the_parser():
+    """batch.py, the web app and the daemon import no module of humanfield.cli (AST, any
+    import anywhere in the file)."""
+    import ast
+
+    src = ROOT / "src" / "humanfield"
+    files = [src / "batch.py", src / "daemon.py", *sorted((src / "app").glob("*.py"))]
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(n == "humanfield.cli" or n.startswith("humanfield.cli.") for n in names), (f.name, names)
 
 
 def test_local_ray_batch_two_workers_then_resume(tmp_path):
@@ -57,7 +70,10 @@ def test_local_ray_batch_two_workers_then_resume(tmp_path):
     (inputs / "empty.png").write_bytes(b"")
     (inputs / "text.jpg").write_text("not a photo")
     out = tmp_path / "out"
-    s = run_batch("reconstruct", inputs, out, ["--no-hands", "--no-dressed"], workers=2)
+    from humanfield.jobs import ReconstructOptions
+
+    options = ReconstructOptions(hands=False, dressed=False)
+    s = run_batch("reconstruct", inputs, out, options, workers=2)
     assert (s.ok, s.failed, s.skipped, s.workers) == (1, 2, 0, 2)
     log = {pathlib.Path(r["input"]).name: r for r in read_log(out / "batch.jsonl")}
     assert log["ryota.png"]["status"] == "ok" and log["ryota.png"]["error"] is None
@@ -67,7 +83,7 @@ def test_local_ray_batch_two_workers_then_resume(tmp_path):
     assert not (out / "empty").exists() and not (out / "text").exists()
     report = json.loads((out / "ryota" / "report.json").read_text())
     assert report["mask_iou_vs_detector"]["body"] > 0.8
-    s2 = run_batch("reconstruct", inputs, out, ["--no-hands", "--no-dressed"], workers=1)
+    s2 = run_batch("reconstruct", inputs, out, options, workers=1)
     assert (s2.ok, s2.failed, s2.skipped) == (0, 2, 1)
     recs = list(read_log(out / "batch.jsonl"))
     assert len(recs) == 6 and [r["status"] for r in recs[3:]].count("skipped") == 1

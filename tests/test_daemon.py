@@ -62,7 +62,8 @@ def test_daemon_runs_commands_like_the_cli(daemon_env, tmp_path):
     # A caller from other source files is refused and the daemon stops; the command then runs here.
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.connect(str(tmp_path / "d" / "sock"))
-    s.sendall((json.dumps({"argv": ["sample", "--out", "a.ply"], "cwd": str(tmp_path), "env": {}, "fingerprint": "other"}) + "\n").encode())
+    request = {"job": "sample", "inputs": [], "out": "a.ply", "options": {}}
+    s.sendall((json.dumps({"request": request, "cwd": str(tmp_path), "env": {}, "fingerprint": "other"}) + "\n").encode())
     assert json.loads(s.makefile().readline()) == {"stale": True}
     s.close()
     for _ in range(100):

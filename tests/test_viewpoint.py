@@ -152,19 +152,21 @@ def test_pcd_viewpoint_and_bad_files(tmp_path):
         lzf_decompress(bytes([5, 1, 2]), 6)
 
 
-def test_the_cli_takes_the_sensor_from_the_flag_then_the_file_then_the_cloud():
-    from humanfield.cli.fit import _sensor
+def test_the_fit_takes_the_sensor_from_the_option_then_the_file_then_the_cloud():
+    from humanfield.jobs import FitPointsOptions
+    from humanfield.jobs.scan import sensor_position
     from humanfield.observe import points_observation
 
     cap = torch.from_numpy(_seen(*LAYERS, SENSOR))
-    args = argparse.Namespace(no_viewpoint=False, viewpoint=[9.0, 9.0, 9.0])
     obs = points_observation(cap)
-    assert _sensor(args, obs, partial=True) == (9.0, 9.0, 9.0)
+    assert sensor_position(FitPointsOptions(viewpoint=[9.0, 9.0, 9.0]), obs, partial=True) == (9.0, 9.0, 9.0)
     obs.viewpoint = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
-    assert _sensor(argparse.Namespace(no_viewpoint=False, viewpoint=None), obs, partial=True) == (1.0, 2.0, 3.0)
+    assert sensor_position(FitPointsOptions(), obs, partial=True) == (1.0, 2.0, 3.0)
     obs = points_observation(cap)
-    est = _sensor(argparse.Namespace(no_viewpoint=False, viewpoint=None), obs, partial=True)
+    told = []
+    est = sensor_position(FitPointsOptions(), obs, partial=True, echo=told.append)
     centre = 0.5 * (cap.min(0).values + cap.max(0).values).numpy()
     assert _angle(np.asarray(est) - centre, SENSOR) < 10.0 and any("estimated from the cloud" in n for n in obs.notes)
-    assert _sensor(argparse.Namespace(no_viewpoint=True, viewpoint=None), obs, partial=True) is None
-    assert _sensor(argparse.Namespace(no_viewpoint=False, viewpoint=None), obs, partial=False) is None
+    assert len(told) == 1 and "estimated from the cloud" in told[0]  # the CLI prints it
+    assert sensor_position(FitPointsOptions(use_viewpoint=False), obs, partial=True) is None
+    assert sensor_position(FitPointsOptions(), obs, partial=False) is None

@@ -2,9 +2,10 @@
 
 A local Ray instance by default (this machine's cores), or an existing cluster by address.
 Each worker is a Ray actor that imports humanfield and loads the body model once, then runs
-the command's own code (``humanfield.cli.main.main``) per input, so a batch does exactly what
-the single command does: the same checks, the same files, written atomically (a result folder
-exists only when complete). A failing input is logged and the batch goes on.
+the job (:func:`humanfield.jobs.run`, with the batch's options dataclass) per input, so a
+batch does exactly what the single command does: the same checks, the same files, written
+atomically (a result folder exists only when complete). A failing input is logged with the
+job's one-line message and the batch goes on.
 
 ``OUT_DIR/batch.jsonl`` gets one line per input as it finishes: ``input``, ``output``,
 ``status`` ("ok", "error" or "skipped": done by an earlier run), ``seconds``, ``error``.
@@ -74,23 +75,21 @@ def is_done(job: Job) -> bool:
     return (pathlib.Path(job.output) / "report.json").is_file()
 
 
-def run_job(kind: str, job: Job, options: list[str]) -> dict:
-    """One input through the command, in this process; never raises. Returns the log record."""
-    import contextlib
-    import io
+def run_job(kind: str, job: Job, options=None) -> dict:
+    """One input through the job, in this process; never raises. ``options``: the job's
+    options dataclass (None: its defaults). Returns the log record."""
+    from humanfield.errors import is_bad_input, one_line
+    from humanfield.jobs import runner
 
-    from humanfield.cli.main import main
-
-    err = io.StringIO()
     t = time.perf_counter()
+    error = None
     try:
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
-            rc = main([kind, job.input, "--out", job.output, *options])
-        lines = [ln for ln in err.getvalue().splitlines() if ": error: " in ln]
-        error = None if rc == 0 else (lines[-1].split(": error: ", 1)[1] if lines else f"exit status {rc}")
+        opts = options if options is not None else runner.JOBS[kind].options()
+        runner.run(runner.Request(kind, [job.input], job.output, opts))
     except BaseException as exc:  # a crash in one input must not end the batch
-        rc, error = 1, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
-    return {"input": job.input, "output": job.output, "status": "ok" if rc == 0 else "error", "seconds": round(time.perf_counter() - t, 3), "error": error}
+        error = one_line(exc) if is_bad_input(exc) else f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
+    return {"input": job.input, "output": job.output, "status": "ok" if error is None else "error", "seconds": round(time.perf_counter() - t, 3),
+            "error": error}  # fmt: skip
 
 
 class _Worker:
@@ -106,7 +105,7 @@ class _Worker:
         torch.set_num_threads(max(1, threads))
         load_body_model()
 
-    def run(self, kind: str, job: Job, options: list[str]) -> dict:
+    def run(self, kind: str, job: Job, options) -> dict:
         return run_job(kind, job, options)
 
 
@@ -129,18 +128,19 @@ def run_batch(
     kind: str,
     input_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
-    options: list[str] | None = None,
+    options=None,
     workers: int | None = None,
     address: str | None = None,
     progress: Callable[[str, float], None] | None = None,
     verbose: bool = False,
 ) -> BatchSummary:
-    """Run ``kind`` over ``input_dir`` on Ray (see the module doc). ``workers``: actors (default:
-    this machine's cores for a local instance, the cluster's CPUs with ``address``)."""
+    """Run ``kind`` over ``input_dir`` on Ray (see the module doc). ``options``: the job's
+    options dataclass for every input (e.g. :class:`humanfield.jobs.ReconstructOptions`; None:
+    the defaults). ``workers``: actors (default: this machine's cores for a local instance, the
+    cluster's CPUs with ``address``)."""
     import logging
 
     jobs = find_jobs(kind, input_dir, out_dir)
-    options = list(options or [])
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "batch.jsonl"

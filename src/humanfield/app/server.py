@@ -2,9 +2,9 @@
 
 Each browser tab is a session with its own GUI, its own temporary folder (every upload and
 result lives there, and is deleted when the tab closes) and its own place in the job queue
-(:mod:`humanfield.app.jobs`). A job runs the CLI's own command in this process
-(:func:`humanfield.cli.main.run_command`), so the web app writes exactly the files the command
-line writes, with the same checks and the same one-line errors.
+(:mod:`humanfield.app.jobs`). A job runs the library's own job in this process
+(:func:`humanfield.jobs.run` of a :class:`humanfield.jobs.Request`), so the web app writes
+exactly the files the command line writes, with the same checks and the same one-line errors.
 """
 
 from __future__ import annotations
@@ -154,21 +154,34 @@ class Session:
         folder = self.dir / f"job-{int(time.time() * 1000)}"
         path = save_upload(folder, "upload", suffix, f.content)
         out = folder / "result"
-        argv = [COMMANDS[kind], str(path), "--out", str(out)]
-        if kind == PHOTO and self.detail.value:
-            argv += ["--detail", "vol2vol"]
-        self._submit(f"{COMMANDS[kind]} {shown}", argv, lambda: self._show_result(out, kind, path))
+        from humanfield.jobs import JOBS, Request
 
-    def _submit(self, label: str, argv: list[str], then) -> None:
-        from humanfield.cli.main import run_command
+        options = JOBS[COMMANDS[kind]].options()
+        if kind == PHOTO and self.detail.value:
+            options.detail = "vol2vol"
+        request = Request(COMMANDS[kind], [str(path)], str(out), options)
+        self._submit(f"{COMMANDS[kind]} {shown}", request, lambda: self._show_result(out, kind, path))
+
+    def _submit(self, label: str, request, then) -> None:
+        """Queue ``request`` (a :class:`humanfield.jobs.Request`); ``then()`` shows its result
+        and returns the line to show."""
+        from humanfield.errors import is_bad_input, one_line
+        from humanfield.jobs import run as run_job
 
         def run(progress):
-            rc, msg = run_command(argv, progress=progress)
-            if self.closed:  # whatever the command wrote after the tab closed goes too
+            try:
+                run_job(request, progress=progress)
+            except Exception as exc:
+                if not is_bad_input(exc):
+                    raise
+                error = one_line(exc)
+            else:
+                error = None
+            if self.closed:  # whatever the job wrote after the tab closed goes too
                 shutil.rmtree(self.dir, ignore_errors=True)
                 return None
-            if rc != 0:
-                raise JobError(msg or f"exit status {rc}")
+            if error is not None:
+                raise JobError(error)
             return then()
 
         def progress(stage: str, fraction: float) -> None:
@@ -408,7 +421,9 @@ class Session:
             self.error("upload a BVH clip first, or choose one of the shipped clips")
             return
         out = self.dir / "view" / "anim.glb"
-        argv = ["animate", str(self.result.folder), "--motion", str(motion), "--out", str(out), "--fps", f"{self.fps.value:g}", "--in-place"]
+        from humanfield.jobs import AnimateOptions, Request
+
+        request = Request("animate", [str(self.result.folder)], str(out), AnimateOptions(motion=str(motion), fps=float(self.fps.value), in_place=True))
 
         def show() -> str:
             self.anim_path = out
@@ -419,7 +434,7 @@ class Session:
             self._apply_visibility()
             return "Playing (the viewer loops it); *Stop* returns to the fitted person; the file is under *Files* as anim.glb."
 
-        self._submit(f"animate with {label}", argv, show)
+        self._submit(f"animate with {label}", request, show)
 
     def _on_stop(self) -> None:
         with self.client.atomic():

@@ -13,16 +13,17 @@ def add_parser(sub) -> None:
     p.add_argument("--workers", type=int, help="Ray actors, each with the models loaded once (default: the CPU cores)")
     p.add_argument("--address", help="an existing Ray cluster (ray://HOST:10001 or auto); default: a local instance on this machine")
     p.add_argument("--options", default="", help="options for every input, as one string: --options=\"--no-hands --height 1.7\" (with '=' when it starts with a dash)")
-    p.set_defaults(func=cmd_batch)
+    p.set_defaults(func=cmd_batch, commands=sub.choices)  # the commands' own parsers read --options
 
 
 def cmd_batch(args: argparse.Namespace) -> None:
+    import contextlib
+    import io
     import os
     import shlex
 
     from humanfield.batch import find_jobs, run_batch
     from humanfield.cli.common import UserError, _progress
-    from humanfield.cli.main import build_parser
 
     if args.workers is not None and args.workers < 1:
         raise UserError("--workers must be at least 1")
@@ -33,20 +34,18 @@ def cmd_batch(args: argparse.Namespace) -> None:
     bad = [o for o in options if o in ("--out", "-h", "--help")]
     if bad:
         raise UserError(f"--options: {bad[0]} is set by batch itself")
-    # The options are checked once, by the command's own parser, before anything starts.
-    import contextlib
-    import io
-
+    # The options are read once, by the command's own parser, into the job's options.
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            build_parser().parse_args([args.kind, "INPUT", "--out", "OUT", *options])
+            parsed = args.commands[args.kind].parse_args(["INPUT", "--out", "OUT", *options])
     except SystemExit:
         msg = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
         raise UserError(f"--options: {msg[-1].split('error:', 1)[1].strip() if msg else 'not valid for ' + args.kind}") from None
+    job_options = parsed.request(parsed).options
     jobs = find_jobs(args.kind, args.input_dir, args.out)
     with _progress() as progress:
-        s = run_batch(args.kind, args.input_dir, args.out, options, workers=args.workers, address=args.address, progress=progress,
+        s = run_batch(args.kind, args.input_dir, args.out, job_options, workers=args.workers, address=args.address, progress=progress,
                       verbose=bool(os.environ.get("HUMANFIELD_VERBOSE", "") not in ("", "0")))  # fmt: skip
     failed = f", {s.failed} failed (see {s.log})" if s.failed else ""
     skipped = f", {s.skipped} done before" if s.skipped else ""

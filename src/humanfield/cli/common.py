@@ -1,15 +1,16 @@
-"""Shared pieces of the command line: the error type, progress, argument helpers."""
+"""Shared pieces of the command line: the error type, progress, running a job."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import sys
-import time
 
+from humanfield.errors import InputError
+from humanfield.jobs.common import FIELDS, PRIORS
 
-class UserError(Exception):
-    """A problem with the user's input: reported in one line, exit status 2."""
+# The CLI's name for the library's refusal (kept for code that imported it from here).
+UserError = InputError
+
+__all__ = ["FIELDS", "PRIORS", "UserError", "cmd_job", "run_job", "_progress", "_training_progress"]
 
 
 def _progress():
@@ -30,118 +31,27 @@ def _training_progress(done: str = "percent"):
     return Progress(*cols, redirect_stdout=False)
 
 
-FIELDS = ("exact", "neural")
+def cmd_job(args: argparse.Namespace) -> int:
+    """A job command: ``args.request(args)`` (the command's options as a
+    :class:`humanfield.jobs.Request`), run by :func:`run_job`."""
+    return run_job(args, args.request(args))
 
 
-PRIORS = ("hand", "learned")
+def run_job(args: argparse.Namespace, request) -> int:
+    """Run a job (:class:`humanfield.jobs.Request`) for the command line: on the daemon when
+    the ``humanfield`` program was started with one running (``args.forward``), else here, with
+    the stage lines on stderr and the job's lines on stdout. Returns the exit status."""
+    from humanfield.jobs.runner import JOBS, run
 
+    if getattr(args, "forward", False):
+        from humanfield.daemon import forward
 
-def _pose_prior(kind: str, model=None):
-    """--pose-prior: None for the hand-set joint ranges (the fitters' default), or the learned
-    prior (a VAE trained on CMU motion, shipped)."""
-    if kind not in PRIORS:
-        raise UserError(f"unknown pose prior {kind!r} (available: {', '.join(PRIORS)})")
-    if kind == "hand":
-        return None
-    from humanfield.body import load_body_model
-    from humanfield.models.pose_prior import load_pose_prior
-
-    return load_pose_prior(model or load_body_model())
-
-
-def _body_field(kind: str, model, params, checkpoint: str | None = None):
-    """The field of one body: exact (MeshField of the posed mesh) or neural (imGHUM network)."""
-    import torch
-
-    from humanfield.fields import MeshField, NeuralField
-
-    if kind not in FIELDS:
-        raise UserError(f"unknown field {kind!r} (available: {', '.join(FIELDS)})")
-    with torch.no_grad():
-        if kind == "neural":
-            return NeuralField(params, model, network=checkpoint)
-        if checkpoint:
-            raise UserError("--checkpoint applies to --field neural only")
-        return MeshField.from_body(model(params))
-
-
-def _build_field(kind: str, params_path: str, checkpoint: str | None = None):
-    from humanfield.body import BodyParams, load_body_model
-
-    params = BodyParams.load_json(params_path)
-    model = load_body_model(params.model)
-    model.check_params(params)
-    if params.batch_size != 1:
-        raise UserError(f"{params_path}: holds {params.batch_size} bodies; mesh takes one")
-    return _body_field(kind, model, params, checkpoint)
-
-
-def _numbered(path: str, i: int) -> str:
-    import pathlib
-
-    p = pathlib.Path(path)
-    return str(p.with_name(f"{p.stem}_{i:03d}{p.suffix}"))
-
-
-def _load_camera(path: str):
-    """A camera from JSON: {K, R, t, width, height}, or a report holding one under "camera"."""
-    import json
-    import pathlib
-
-    from humanfield.geometry.camera import Camera
-
-    try:
-        data = json.loads(pathlib.Path(path).read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}: not JSON ({exc})") from None
-    if isinstance(data, dict) and isinstance(data.get("camera"), dict):
-        data = data["camera"]
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a JSON object with K, R, t, width, height")
-    return Camera.from_dict(data)
-
-
-@contextlib.contextmanager
-def _output_dir(path: str):
-    """A temporary directory next to ``path`` whose files move into ``path`` only on success."""
-    import pathlib
-    import shutil
-    import tempfile
-
-    out = pathlib.Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        yield tmp
-        out.mkdir(exist_ok=True)
-        for f in tmp.iterdir():
-            f.replace(out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _shape_arg(text: str | None, model):
-    """--shape: a JSON object of phenotypes ({"height": 0.8}) or a list of S values; None: mean."""
-    import json
-
-    import torch
-
-    shape = torch.full((model.num_shape,), 0.5)
-    if not text:
-        return shape
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"--shape is not JSON ({exc})") from None
-    if isinstance(value, dict):
-        for k, v in value.items():
-            if k not in model.shape_names:
-                raise UserError(f"--shape: unknown phenotype {k!r} (known: {', '.join(model.shape_names)})")
-            shape[model.shape_names.index(k)] = float(v)
-    elif isinstance(value, list) and len(value) == model.num_shape:
-        shape = torch.tensor([float(v) for v in value])
+        rc = forward(request)
+        if rc is not None:
+            return rc
+    if JOBS[request.job].progress:
+        with _progress() as progress:
+            run(request, progress=progress, echo=print)
     else:
-        raise UserError(f"--shape must be an object of phenotypes or a list of {model.num_shape} numbers")
-    if (shape < 0).any() or (shape > 1).any():
-        raise UserError("--shape: phenotypes must lie in [0, 1]")
-    return shape
+        run(request, echo=print)
+    return 0

@@ -4,179 +4,32 @@ from __future__ import annotations
 
 import argparse
 
-from humanfield.cli.common import UserError, _progress, FIELDS, PRIORS, _pose_prior, _output_dir
+from humanfield.cli.common import FIELDS, PRIORS, cmd_job
 
 
-def _preview(fit, data_field, points=None, size: int = 384):
-    """Front views side by side: the data (scan, or the cloud's points as dots), the fitted
-    body, and the dressed surface when there is one."""
-    from humanfield.fields import MeshField
-    from humanfield.render import render
-    from humanfield.render.images import points_picture, shaded_picture, strip
-    from humanfield.render.views import view_cameras
+def fit_options(args: argparse.Namespace):
+    """fit-scan / fit-points arguments as the job's options."""
+    from humanfield.jobs import FitOptions, FitPointsOptions
 
-    body = MeshField(fit.fit.vertices, fit.fit.faces)
-    cam = view_cameras(body, 0.0, width=size, margin=0.12)
-    panels = []
-    if data_field is not None:
-        panels.append(shaded_picture(render(data_field, cam, with_semantics=False), colour=(199, 180, 160)))
-    if points is not None:
-        panels.append(points_picture(cam, points))
-    panels.append(shaded_picture(render(body, cam, with_semantics=False)))
-    if fit.dressed is not None:
-        dressed = MeshField(fit.dressed.vertices.float(), fit.dressed.faces)
-        panels.append(shaded_picture(render(dressed, cam, with_semantics=False), colour=(170, 190, 170)))
-    return strip(panels, gap=8)
+    common = dict(units=args.units, up=args.up, clothing=args.dressed, residual=not args.no_residual, resolution=args.resolution,
+                  effort=args.effort, seed=args.seed, retries=args.retries, pose_prior=args.pose_prior, shape_space=args.shape_space,
+                  body_field=args.body_field)  # fmt: skip
+    if args.command == "fit-points":
+        return FitPointsOptions(**common, complete=args.complete, viewpoint=args.viewpoint, use_viewpoint=not args.no_viewpoint)
+    return FitOptions(**common)
 
 
-def _sensor(args: argparse.Namespace, obs, partial: bool) -> tuple[float, float, float] | None:
-    """The sensor position of a single view: --viewpoint, else the file's, else estimated from
-    the cloud (--no-viewpoint: none). Says where it came from in the observation's notes."""
-    if not partial or args.no_viewpoint:
-        return None
-    if args.viewpoint:
-        obs.notes.append("sensor position from --viewpoint")
-        return tuple(float(x) for x in args.viewpoint)
-    if obs.viewpoint is not None:
-        return tuple(float(x) for x in obs.viewpoint)
-    from humanfield.observe.viewpoint import estimate_viewpoint
+def request_fit(args: argparse.Namespace):
+    from humanfield.jobs import Request
 
-    est = estimate_viewpoint(obs.points)
-    obs.notes.append(est.describe() + "; give --viewpoint X Y Z if you know it")
-    print(est.describe())
-    return tuple(float(x) for x in est.position)
+    return Request(args.command, [args.input], args.out, fit_options(args))
 
 
-def cmd_fit(args: argparse.Namespace) -> None:
-    import torch
+def request_repose(args: argparse.Namespace):
+    from humanfield.jobs import ReposeOptions, Request
 
-    from humanfield.body import load_body_model
-    from humanfield.fields import MeshField
-    from humanfield.fields.residual import ResidualTrainConfig
-    from humanfield.fit import FitConfig
-    from humanfield.fit.pipeline import fit_observation
-    from humanfield.geometry.mesh import Mesh
-    from humanfield.io import body_mesh, save_image, save_json, save_mesh
-    from humanfield.observe import load_observation
-
-    points_mode = args.command == "fit-points"
-    obs = load_observation(args.input, as_points=points_mode)
-    if not points_mode and obs.mesh is None:
-        raise UserError(f"{args.input}: has no triangles; use `humanfield fit-points` for point clouds")
-    model = load_body_model("anny-local" if args.shape_space == "local" else "anny")
-    partial = points_mode and not args.complete
-    viewpoint = _sensor(args, obs, partial)
-    config = FitConfig(
-        partial=partial,
-        robust_scale=0.03 if points_mode else None,
-        units=args.units,
-        up=args.up,
-        clothing=args.dressed,
-        viewpoint=viewpoint,
-        retries=max(0, args.retries),
-        iters_pose=int(150 * args.effort),
-        iters_full=int(100 * args.effort),
-        seed=args.seed,
-        body_field=args.body_field,
-    )
-    rconf = ResidualTrainConfig(steps=int(1500 * args.effort), seed=args.seed)
-    with _progress() as progress:
-        fit = fit_observation(model, obs, config, residual=not args.no_residual, residual_config=rconf, resolution=args.resolution,
-                              progress=progress, pose_prior=_pose_prior(args.pose_prior, model))
-    to_data = fit.fit.to_body.inverse()
-    with torch.no_grad():
-        out = model(fit.fit.params)
-    with _output_dir(args.out) as tmp:
-        fit.fit.params.save_json(tmp / "params.json", joint_names=model.joint_names, shape_names=model.shape_names)
-        bm = body_mesh(out, 0)
-        bm.vertices = to_data.apply(bm.vertices.double()).float()
-        save_mesh(bm, tmp / "body.ply")
-        from humanfield.io.gltf import write_rigged_body
-
-        write_rigged_body(tmp / "body.glb", model, fit.fit.params)  # rigged, in the body world (metres, glTF's Y up)
-        if fit.dressed is not None:
-            save_mesh(Mesh(to_data.apply(fit.dressed.vertices.double()).float(), fit.dressed.faces), tmp / "dressed.ply")
-            write_rigged_body(tmp / "dressed.glb", model, fit.fit.params, dressed=fit.dressed, body=False)
-            fit.mlp.save(tmp / "residual.safetensors")
-        frame = fit.fit.to_body
-        data_field = MeshField(frame.apply(obs.mesh.vertices.double()).float(), obs.mesh.faces) if obs.mesh is not None else None
-        pts = None if obs.mesh is not None else frame.apply(obs.points.double())
-        save_image(_preview(fit, data_field, pts), tmp / "preview.png")
-        report = dict(fit.report)
-        report["input"] = str(args.input)
-        report["kind"] = "points" if points_mode else "scan"
-        report["units_note"] = ("metrics in metres in the body world; body.ply and dressed.ply in the input's frame and units; "
-                                "body.glb and dressed.glb rigged, in the body world (metres, glTF's Y up)")
-        save_json(report, tmp / "report.json")
-    s = fit.report["seconds"]["total"]
-    m = fit.report["body_vs_data"]
-    extra = f", dressed P2S {1000 * fit.report['dressed_vs_data']['p2s_m']:.1f} mm" if fit.dressed is not None else ""
-    print(f"wrote {args.out}/: body P2S {1000 * m['p2s_m']:.1f} mm{extra}; frame {fit.report['frame']}; {s:.0f} s")
-    if not fit.report["converged"]:
-        print(f"warning: the fit did not converge: {fit.report['failure']} (report.json says converged: false)")
-
-
-def cmd_repose(args: argparse.Namespace) -> None:
-    import json
-    import pathlib
-
-    import torch
-
-    from humanfield.body import BodyParams, load_body_model
-    from humanfield.extract import extract_mesh
-    from humanfield.fields import MeshField
-    from humanfield.fields.residual import ResidualField, ResidualMLP
-    from humanfield.geometry.mesh import Mesh
-    from humanfield.geometry.transform import Similarity
-    from humanfield.io import save_mesh
-
-    d = pathlib.Path(args.dir)
-    for name in ("params.json", "report.json"):
-        if not (d / name).is_file():
-            raise UserError(f"{d}: no {name} (make the directory with fit-scan or fit-points)")
-    if not args.params and not args.shape:
-        raise UserError("give --params NEW.json (a new pose and shape) or --shape (new phenotypes)")
-    base = BodyParams.load_json(d / "params.json")
-    model = load_body_model(base.model)
-    if args.params:
-        new = BodyParams.load_json(args.params)
-        model.check_params(new)
-        new = new[0] if new.batch_size > 1 else new
-    else:
-        new = base
-    if args.shape:
-        shape = new.shape.clone()
-        text = pathlib.Path(args.shape).read_text() if pathlib.Path(args.shape).is_file() else args.shape
-        try:
-            values = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise UserError(f"--shape: not JSON ({exc}); e.g. '{{\"weight\": 0.8}}'") from None
-        if "shape" in values and isinstance(values["shape"], dict):
-            values = values["shape"]
-        for k, v in values.items():
-            if k not in model.shape_names:
-                raise UserError(f"--shape: unknown phenotype {k!r} (known: {', '.join(model.shape_names)})")
-            shape[0, model.shape_names.index(k)] = float(v)
-        new = BodyParams(new.global_orient, new.body_pose, new.transl, shape, new.model)
-    with torch.no_grad():
-        out = model(new)
-    # A fit without a residual layer (not converged, or its surface was dropped as farther
-    # from the data than the body) reposes the body alone.
-    has_residual = (d / "residual.safetensors").is_file()
-    if has_residual:
-        field = ResidualField(MeshField.from_body(out), ResidualMLP.load(d / "residual.safetensors"))
-        with _progress() as progress:
-            mesh = extract_mesh(field, args.resolution, progress=progress).mesh
-    else:
-        from humanfield.io import body_mesh
-
-        mesh = body_mesh(out, 0)
-    if args.frame == "data":
-        to_data = Similarity.from_dict(json.loads((d / "report.json").read_text())["to_body"]).inverse()
-        mesh = Mesh(to_data.apply(mesh.vertices.double()).float(), mesh.faces, colors=mesh.colors)
-    save_mesh(mesh, args.out)
-    what = "new pose and shape" if args.params else "new shape"
-    print(f"wrote {args.out}: {mesh.num_vertices} vertices ({what}, {args.frame} frame{'' if has_residual else '; body only: the fit has no residual layer'})")
+    o = ReposeOptions(params=args.params, shape=args.shape, resolution=args.resolution, frame=args.frame)
+    return Request("repose", [args.dir], args.out, o)
 
 
 def add_parsers(sub) -> None:
@@ -203,7 +56,7 @@ def add_parsers(sub) -> None:
                            help="sensor position in the cloud's frame (a depth camera's own frame: 0 0 0); tells front from back "
                                 "(default: a .pcd file's VIEWPOINT, else estimated from the cloud)")  # fmt: skip
             p.add_argument("--no-viewpoint", action="store_true", help="fit a single view without a sensor position (no free-space term)")
-        p.set_defaults(func=cmd_fit, complete=False, viewpoint=None, no_viewpoint=False)
+        p.set_defaults(func=cmd_job, request=request_fit, complete=False, viewpoint=None, no_viewpoint=False)
 
     p = sub.add_parser("repose", help="repose or reshape a dressed fit (a fit-scan / fit-points directory)")
     p.add_argument("dir", help="directory written by fit-scan or fit-points")
@@ -212,4 +65,4 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", required=True, help="mesh file to write (.ply, .obj, .glb)")
     p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution")
     p.add_argument("--frame", choices=["data", "body"], default="data", help="write in the input's frame and units (data) or the body world (metres, Z up)")
-    p.set_defaults(func=cmd_repose)
+    p.set_defaults(func=cmd_job, request=request_repose)

@@ -252,8 +252,8 @@ def _eval_imphmr(args: argparse.Namespace) -> None:
 
     from humanfield.body import load_body_model
     from humanfield.io import save_json
-    from humanfield.models.imphmr import default_checkpoint
-    from humanfield.models.imphmr_train import BodyHead, evaluate_regressor, load, load_network
+    from humanfield.models.imphmr import BodyHead, default_checkpoint, load_network
+    from humanfield.models.imphmr_train import evaluate_regressor, load
     from humanfield.paths import cache_dir
 
     ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()

@@ -1,4 +1,5 @@
-"""``humanfield``: a thin command line over the library, one module per command group.
+"""``humanfield``: a thin command line over the library's jobs (:mod:`humanfield.jobs`), one
+module per command group: argv is parsed into a job's options, the job runs, its lines print.
 
 Bad input gives a one-line message on stderr and exit status 2, never a traceback, and no
 partial output file (writers are atomic).
@@ -11,7 +12,7 @@ import sys
 
 from humanfield.cli.common import UserError
 
-__all__ = ["UserError", "build_parser", "main", "run_command"]
+__all__ = ["UserError", "build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,22 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line. Called with no ``argv`` (the ``humanfield`` program), a file command
-    goes to ``humanfield daemon`` when one is running (:mod:`humanfield.cli.daemon`); with an
-    ``argv`` (tests, batch workers, the daemon itself) it always runs in this process."""
+    """The command line. Called with no ``argv`` (the ``humanfield`` program), a job command
+    goes to ``humanfield daemon`` when one is running (:mod:`humanfield.daemon`); with an
+    ``argv`` (tests, notebooks) it always runs in this process."""
     import os
-
-    if argv is None:
-        from humanfield.cli.daemon import forward
-
-        rc = forward(sys.argv[1:])
-        if rc is not None:
-            return rc
 
     from humanfield.console import quiet_native_logs, set_verbose
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    args.forward = argv is None
     before = os.environ.get("HUMANFIELD_VERBOSE")
     if getattr(args, "verbose", False):
         set_verbose(True)
@@ -72,37 +67,18 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _execute(args: argparse.Namespace) -> tuple[int, str | None]:
-    """Run a parsed command: ``(0, None)``, ``(2, one-line message)`` for bad input, or
-    ``(130, "interrupted")``. Anything else (a bug) propagates."""
+    """Run a parsed command: ``(0, None)``, ``(2, one-line message)`` for bad input
+    (:func:`humanfield.errors.is_bad_input`), or ``(130, "interrupted")``. Anything else (a bug)
+    propagates."""
+    from humanfield.errors import BAD_INPUT, one_line
+
     try:
-        args.func(args)
-    except (UserError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as exc:
-        return 2, (str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        rc = args.func(args)
+    except BAD_INPUT as exc:
+        return 2, one_line(exc)
     except KeyboardInterrupt:
         return 130, "interrupted"
-    return 0, None
-
-
-def run_command(argv: list[str], progress=None) -> tuple[int, str | None]:
-    """One command in this process, for callers that show results themselves (the web app):
-    returns ``(status, message)`` as :func:`_execute`, never printing an error. ``progress``:
-    a ``(stage, fraction)`` callback that receives the command's stages instead of stderr.
-    A malformed ``argv`` is ``(2, argparse's message)``."""
-    import contextlib
-    import io
-
-    from humanfield.console import progress_sink, quiet_native_logs
-
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            args = build_parser().parse_args(argv)
-    except SystemExit:
-        lines = [ln.split("error:", 1)[1].strip() for ln in err.getvalue().splitlines() if "error:" in ln]
-        return 2, lines[-1] if lines else "bad arguments"
-    quiet_native_logs()
-    with progress_sink(progress):
-        return _execute(args)
+    return int(rc or 0), None
 
 
 if __name__ == "__main__":

@@ -138,7 +138,7 @@ def reconstruct(
     if config.detail not in ("none", "vol2vol", "full"):
         raise ValueError(f"detail must be 'none', 'vol2vol' or 'full', got {config.detail!r}")
     if config.detail == "full":  # refused before the fit, not after it
-        from humanfield.models.deephuman_data import Detailer
+        from humanfield.models.deephuman_detail import Detailer
 
         if not _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).has_refiner:
             raise ValueError("detail 'full' needs a DeepHuman checkpoint with a trained normal refinement "
@@ -226,7 +226,7 @@ def reconstruct(
         progress("semantic volume", 1.0)
     detail = detail_mesh = None
     if config.detail in ("vol2vol", "full") and obs.mask is not None:
-        from humanfield.models.deephuman_data import Detailer
+        from humanfield.models.deephuman_detail import Detailer
 
         t = time.perf_counter()
         progress("vol2vol", 0.0)

@@ -37,6 +37,24 @@ def atomic_path(path: str | os.PathLike):
             os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike):
+    """Yield a temporary directory next to ``path``; its files move into the directory ``path``
+    (made when missing) only on success, so a failure leaves no partial result folder."""
+    import shutil
+
+    out = pathlib.Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        yield tmp
+        out.mkdir(exist_ok=True)
+        for f in tmp.iterdir():
+            f.replace(out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
     """Write a mesh (with vertex colours when present) as PLY, OBJ or GLB, by suffix."""
     path = pathlib.Path(path)

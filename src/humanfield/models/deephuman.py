@@ -27,6 +27,8 @@ differentiable unless its docstring says otherwise.
 from __future__ import annotations
 
 import dataclasses
+import json
+import pathlib
 
 import torch
 from torch import nn
@@ -55,6 +57,11 @@ class DeepHumanConfig:
     vft: bool = True
     mask_volume: bool = False
     normal_features: tuple[int, ...] = (16, 32, 64, 128)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeepHumanConfig":
+        """From :func:`dataclasses.asdict`'s dict (JSON lists back to tuples)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
     @property
     def multiple(self) -> int:
@@ -391,3 +398,42 @@ class DeepHuman(nn.Module):
             up = nn.functional.interpolate(coarse, size=fine_image.shape[2:], mode="bilinear", align_corners=False)
             out["normals"] = self.refiner(fine_image, up)
         return out
+
+
+# ---------------------------------------------------------------------- checkpoints and inference
+def save_network(path: pathlib.Path, net: DeepHuman, meta: dict) -> None:
+    from safetensors.torch import save_file
+
+    from humanfield.io import atomic_path
+
+    m = net.metadata()
+    m.update({k: str(v) for k, v in meta.items()})
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp), metadata=m)
+
+
+def load_network(path: str | pathlib.Path) -> tuple[DeepHuman, dict]:
+    """A :class:`DeepHuman` and its metadata from a :func:`save_network` file."""
+    from safetensors import safe_open
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no DeepHuman checkpoint there")
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("format") != "humanfield.deephuman/1":
+        raise ValueError(f"{path}: not a DeepHuman checkpoint (format {meta.get('format')!r})")
+    net = DeepHuman(DeepHumanConfig.from_dict(json.loads(meta["config"])))
+    net.load_state_dict(tensors)
+    return net.eval(), meta
+
+
+def coarse_and_refined(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, fine: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """H's coarse normal map (frozen, no gradient) upsampled to the fine grid, and R's refined
+    map (differentiable in R): each (B, 3, 2Y, 2X)."""
+    with torch.no_grad():
+        p = torch.sigmoid(net.vol2vol(vol, img)[:, 0])
+        _, _, coarse = front_depth_normals(p)
+        up = torch.nn.functional.interpolate(coarse, size=fine.shape[2:], mode="nearest")
+    return up, net.refiner(fine, up)

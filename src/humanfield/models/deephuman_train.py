@@ -18,7 +18,16 @@ from typing import Callable
 
 import torch
 
-from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, normal_loss, silhouette_losses, weighted_bce
+from humanfield.models.deephuman import (  # the network and its loader stand apart from training
+    DeepHuman,
+    DeepHumanConfig,
+    coarse_and_refined,
+    load_network,
+    normal_loss,
+    save_network,
+    silhouette_losses,
+    weighted_bce,
+)
 from humanfield.models.deephuman_data import Vol2VolDataConfig, load_examples, make_examples, network_inputs
 
 
@@ -100,34 +109,6 @@ class _Inputs:
     def batch(self, idx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         vs, ims, ts = zip(*(self.rows[int(i)] for i in idx))
         return torch.stack(vs).float() / 255.0, torch.stack(ims).float() / 255.0, torch.stack(ts)
-
-
-def save_network(path: pathlib.Path, net: DeepHuman, meta: dict) -> None:
-    from safetensors.torch import save_file
-
-    from humanfield.io import atomic_path
-
-    m = net.metadata()
-    m.update({k: str(v) for k, v in meta.items()})
-    with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}, str(tmp), metadata=m)
-
-
-def load_network(path: str | pathlib.Path) -> tuple[DeepHuman, dict]:
-    """A :class:`DeepHuman` and its metadata from a :func:`save_network` file."""
-    from safetensors import safe_open
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no DeepHuman checkpoint there")
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    if meta.get("format") != "humanfield.deephuman/1":
-        raise ValueError(f"{path}: not a DeepHuman checkpoint (format {meta.get('format')!r})")
-    net = DeepHuman(Vol2VolRun.from_dict({"model": json.loads(meta["config"])}).model)
-    net.load_state_dict(tensors)
-    return net.eval(), meta
 
 
 def learning_rate(cfg: Vol2VolTrainConfig, step: int) -> float:
@@ -301,18 +282,6 @@ def angle_errors_deg(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     """Angles (degrees) between (3, H, W) unit normal maps at the (H, W) mask's pixels."""
     cos = (pred * target).sum(0).clamp(-1.0, 1.0)
     return torch.rad2deg(torch.acos(cos[mask]))
-
-
-def coarse_and_refined(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, fine: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """H's coarse normal map (frozen, no gradient) upsampled to the fine grid, and R's refined
-    map (differentiable in R): each (B, 3, 2Y, 2X)."""
-    from humanfield.models.deephuman import front_depth_normals
-
-    with torch.no_grad():
-        p = torch.sigmoid(net.vol2vol(vol, img)[:, 0])
-        _, _, coarse = front_depth_normals(p)
-        up = torch.nn.functional.interpolate(coarse, size=fine.shape[2:], mode="nearest")
-    return up, net.refiner(fine, up)
 
 
 @torch.no_grad()

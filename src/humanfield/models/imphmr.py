@@ -38,7 +38,9 @@ y axis (:func:`turn_orientation`): pose, shape and the turned orientation agree 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import pathlib
 
 import torch
 from torch import nn
@@ -76,6 +78,14 @@ class ImpHMRConfig:
     keypoint_vector: bool = False  # the lifting path (see Encoder); off in the first checkpoints
     keypoint_width: int = 512  # its width (two residual blocks)
     lifted_to_ief: bool = False  # the lifted landmarks, turned into each view, also feed the IEF regressor
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ImpHMRConfig":
+        """From :func:`dataclasses.asdict`'s dict (JSON lists back to tuples)."""
+        d = dict(d)
+        if "channels" in d:
+            d["channels"] = tuple(d["channels"])
+        return cls(**d)
 
     def __post_init__(self) -> None:
         if self.field not in ("field", "ptn"):
@@ -162,7 +172,7 @@ def lift_ik(head, p: dict[str, torch.Tensor], steps: int = IK_STEPS, damping: fl
     (the root as exp(d) @ R, a joint as R @ exp(d)) found by ``steps`` damped Gauss-Newton
     iterations (Levenberg-Marquardt with a fixed ``damping``) on the squared distances between
     the body's root-centred landmarks (those of ``head``, a
-    :class:`~humanfield.models.imphmr_train.BodyHead`, camera axes) and ``p["lifted"]``. The
+    :class:`BodyHead`, camera axes) and ``p["lifted"]``. The
     landmarks and their Jacobian come in closed form from
     :class:`~humanfield.body.reduced.ReducedLandmarks`. Each body is solved on its own; shape
     and camera are kept. No image evidence enters: the photo is seen only through the network.
@@ -572,6 +582,65 @@ class ImpHMR(nn.Module):
         return res
 
 
+# ---------------------------------------------------------------------- the body of a prediction, checkpoints
+class BodyHead:
+    """Predicted parameters -> root-centred 3D landmarks (camera axes) and their 2D projection
+    in the crop, through Anny (the 23 joints set, the others at rest). Differentiable."""
+
+    def __init__(self, model) -> None:
+        from humanfield.body.regressor import default_landmarks
+
+        self.model = model
+        self.regressor = default_landmarks(model)
+        self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
+
+    def body_params(self, p: dict[str, torch.Tensor]):
+        from humanfield.body.params import BodyParams
+        from humanfield.geometry.rotations import rotmat_to_rotvec
+
+        B = p["shape"].shape[0]
+        pose = torch.zeros(B, self.model.num_joints, 3, dtype=p["shape"].dtype)
+        pose = pose.index_copy(1, self.index, rotmat_to_rotvec(p["pose"]))
+        return BodyParams(rotmat_to_rotvec(p["orient"]), pose, torch.zeros(B, 3, dtype=pose.dtype), p["shape"])
+
+    def landmarks(self, p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        lm = self.model.landmarks(self.body_params(p), regressor=self.regressor).float()
+        lm = lm - lm[:, list(HIPS)].mean(1, keepdim=True)
+        s, t = p["cam"][:, 0:1], p["cam"][:, 1:3]
+        uv = s[:, None] * (lm[..., :2] + t[:, None])
+        return lm, uv
+
+
+def save_network(path: pathlib.Path, net: ImpHMR, meta: dict) -> None:
+    from safetensors.torch import save_file
+
+    from humanfield.io import atomic_path
+
+    tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+    m = net.metadata()
+    m.update({k: str(v) for k, v in meta.items()})
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=m)
+
+
+def load_network(path: str | pathlib.Path) -> tuple[ImpHMR, dict]:
+    """An :class:`ImpHMR` and the metadata from a :func:`save_network` file."""
+    from safetensors import safe_open
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no ImpHMR checkpoint there")
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("format") != "humanfield.imphmr/1":
+        raise ValueError(f"{path}: not an ImpHMR checkpoint (format {meta.get('format')!r})")
+    cfg = ImpHMRConfig.from_dict(json.loads(meta["config"]))
+    net = ImpHMR(cfg)
+    net.load_state_dict(tensors)
+    return net.eval(), meta
+
+
 def default_mean_params() -> torch.Tensor:
     """The IEF start before the data's mean is known: upright, facing the camera (the body's
     Z up to -y, its front -Y to -z), rest pose, mean shape, the person filling the crop."""
@@ -616,8 +685,6 @@ class Regressor:
         (twice the network time). ``ik_steps``: :func:`lift_ik`'s Gauss-Newton iterations after
         the network (0: the network's body as it is; ignored for networks without the lifting
         path)."""
-        from humanfield.models.imphmr_train import load_network
-
         net, meta = load_network(path or default_checkpoint())
         return cls(model, net, meta, flip, ik_steps)
 
@@ -630,8 +697,6 @@ class Regressor:
         if not self.ik_steps or "lifted" not in p:
             return p
         if self._head is None:
-            from humanfield.models.imphmr_train import BodyHead
-
             self._head = BodyHead(self.model)
         return lift_ik(self._head, p, self.ik_steps)
 

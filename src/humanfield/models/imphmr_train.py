@@ -28,7 +28,10 @@ from typing import Callable
 
 import torch
 
-from humanfield.models.imphmr import (
+from humanfield.models.imphmr import (  # the network, its loader and BodyHead stand apart from training
+    BodyHead,
+    load_network,
+    save_network,
     HIPS,
     POSE_JOINTS,
     ImpHMR,
@@ -105,12 +108,10 @@ class ImpHMRRun:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImpHMRRun":
-        m, t = dict(d.get("model", {})), dict(d.get("train", {}))
-        if "channels" in m:
-            m["channels"] = tuple(m["channels"])
+        t = dict(d.get("train", {}))
         if "unseen_ramp" in t:
             t["unseen_ramp"] = tuple(t["unseen_ramp"])
-        return cls(ImpHMRConfig(**m), ImpHMRTrainConfig(**t))
+        return cls(ImpHMRConfig.from_dict(d.get("model", {})), ImpHMRTrainConfig(**t))
 
 
 # ---------------------------------------------------------------------- data
@@ -237,35 +238,6 @@ def inputs(data: dict[str, torch.Tensor], size: int, sigma: float = 1.5) -> torc
     return torch.cat([data["mask"].float()[:, None] / 255, hm], 1)
 
 
-# ---------------------------------------------------------------------- the body of a prediction
-class BodyHead:
-    """Predicted parameters -> root-centred 3D landmarks (camera axes) and their 2D projection
-    in the crop, through Anny (the 23 joints set, the others at rest). Differentiable."""
-
-    def __init__(self, model) -> None:
-        from humanfield.body.regressor import default_landmarks
-
-        self.model = model
-        self.regressor = default_landmarks(model)
-        self.index = torch.tensor([model.joint_names.index(n) for n in POSE_JOINTS])
-
-    def body_params(self, p: dict[str, torch.Tensor]):
-        from humanfield.body.params import BodyParams
-        from humanfield.geometry.rotations import rotmat_to_rotvec
-
-        B = p["shape"].shape[0]
-        pose = torch.zeros(B, self.model.num_joints, 3, dtype=p["shape"].dtype)
-        pose = pose.index_copy(1, self.index, rotmat_to_rotvec(p["pose"]))
-        return BodyParams(rotmat_to_rotvec(p["orient"]), pose, torch.zeros(B, 3, dtype=pose.dtype), p["shape"])
-
-    def landmarks(self, p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        lm = self.model.landmarks(self.body_params(p), regressor=self.regressor).float()
-        lm = lm - lm[:, list(HIPS)].mean(1, keepdim=True)
-        s, t = p["cam"][:, 0:1], p["cam"][:, 1:3]
-        uv = s[:, None] * (lm[..., :2] + t[:, None])
-        return lm, uv
-
-
 def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, g: torch.Generator) -> dict[str, torch.Tensor]:
     """The loss terms (unweighted means) of one batch."""
     size = net.cfg.input_size
@@ -343,36 +315,6 @@ def mean_params(data: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------- checkpoints and the loop
-def save_network(path: pathlib.Path, net: ImpHMR, meta: dict) -> None:
-    from safetensors.torch import save_file
-
-    from humanfield.io import atomic_path
-
-    tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
-    m = net.metadata()
-    m.update({k: str(v) for k, v in meta.items()})
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=m)
-
-
-def load_network(path: str | pathlib.Path) -> tuple[ImpHMR, dict]:
-    """An :class:`ImpHMR` and the metadata from a :func:`save_network` file."""
-    from safetensors import safe_open
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no ImpHMR checkpoint there")
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    if meta.get("format") != "humanfield.imphmr/1":
-        raise ValueError(f"{path}: not an ImpHMR checkpoint (format {meta.get('format')!r})")
-    cfg = ImpHMRRun.from_dict({"model": json.loads(meta["config"])}).model
-    net = ImpHMR(cfg)
-    net.load_state_dict(tensors)
-    return net.eval(), meta
-
-
 def grown_network(start: ImpHMR, cfg, name: str = "init") -> ImpHMR:
     """``start`` as a network of configuration ``cfg``: the same network when the
     configurations agree; when ``cfg`` only adds the lifting path (``keypoint_vector``), a

@@ -1,0 +1,292 @@
+"""DeepHuman: vol2vol on held-out engine people, its noise study, the real photo and its speed."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import torch
+
+from areas.common import TESTDATA
+
+
+def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000) -> tuple[float, float, float]:
+    """Mean distance both ways (pred -> true, true -> pred; metres) between two camera-frame
+    meshes after the best scale s of the prediction about the camera centre (single-view depth
+    and size are one unknown): golden-section search of s in [0.8, 1.25]. Exact point-to-mesh
+    distances from surface samples; d(t, sP) = s d(t / s, P), so each mesh's field is built once.
+    Returns (pred -> true, true -> pred, s)."""
+    from humanfield.fields import MeshField
+    from humanfield.geometry import sample_surface
+
+    g = torch.Generator().manual_seed(0)
+    pp = sample_surface(pred_v.double(), pred_f, n, generator=g)[0].float()
+    tp = sample_surface(true_v.double(), true_f, n, generator=g)[0].float()
+    ft, fp = MeshField(true_v.float(), true_f), MeshField(pred_v.float(), pred_f)
+
+    def cost(s):
+        a = float(ft.query((s * pp)[None], with_semantics=False).sdf.abs().mean())
+        b = s * float(fp.query((tp / s)[None], with_semantics=False).sdf.abs().mean())
+        return a, b
+
+    lo, hi = 0.8, 1.25
+    r = (5**0.5 - 1) / 2
+    for _ in range(16):
+        m1, m2 = hi - r * (hi - lo), lo + r * (hi - lo)
+        if sum(cost(m1)) < sum(cost(m2)):
+            hi = m2
+        else:
+            lo = m1
+    s = 0.5 * (lo + hi)
+    a, b = cost(s)
+    return a, b, s
+
+
+def case_deephuman(count: int = 32, fine: bool = False, body_kind: str | None = None) -> dict:
+    """DeepHuman's vol2vol against the floor and today's outline residual, on held-out dressed
+    people (the engine's "test" mocap subjects, seed 7, the same perturbed body estimates as in
+    training; yaw all round). Per variant: IoU with z-shift on the 64 x 96 x 64 grid, P2S and
+    Chamfer-L1 (cm) to the true dressed surface, and the mean surface distance both ways after
+    the best scale about the camera centre (cm); with a trained normal refinement also "full"
+    (the same occupancy, its visible side moved by the refined normals) and the visible faces'
+    angle to the refined map before and after the move. ``fine`` (``deephuman:N:fine``): the
+    IoU also at the paper's 128 x 192 x 128 on the same box (the truth and the body voxelised
+    there exactly; vol2vol's probability and the outline's signed distance, both sampled on
+    the 64 x 96 x 64 grid, interpolated trilinearly). ``body_kind`` (``deephuman:N::fitted``): the
+    body estimate vol2vol is given, instead of the checkpoint's training kind: "fitted" is the
+    photo pipeline's own fit of each render (as on a real photo; the truth then scaled to the
+    fit's depth). Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import numpy as np
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+    from humanfield.fit.dressed import dressed_from_mask
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import chamfer_distance, iou_zshift
+    from humanfield.models.deephuman_data import Detailer, examples_from_engine, unpack
+    from humanfield.render.raster import parity_occupancy
+
+    import os
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    det = Detailer.load(ckpt)
+    cfg = det.data if body_kind is None else __import__("dataclasses").replace(det.data, body=body_kind)
+    model = load_body_model("anny")
+    outputs = ("mask", "vertices") + (("keypoints",) if cfg.body == "fitted" else ())
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=outputs, batch_size=cfg.batch,
+                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    dataclasses_replace = __import__("dataclasses").replace
+    cfg_all_dressed = dataclasses_replace(cfg, dressed=1.0)
+    faces = model.faces
+    rows = []
+    k = 0
+    while len(rows) < count:
+        for ex in examples_from_engine(model, eng, k, cfg_all_dressed, extras=True):
+            if len(rows) >= count:
+                break
+            cam = ex["camera"]
+            truth = unpack(ex["truth"], cfg.volume_shape)
+            body = unpack(ex["body"], cfg.volume_shape)
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner)
+            # The Detailer re-derives the body's voxels from the world-frame estimate; the round
+            # trip through the camera can flip a voxel where a parity ray grazes an edge.
+            differ = int((res.body != body.numpy()).sum())
+            assert differ <= 1e-3 * body.numel(), f"the Detailer's body differs from the example's in {differ} voxels"
+            # Today's outline residual on the same body estimate and mask.
+            with torch.no_grad():
+                ep = ex["estimate_params"]
+                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
+            mlp, offsets, _ = dressed_from_mask(ex["estimate"], faces, model.semantics, rest, model.part, cam, ex["mask"])
+            field = ResidualField(MeshField(ex["estimate"][None].float(), faces, model.semantics.float(), model.part), mlp)
+            origin, voxel = torch.from_numpy(res.origin).float(), res.voxel
+            idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in cfg.volume_shape], indexing="ij"), -1).reshape(-1, 3)
+            pc = origin + voxel * idx
+            pw = (pc - cam.t[0]) @ cam.R[0]
+            with torch.no_grad():
+                sdf = torch.cat([field.query(pw[i : i + 65536][None], with_semantics=False).sdf[0] for i in range(0, pw.shape[0], 65536)])
+            outline = (sdf < 0).reshape(cfg.volume_shape)
+            outline_sdf = sdf.reshape(cfg.volume_shape)
+            pred = torch.from_numpy(res.occupancy)
+            tw = ex["truth_vertices"].float()
+            true_c = cam.world_to_camera(tw[None])[0]
+            row = {"seed_batch": k, "body_voxels_differ": differ}
+            # The erasure of thin parts (the first run's failure): the share of the input body's
+            # voxels that vol2vol keeps, overall, in the body's lowest 30 % of rows (lower legs,
+            # feet) and its top 10 % (the head). Y points down.
+            ys = torch.nonzero(body.any(0).any(1))[:, 0]
+            y0, y1 = int(ys.min()), int(ys.max())
+            for part, sel in (("all", slice(None)), ("lower", slice(int(y0 + 0.7 * (y1 - y0)), None)), ("head", slice(0, int(y0 + 0.1 * (y1 - y0)) + 1))):
+                b = body[:, sel]
+                for name, occ in (("outline", outline), ("vol2vol", pred)):
+                    row[f"{name}_body_kept_{part}"] = float((b & occ[:, sel]).sum()) / max(int(b.sum()), 1)
+            from skimage.measure import marching_cubes
+
+            def mesh_of(occ):
+                p = np.pad(occ.numpy().astype(np.float32), 1)
+                v, f, _, _ = marching_cubes(p, level=0.5, spacing=(voxel,) * 3, gradient_direction="ascent")
+                return torch.from_numpy(v.copy()).float() + origin - voxel, torch.from_numpy(f.astype(np.int64))
+
+            est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
+            if fine:  # the 128 grid: voxel / 2, centres at origin - voxel / 4 + j voxel / 2 (trilinear, align_corners=False)
+                shape2 = tuple(2 * n for n in cfg.volume_shape)
+                o2, v2 = origin - 0.25 * voxel, 0.5 * voxel
+                up = lambda a: torch.nn.functional.interpolate(torch.as_tensor(a).float()[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]  # noqa: E731
+                truth2 = parity_occupancy((true_c - o2) / v2, faces, shape2)
+                est_c2 = cam.world_to_camera(ex["estimate"][None].float())[0]
+                for name, occ2 in (("body", parity_occupancy((est_c2 - o2) / v2, faces, shape2)), ("outline", up(outline_sdf) < 0),
+                                   ("vol2vol", up(res.probability) >= res.threshold)):  # fmt: skip
+                    row[f"{name}_iou_zshift_128"] = float(iou_zshift(occ2, truth2)[0])
+            variants = [("body", body, (est_c, faces)), ("outline", outline, mesh_of(outline)), ("vol2vol", pred, mesh_of(pred))]
+            if det.has_refiner:  # the same occupancy, its visible side moved by the refined normals
+                fm = res.mesh()
+                variants.append(("full", pred, (cam.world_to_camera(fm.vertices[None].float())[0], fm.faces)))
+                row["full_normal_deg_before"], row["full_normal_deg_after"] = res.refine_info["normal_deg_before"], res.refine_info["normal_deg_after"]
+            for name, occ, mesh in variants:
+                row[f"{name}_iou_zshift"] = float(iou_zshift(occ, truth)[0])
+                pv, pf = mesh
+                g = torch.Generator().manual_seed(1)
+                from humanfield.geometry import sample_surface
+
+                ps = sample_surface(pv.double(), pf, 20000, generator=g)[0].float()
+                ts = sample_surface(true_c.double(), faces, 20000, generator=g)[0].float()
+                row[f"{name}_p2s_cm"] = 100 * float(MeshField(pv, pf).query(ts[None], with_semantics=False).sdf.abs().mean())
+                row[f"{name}_chamfer_l1_cm"] = 100 * float(chamfer_distance(ps, ts, norm="l1"))
+                a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces)
+                row[f"{name}_scaled_pred_to_true_cm"], row[f"{name}_scaled_true_to_pred_cm"], row[f"{name}_scale"] = 100 * a, 100 * b, sc
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+        k += 1
+    res = {"case": f"deephuman-{count}" + (f"-{body_kind}" if body_kind else ""), "checkpoint": ckpt, "trained_on": det.data.body, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+           "data": __import__("dataclasses").asdict(cfg)}  # fmt: skip
+    for key in rows[0]:
+        if key != "seed_batch":
+            res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+    res["per_example"] = rows
+    return res
+
+
+def case_deephuman_noise(batches: int = 3) -> dict:
+    """How far vol2vol's perturbed body estimates lie from the truth, per pose-noise level, in the
+    photo benchmark's terms (COCO-17 PA-MPJPE and pelvis-aligned MPJPE, PA-PVE; mm), to match
+    the training data's errors to the photo fit's measured ones: ``batches`` x 8 people of the
+    engine's "test" subjects (seed 7), the phenotype noise fixed at 0.05."""
+    import numpy as np
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.metrics import pa_mpjpe
+    from humanfield.models.deephuman_data import perturb_body
+    from humanfield.models.imphmr import POSE_JOINTS
+
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=192, height=256, outputs=("mask",), batch_size=8, split="test", dressed=0.0, perturb=0.0), seed=7)
+    joints = [model.joint_names.index(n) for n in POSE_JOINTS]
+    data = [eng.batch(k) for k in range(batches)]
+    res: dict = {"case": f"deephuman-noise-{batches}", "people": 8 * batches, "levels": {}}
+    for noise in (0.03, 0.04, 0.05, 0.06, 0.08):
+        g = torch.Generator().manual_seed(0)
+        pa, pel, pv = [], [], []
+        for b in data:
+            p = BodyParams(b["global_orient"], b["body_pose"], b["transl"], b["shape"])
+            with torch.no_grad():
+                o, oe = model(p), model(perturb_body(p, g, joints, noise, 0.05))
+            for i in range(p.body_pose.shape[0]):
+                tj, ej = o.keypoints["coco17"][i].double(), oe.keypoints["coco17"][i].double()
+                pa.append(1000 * float(pa_mpjpe(ej, tj)))
+                pv.append(1000 * float(pa_mpjpe(oe.vertices[i].double(), o.vertices[i].double())))
+                tp, ep = 0.5 * (tj[11] + tj[12]), 0.5 * (ej[11] + ej[12])
+                pel.append(1000 * float(((ej - ep) - (tj - tp)).norm(dim=-1).mean()))
+        res["levels"][str(noise)] = {"pa_mpjpe_mm": float(np.mean(pa)), "mpjpe_pelvis_mm": float(np.mean(pel)), "pa_pve_mm": float(np.mean(pv))}
+        print(json.dumps({str(noise): res["levels"][str(noise)]}), file=sys.stderr, flush=True)
+    return res
+
+
+def case_deephuman_real() -> dict:
+    """DeepHuman on the real photo with a hand-made mask (testdata's ryota): ``reconstruct`` with
+    ``--detail`` none (the outline residual), vol2vol and, with a trained normal refinement,
+    full. Per variant: the silhouette IoU against the hand mask of the dressed layer and of
+    ``detailed.ply``, the stage seconds, and every output ($HUMANFIELD_CACHE_DIR/deephuman_real/VARIANT/).
+    Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import os
+
+    import numpy as np
+    from PIL import Image
+
+    from humanfield.body import load_body_model
+    from humanfield.fit.reconstruct import (ReconstructConfig, _upsample_mask, default_detail_checkpoint, mask_iou, reconstruct, render_camera,
+                                            write_outputs)  # fmt: skip
+    from humanfield.models.deephuman_data import Detailer
+    from humanfield.observe.photo import MediapipeDetector, load_photo
+    from humanfield.render.raster import render_mesh
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    model = load_body_model("anny")
+    det = MediapipeDetector()
+    photo = load_photo(TESTDATA / "photos" / "ryota.png")
+    gt = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png"))
+    gt = (gt[..., 0] if gt.ndim == 3 else gt) > 127
+    from humanfield.paths import cache_dir
+
+    out_dir = cache_dir() / "deephuman_real"
+    res: dict = {"case": "deephuman-real", "checkpoint": ckpt, "photo": "ryota.png"}
+    variants = ["none", "vol2vol"] + (["full"] if Detailer.load(ckpt).has_refiner else [])
+    for detail in variants:
+        t = time.perf_counter()
+        rec = reconstruct(photo, model, det, ReconstructConfig(detail=detail, detail_checkpoint=ckpt))
+        row = {"seconds": time.perf_counter() - t, "stage_seconds": rec.report["seconds"], "dressed_iou_vs_hand_mask": mask_iou(rec.dressed_hit, gt),
+               "body_iou_vs_hand_mask": mask_iou(rec.body_hit, gt)}  # fmt: skip
+        if rec.detail_mesh is not None:
+            hit = render_mesh(rec.detail_mesh.vertices.float(), rec.detail_mesh.faces, render_camera(rec.camera)).hit[0].numpy()
+            row["detailed_iou_vs_hand_mask"] = mask_iou(_upsample_mask(hit, rec.camera.width, rec.camera.height), gt)
+            row["detail"] = rec.report["detail"]
+        write_outputs(rec, out_dir / detail)
+        res[detail] = row
+        print(json.dumps({detail: row}, default=float), file=sys.stderr, flush=True)
+    return res
+
+
+def case_deephuman_speed(runs: int = 3) -> dict:
+    """DeepHuman's networks at batch 1, untrained (timing needs no weights): vol2vol at the
+    paper's 128 x 192 x 128 volume (target <= 1.5 s on this CPU; the paper: 147 ms on a TITAN X)
+    and at the 64 x 96 x 64 training size, with and without the image fusion, and one training
+    step (forward and backward) at 64 x 96 x 64; the normal refinement at 384 x 256. Median
+    seconds of ``runs`` after a warm-up."""
+    import numpy as np
+
+    from humanfield.models.deephuman import DeepHuman, DeepHumanConfig, Vol2Vol, weighted_bce
+
+    def median_s(fn):
+        fn()
+        ts = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+
+    res: dict = {"case": "deephuman-speed", "threads": torch.get_num_threads(), "runs": runs}
+    for vft in (True, False):
+        net = Vol2Vol(DeepHumanConfig(vft=vft)).eval()
+        for X, Y, Z in ((128, 192, 128), (64, 96, 64)):
+            vol, img = torch.zeros(1, 4, Z, Y, X), torch.zeros(1, 4, Y, X)
+            with torch.no_grad():
+                res[f"vol2vol_{'vft' if vft else 'plain'}_{X}x{Y}x{Z}_s"] = median_s(lambda: net(vol, img))
+    net = Vol2Vol(DeepHumanConfig()).train()
+    opt = torch.optim.Adam(net.parameters(), 2e-4)
+    vol, img, y = torch.rand(1, 4, 64, 96, 64), torch.rand(1, 4, 96, 64), torch.rand(1, 64, 96, 64) > 0.9
+
+    def step():
+        loss = weighted_bce(net(vol, img)[:, 0], y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    res["vol2vol_train_step_64x96x64_s"] = median_s(step)
+    full = DeepHuman().eval()
+    with torch.no_grad():
+        res["normal_refiner_384x256_s"] = median_s(lambda: full.refiner(torch.zeros(1, 4, 384, 256), torch.zeros(1, 3, 384, 256)))
+    res["parameters"] = sum(p.numel() for p in full.parameters())
+    return res

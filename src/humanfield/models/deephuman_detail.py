@@ -1,0 +1,211 @@
+"""DeepHuman's detail at inference: a trained vol2vol (:mod:`humanfield.models.deephuman`) as
+a function of a fitted body and the photo's person mask (:class:`Detailer`), and what it gives
+(:class:`DetailResult`). The input geometry (the grid around the body, the image sampled at
+its columns) is shared with the training examples of :mod:`humanfield.models.deephuman_data`,
+which import it from here: inference never imports training code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from humanfield.geometry.camera import Camera
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig:
+    """What a Detailer needs of the run's data settings: the volume's (X, Y, Z) voxels and the
+    grid's margin around the body (a fraction of its largest side)."""
+
+    volume_shape: tuple[int, int, int] = (64, 96, 64)
+    margin: float = 0.08
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GridConfig":
+        """From a run's ``data`` settings (:class:`~humanfield.models.deephuman_data.Vol2VolDataConfig`'s dict)."""
+        base = cls()
+        return cls(tuple(d.get("volume_shape", base.volume_shape)), float(d.get("margin", base.margin)))
+
+
+# ---------------------------------------------------------------------- the input geometry
+def grid_around(vertices_c: torch.Tensor, shape: tuple[int, int, int], margin: float) -> tuple[torch.Tensor, float]:
+    """Origin (3,) (the centre of voxel [0, 0, 0]) and voxel size of a cubic-voxel grid of
+    ``shape`` (X, Y, Z) centred on camera-space vertices' (V, 3) box, the box grown by
+    ``margin`` x its largest side on every side fitting along every axis."""
+    lo, hi = vertices_c.amin(0), vertices_c.amax(0)
+    n = torch.tensor(shape, dtype=torch.float32)
+    pad = margin * float((hi - lo).max())
+    voxel = float(((hi - lo + 2 * pad) / (n - 1)).max())
+    origin = 0.5 * (lo + hi) - 0.5 * (n - 1) * voxel
+    return origin.float(), voxel
+
+
+def columns_image(image: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int],
+                  depth: float, scale: int = 1) -> torch.Tensor:  # fmt: skip
+    """The image's channels (C, H, W) sampled at the grid's columns: (C, Y scale, X scale).
+
+    Column (x, y)'s centre at camera-space depth ``depth`` (the body's mean depth) is
+    projected with ``camera``'s intrinsics and the image is sampled bilinearly there (zero
+    outside). ``scale`` > 1 samples scale x scale points per column (at the sub-column
+    centres), for the normal refinement's finer grid. Differentiable in the image."""
+    X, Y, _ = shape
+    cam = camera.to(dtype=torch.float32)
+    fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
+    sx = (torch.arange(X * scale, dtype=torch.float32) + 0.5) / scale - 0.5  # column index coordinates
+    sy = (torch.arange(Y * scale, dtype=torch.float32) + 0.5) / scale - 0.5
+    px = float(origin[0]) + voxel * sx
+    py = float(origin[1]) + voxel * sy
+    u = fx * px / depth + cx
+    v = fy * py / depth + cy
+    C, H, W = image.shape
+    # grid_sample's normalised coordinates, align_corners=True: -1 at pixel 0, +1 at pixel W - 1.
+    gu = (2 * u / max(W - 1, 1) - 1)[None, :].expand(Y * scale, -1)
+    gv = (2 * v / max(H - 1, 1) - 1)[:, None].expand(-1, X * scale)
+    grid = torch.stack([gu, gv], -1)[None]
+    return torch.nn.functional.grid_sample(image[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
+
+
+# ---------------------------------------------------------------------- inference
+@dataclasses.dataclass
+class DetailResult:
+    """vol2vol's output for one photo.
+
+    Attributes:
+        probability: (X, Y, Z) float32 occupancy probability, index [x, y, z] in camera space
+            (voxel centre = origin + voxel * index), the layout of
+            :class:`~humanfield.extract.volume.SemanticVolume`.
+        body: (X, Y, Z) bool, the body estimate's occupancy on the same grid (the input).
+        origin, voxel: the grid; camera: the photo's camera.
+        seconds: {"inputs", "network", "mesh"}.
+        threshold: the probability level of the surface (the checkpoint's, chosen on its
+            held-out validation subjects; 0.5 when it records none).
+        normals: None, or (3, 2Y, 2X) the normal refinement's camera-space normal map of the
+            visible side (``full``); :meth:`mesh` then moves the visible side to agree with it.
+        refine_info: after :meth:`mesh` with normals, what the move did.
+    """
+
+    probability: np.ndarray
+    body: np.ndarray
+    origin: np.ndarray
+    voxel: float
+    camera: Camera
+    seconds: dict
+    threshold: float = 0.5
+    normals: np.ndarray | None = None
+    refine_info: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        return self.probability >= self.threshold
+
+    def mesh(self):
+        """The ``threshold`` level set as a :class:`~humanfield.geometry.mesh.Mesh` in the *world* frame
+        (like ``body.ply``), outward-facing triangles. Not differentiable."""
+        from skimage.measure import marching_cubes
+
+        from humanfield.geometry.mesh import Mesh
+
+        p = np.pad(self.probability, 1)  # closed at the grid's sides
+        verts, faces, _, _ = marching_cubes(p, level=self.threshold, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
+        origin = torch.from_numpy(self.origin).float()
+        pc = torch.from_numpy(verts.copy()).float() + origin - self.voxel
+        faces_t = torch.from_numpy(faces.astype(np.int64))
+        if self.normals is not None:
+            from humanfield.models.deephuman import refine_visible_surface
+
+            occ = self.occupancy  # [x, y, z]
+            front = torch.from_numpy(np.where(occ.any(2), occ.argmax(2), occ.shape[2]).T.copy())
+            pc, self.refine_info = refine_visible_surface(pc, faces_t, torch.from_numpy(self.normals), origin, self.voxel, front)
+        cam = self.camera.to(dtype=torch.float32)
+        world = (pc - cam.t[0]) @ cam.R[0]
+        return Mesh(world, faces_t)
+
+    def save(self, path) -> None:
+        """Compressed .npz like the semantic volume's: occupancy (uint8, p >= threshold),
+        probability (uint8, x 255), threshold, origin, voxel_size, the camera and the axes."""
+        from humanfield.io import atomic_path
+
+        cam = self.camera.to_dict()
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(
+                    fh, occupancy=self.occupancy.astype(np.uint8), probability=np.round(self.probability * 255).astype(np.uint8),
+                    threshold=np.float64(self.threshold),
+                    origin=self.origin.astype(np.float64), voxel_size=np.float64(self.voxel), K=np.array(cam["K"]), R=np.array(cam["R"]),
+                    t=np.array(cam["t"]), image_size=np.array([cam["width"], cam["height"]]),
+                    axes=np.array("index [x, y, z]; voxel centre = origin + voxel_size * index, in camera space "
+                                  "(OpenCV: x right, y down, z forward; world = R^T (p - t)); probability = p * 255"),
+                )  # fmt: skip
+
+
+class Detailer:
+    """A trained vol2vol as a function of a fitted body and the photo's person mask:
+    ``predict(vertices, faces, semantics, camera, mask)`` -> :class:`DetailResult`, built the way
+    the training examples are (:func:`~humanfield.models.deephuman_data.examples_from_engine`): the grid around the body, its
+    semantic volume, the mask and the body's semantic map resampled at the grid's columns."""
+
+    def __init__(self, net, data, meta: dict | None = None) -> None:
+        self.net, self.data, self.meta = net.eval(), data, meta or {}
+
+    @classmethod
+    def load(cls, path) -> "Detailer":
+        import json
+
+        from humanfield.models.deephuman import load_network
+
+        net, meta = load_network(path)
+        data = json.loads(meta["run"]).get("data", {})
+        return cls(net, GridConfig.from_dict(data), meta)
+
+    @property
+    def has_refiner(self) -> bool:
+        """Whether the checkpoint's normal refinement was trained (``train_refiner``)."""
+        return "refiner_val" in self.meta
+
+    @torch.no_grad()
+    def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
+                refine: bool = False) -> DetailResult:  # fmt: skip
+        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
+        ``refine``: also the normal refinement's map (the checkpoint must have a trained one)."""
+        if refine and not self.has_refiner:
+            raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
+                             "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
+        import time
+
+        from humanfield.data.engine import volume_semantics
+        from humanfield.models.deephuman import volume_tensor
+        from humanfield.render.raster import parity_occupancy, rasterize
+
+        t0 = time.perf_counter()
+        shape = self.data.volume_shape
+        cam = camera.to(dtype=torch.float32)[0:1]
+        v = vertices.detach().float().reshape(-1, 3)
+        pc = cam.world_to_camera(v[None])[0]
+        origin, voxel = grid_around(pc, shape, self.data.margin)
+        occ = parity_occupancy((pc - origin) / voxel, faces, shape)
+        sem = volume_semantics(occ, pc, faces, semantics, origin, voxel, 2)
+        ras = rasterize(v, faces, cam, attributes=True)
+        sem_map = ras.interpolate(semantics.float(), faces)[0]
+        img = torch.cat([torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
+        depth = float(pc[:, 2].mean())
+        col = columns_image(img, cam, origin, voxel, shape, depth)
+        # The column image as the training examples stored it (uint8).
+        col = (col.clamp(0, 1) * 255).round() / 255
+        t1 = time.perf_counter()
+        vol = volume_tensor(occ, sem)[None]
+        logits = self.net.vol2vol(vol, col[None])[0, 0]  # (Z, Y, X)
+        t2 = time.perf_counter()
+        prob = torch.sigmoid(logits).permute(2, 1, 0).contiguous().numpy()
+        seconds = {"inputs": t1 - t0, "network": t2 - t1}
+        normals = None
+        if refine:
+            from humanfield.models.deephuman import coarse_and_refined
+
+            fine = (columns_image(img, cam, origin, voxel, shape, depth, scale=2).clamp(0, 1) * 255).round() / 255
+            _, ref = coarse_and_refined(self.net, vol, col[None], fine[None])
+            normals = ref[0].numpy()
+            seconds["refiner"] = time.perf_counter() - t2
+        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, seconds, float(self.meta.get("threshold", 0.5)), normals)
