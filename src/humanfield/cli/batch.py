@@ -42,6 +42,7 @@ def cmd_batch(args: argparse.Namespace) -> None:
     except SystemExit:
         msg = [ln for ln in err.getvalue().splitlines() if "error:" in ln]
         raise UserError(f"--options: {msg[-1].split('error:', 1)[1].strip() if msg else 'not valid for ' + args.kind}") from None
+    parsed.command = args.kind  # what the top-level parser would have set
     job_options = parsed.request(parsed).options
     jobs = find_jobs(args.kind, args.input_dir, args.out)
     with _progress() as progress:

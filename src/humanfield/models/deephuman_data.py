@@ -29,7 +29,6 @@ estimate's camera-space vertices at a stride of 2 voxels).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import pathlib
 from typing import Callable
@@ -39,43 +38,7 @@ import torch
 
 from humanfield.geometry.camera import Camera
 # The input geometry and the inference side live with the network's use, not its training data:
-from humanfield.models.deephuman_detail import DetailResult, Detailer, columns_image, grid_around  # noqa: F401
-
-
-@dataclasses.dataclass(frozen=True)
-class Vol2VolDataConfig:
-    """What :func:`make_examples` makes.
-
-    Attributes:
-        volume_shape: (X, Y, Z) voxels; sides multiples of 32.
-        width, height: the engine's render (pixels) before resampling onto the columns.
-        margin: the grid's padding around the estimate's box (fraction of its largest side).
-        body: "perturbed", "truth" or "fitted" (see the module doc).
-        pose_noise: rotation noise of the driven joints (radians, per axis).
-        shape_noise: phenotype noise (clamped to [0, 1]).
-        scale_noise: log-normal std of the scale about the camera centre.
-        world_noise: with "fitted", the metric landmarks' error (metres, per axis).
-        dressed: share of dressed people.
-        batch: engine batch size.
-    """
-
-    volume_shape: tuple[int, int, int] = (64, 96, 64)
-    width: int = 192
-    height: int = 256
-    margin: float = 0.08
-    body: str = "perturbed"
-    pose_noise: float = 0.08
-    shape_noise: float = 0.05
-    scale_noise: float = 0.03
-    world_noise: float = 0.04
-    dressed: float = 0.9
-    batch: int = 8
-
-    def __post_init__(self) -> None:
-        if self.body not in ("perturbed", "truth", "fitted"):
-            raise ValueError(f"body must be 'perturbed', 'truth' or 'fitted', got {self.body!r}")
-        if any(s % 32 for s in self.volume_shape):
-            raise ValueError(f"volume sides {self.volume_shape} must be multiples of 32")
+from humanfield.models.deephuman_detail import DetailResult, Detailer, Vol2VolDataConfig, columns_image, grid_around  # noqa: F401
 
 
 # ---------------------------------------------------------------------- pure functions

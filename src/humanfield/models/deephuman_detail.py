@@ -16,18 +16,45 @@ from humanfield.geometry.camera import Camera
 
 
 @dataclasses.dataclass(frozen=True)
-class GridConfig:
-    """What a Detailer needs of the run's data settings: the volume's (X, Y, Z) voxels and the
-    grid's margin around the body (a fraction of its largest side)."""
+class Vol2VolDataConfig:
+    """What :func:`~humanfield.models.deephuman_data.make_examples` makes, and the grid a
+    :class:`Detailer` builds at inference (``volume_shape``, ``margin``).
+
+    Attributes:
+        volume_shape: (X, Y, Z) voxels; sides multiples of 32.
+        width, height: the engine's render (pixels) before resampling onto the columns.
+        margin: the grid's padding around the estimate's box (fraction of its largest side).
+        body: "perturbed", "truth" or "fitted" (see the module doc).
+        pose_noise: rotation noise of the driven joints (radians, per axis).
+        shape_noise: phenotype noise (clamped to [0, 1]).
+        scale_noise: log-normal std of the scale about the camera centre.
+        world_noise: with "fitted", the metric landmarks' error (metres, per axis).
+        dressed: share of dressed people.
+        batch: engine batch size.
+    """
 
     volume_shape: tuple[int, int, int] = (64, 96, 64)
+    width: int = 192
+    height: int = 256
     margin: float = 0.08
+    body: str = "perturbed"
+    pose_noise: float = 0.08
+    shape_noise: float = 0.05
+    scale_noise: float = 0.03
+    world_noise: float = 0.04
+    dressed: float = 0.9
+    batch: int = 8
 
     @classmethod
-    def from_dict(cls, d: dict) -> "GridConfig":
-        """From a run's ``data`` settings (:class:`~humanfield.models.deephuman_data.Vol2VolDataConfig`'s dict)."""
-        base = cls()
-        return cls(tuple(d.get("volume_shape", base.volume_shape)), float(d.get("margin", base.margin)))
+    def from_dict(cls, d: dict) -> "Vol2VolDataConfig":
+        """From :func:`dataclasses.asdict`'s dict (JSON lists back to tuples)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def __post_init__(self) -> None:
+        if self.body not in ("perturbed", "truth", "fitted"):
+            raise ValueError(f"body must be 'perturbed', 'truth' or 'fitted', got {self.body!r}")
+        if any(s % 32 for s in self.volume_shape):
+            raise ValueError(f"volume sides {self.volume_shape} must be multiples of 32")
 
 
 # ---------------------------------------------------------------------- the input geometry
@@ -147,7 +174,7 @@ class Detailer:
     the training examples are (:func:`~humanfield.models.deephuman_data.examples_from_engine`): the grid around the body, its
     semantic volume, the mask and the body's semantic map resampled at the grid's columns."""
 
-    def __init__(self, net, data, meta: dict | None = None) -> None:
+    def __init__(self, net, data: Vol2VolDataConfig, meta: dict | None = None) -> None:
         self.net, self.data, self.meta = net.eval(), data, meta or {}
 
     @classmethod
@@ -158,7 +185,7 @@ class Detailer:
 
         net, meta = load_network(path)
         data = json.loads(meta["run"]).get("data", {})
-        return cls(net, GridConfig.from_dict(data), meta)
+        return cls(net, Vol2VolDataConfig.from_dict(data), meta)
 
     @property
     def has_refiner(self) -> bool:
