@@ -22,4 +22,7 @@ fi
 if ! command -v chromium >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null
 fi
+# Build the Anny body models, warp's kernels and the marching-cubes tables once, into the cache
+# the commands and the tests share ($HUMANFIELD_CACHE_DIR, default ~/.cache/humanfield): ~2 min.
+.venv/bin/python scripts/warm_cache.py
 echo "installed: $(.venv/bin/humanfield --help | head -1)"

@@ -4,9 +4,10 @@ import pathlib
 import pytest
 import torch
 
-# Reuse one cache (Anny's model build takes ~50 s the first time) across test runs.
+# The tests share the commands' cache ($HUMANFIELD_CACHE_DIR, default ~/.cache/humanfield):
+# scripts/install.sh builds the Anny body models and warp's kernels into it once
+# (scripts/warm_cache.py, ~2 min), so no test pays for the build.
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-os.environ.setdefault("HUMANFIELD_CACHE_DIR", str(ROOT / ".cache"))
 
 
 @pytest.fixture(scope="session")
@@ -28,3 +29,9 @@ def posed_output(body_model):
 
     with torch.no_grad():
         return body_model(sample_bodies(body_model, 1, seed=3))
+
+
+# Under pytest-xdist (the README's `-n 2`), each worker keeps to one torch thread: two workers
+# on two cores, instead of four threads fighting over them.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)

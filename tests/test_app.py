@@ -258,7 +258,6 @@ def server(tmp_path_factory, body_model):
     (base / "cwd").mkdir()
     port = _free_port()
     env = dict(os.environ, TMPDIR=str(base / "tmp"), PYTHONUNBUFFERED="1")
-    env.setdefault("HUMANFIELD_CACHE_DIR", str(ROOT / ".cache"))
     proc = subprocess.Popen([sys.executable, "-m", "humanfield.cli.main", "serve", "--port", str(port), "--max-upload-mb", "3"],
                             cwd=base / "cwd", env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
     lines: list[str] = []

@@ -19,7 +19,6 @@ EXE = str(pathlib.Path(sys.executable).with_name("humanfield"))
 @pytest.fixture()
 def daemon_env(tmp_path, body_model):
     env = dict(os.environ, HUMANFIELD_DAEMON_DIR=str(tmp_path / "d"), HUMANFIELD_DAEMON_SECONDS="1")
-    env.setdefault("HUMANFIELD_CACHE_DIR", str(pathlib.Path(__file__).resolve().parents[1] / ".cache"))
     yield env
     subprocess.run([EXE, "daemon", "stop"], env=env, capture_output=True, timeout=60)
 

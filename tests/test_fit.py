@@ -13,7 +13,7 @@ from humanfield.fields.residual import ResidualField, ResidualMLP, ResidualTrain
 from humanfield.fit import FitConfig, fit_body, guess_units
 from humanfield.fit.objectives import sign_terms, surface_terms
 from humanfield.geometry.transform import Similarity, rotation_about
-from humanfield.observe import clean_mesh, estimate_normals, load_observation, points_observation, scan_observation
+from humanfield.observe import clean_mesh, estimate_normals, load_observation, points_observation
 
 
 def test_surface_and_sign_terms_against_an_analytic_sphere():
@@ -94,17 +94,35 @@ def scan(body_model):
     return make_scan(body_model, 2, "naked", resolution=128)
 
 
-def test_fit_recovers_a_synthetic_scan_in_a_random_frame(body_model, scan):
+@pytest.fixture(scope="module")
+def cli_fit(tmp_path_factory, body_model, scan):
+    """``humanfield fit-scan`` of the module's scan once (effort 0.3, residual at 64^3), shared
+    by the tests of what it recovers and what it writes."""
+    from humanfield.cli.main import main
+    from humanfield.io import save_mesh
+
+    d = tmp_path_factory.mktemp("cli_fit")
+    save_mesh(scan.mesh, d / "scan.ply")
+    out = d / "fit"
+    assert main(["fit-scan", str(d / "scan.ply"), "--out", str(out), "--effort", "0.3", "--resolution", "64", "--retries", "0"]) == 0
+    return out
+
+
+def test_fit_recovers_a_synthetic_scan_in_a_random_frame(body_model, scan, cli_fit):
+    from humanfield.body import BodyParams
+    from humanfield.geometry.transform import Similarity
+
     assert scan.to_scan.scale != 1.0 or not torch.allclose(scan.to_scan.R, torch.eye(3, dtype=torch.float64))
-    obs = scan_observation(scan.mesh, samples=8000)
-    r = fit_body(body_model, obs, FitConfig(iters_pose=90, iters_full=40, retries=0))
-    back = scan.to_scan.inverse().compose(r.to_body.inverse())
-    v = back.apply(r.vertices.double())
+    to_body = Similarity.from_dict(json.loads((cli_fit / "report.json").read_text())["to_body"])
+    with torch.no_grad():
+        vertices = body_model(BodyParams.load_json(cli_fit / "params.json")).vertices[0].double()
+    back = scan.to_scan.inverse().compose(to_body.inverse())
+    v = back.apply(vertices)
     pve = float((v - scan.vertices).norm(dim=-1).mean())
-    assert pve < 0.015, pve
+    assert pve < 0.015, pve  # 10.7 mm when measured (2026-12-22)
     # The recovered frame undoes the scan's units and rotation.
-    assert abs(r.to_body.scale * scan.to_scan.scale - 1) < 1e-9
-    est = r.to_body.R @ scan.to_scan.R  # ~ the identity up to the body's own yaw, now in the params
+    assert abs(to_body.scale * scan.to_scan.scale - 1) < 1e-9
+    est = to_body.R @ scan.to_scan.R  # ~ the identity up to the body's own yaw, now in the params
     assert abs(float(est[2, 2]) - 1) < 0.05  # the up axis is found
 
 
@@ -113,7 +131,10 @@ def test_partial_cloud_fit_with_outliers(body_model, scan):
 
     pts, sensor = partial_view(scan, yaw_deg=30.0, size=128, outliers=0.02)
     obs = points_observation(pts)
-    config = FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist()), iters_pose=90, iters_full=40, retries=0)
+    # 8 hypotheses, 2 carried into the pose stage, 60 / 30 steps: 53 s here instead of 78 s
+    # for the fitter's 16 / 4 and this test's former 90 / 40 (PVE 14.8 mm either way).
+    config = FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist()), hypotheses=8, starts=2, iters_pose=60, iters_full=30,
+                       retries=0)  # fmt: skip
     r = fit_body(body_model, obs, config)
     v = scan.to_scan.inverse().compose(r.to_body.inverse()).apply(r.vertices.double())
     pve = float((v - scan.vertices).norm(dim=-1).mean())
@@ -166,13 +187,11 @@ def test_similarity_round_trip():
     assert torch.allclose(Similarity.from_dict(json.loads(json.dumps(t.to_dict()))).apply(x), t.apply(x))
 
 
-def test_cli_fit_scan_then_repose(tmp_path, body_model, scan):
+def test_cli_fit_scan_then_repose(tmp_path, body_model, scan, cli_fit):
     from humanfield.cli.main import main
-    from humanfield.io import load_mesh, save_mesh
+    from humanfield.io import load_mesh
 
-    save_mesh(scan.mesh, tmp_path / "scan.ply")
-    out = tmp_path / "fit"
-    assert main(["fit-scan", str(tmp_path / "scan.ply"), "--out", str(out), "--effort", "0.3", "--resolution", "64", "--retries", "0"]) == 0
+    out = cli_fit
     for name in ("params.json", "body.ply", "report.json", "preview.png"):
         assert (out / name).is_file(), name
     rep = json.loads((out / "report.json").read_text())

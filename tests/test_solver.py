@@ -166,10 +166,14 @@ def test_frame_hypotheses_find_the_up_axis_in_all_24_axis_frames(body_model):
     g = torch.Generator().manual_seed(0)
     q, _ = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))
     rots.append(q * torch.sign(torch.det(q)))
-    cfg = FitConfig(hypotheses=4)
+    # Every frame with the rest-pose hypotheses (the frame search itself); the random frame and
+    # one frame per up axis also with the 17 real-motion starts (they must not crowd out the
+    # right frame). The full search costs ~2.8 s a frame here, the rest-pose one ~0.4 s.
+    rest_only, full = FitConfig(hypotheses=4, pose_starts=False), FitConfig(hypotheses=4)
     for i, R in enumerate(rots):
         to_scan = Similarity(1000.0 if i % 2 else 1.0, R, torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64) * (1000.0 if i % 2 else 1.0))
         obs = scan_observation(Mesh(to_scan.apply(scan.mesh.vertices.double()), scan.mesh.faces), samples=4000)
+        cfg = full if i % 4 == 1 or i == len(rots) - 1 else rest_only
         best = frame_candidates(obs, body_model, cfg)[0]
         composed = best["frame"].R.double() @ to_scan.R.double()  # body world -> body world
         assert float(composed[2, 2]) > math.cos(math.radians(30)), (i, best["label"])

@@ -1,7 +1,6 @@
 """Single-view clouds: PCD files (against Open3D's writer) and the sensor estimated from the
 cloud (against exact ray casting on spheres and planes)."""
 
-import argparse
 import math
 
 import numpy as np
@@ -10,7 +9,7 @@ import torch
 
 from humanfield.observe import load_observation
 from humanfield.observe.pcd import lzf_decompress, read_pcd
-from humanfield.observe.viewpoint import estimate_viewpoint, occluded_fraction, visible_fraction
+from humanfield.observe.viewpoint import estimate_viewpoint, occluded_fraction
 
 
 def _sphere(n, seed=0):
