@@ -11,6 +11,11 @@ python3.11 -m venv .venv 2>/dev/null || python3 -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q "torch==2.13.0"
 .venv/bin/pip install -q -e ".[test,app]"
+# Build the Anny body models, warp's kernels and the marching-cubes tables once, into the cache
+# the commands and the tests share ($HUMANFIELD_CACHE_DIR, default ~/.cache/humanfield): ~2 min
+# of CPU, run while the downloads below wait on the network.
+.venv/bin/python scripts/warm_cache.py &
+warm=$!
 # The Khronos glTF validator (npm) checks the rigged exports in the tests; node from Debian.
 if ! command -v npm >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   (apt-get update -qq && apt-get install -y -qq nodejs npm) >/dev/null
@@ -22,7 +27,5 @@ fi
 if ! command -v chromium >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   (apt-get update -qq && apt-get install -y -qq chromium) >/dev/null
 fi
-# Build the Anny body models, warp's kernels and the marching-cubes tables once, into the cache
-# the commands and the tests share ($HUMANFIELD_CACHE_DIR, default ~/.cache/humanfield): ~2 min.
-.venv/bin/python scripts/warm_cache.py
+wait "$warm"
 echo "installed: $(.venv/bin/humanfield --help | head -1)"

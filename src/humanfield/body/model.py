@@ -7,6 +7,7 @@ Anny (Apache-2.0 code, CC0 MakeHuman assets) is built once (~50 s) and cached by
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
 import functools
 import threading
@@ -502,14 +503,38 @@ class AnnyBody(BodyModel):
 
 @functools.lru_cache(maxsize=4)
 def load_body_model(name: str = "anny", device: str = "cpu") -> BodyModel:
-    """The process-wide instance of a body model (built or loaded from cache once)."""
-    if name == "anny":
-        return AnnyBody(device=device)
-    if name == "anny-local":
-        return AnnyBody(device=device, local_changes=LOCAL_SHAPE)
-    if name == "anny-proportions":
+    """The process-wide instance of a body model (built or loaded from cache once).
+
+    Processes that build the same model at once (Ray workers, test workers on a fresh cache)
+    take turns: anny writes its cache files in place, so a second process must not read one
+    that is half written."""
+    if name not in ("anny", "anny-local", "anny-proportions"):
+        raise ValueError(f"unknown body model {name!r} (available: 'anny', 'anny-local', 'anny-proportions')")
+    with _build_lock():
+        if name == "anny":
+            return AnnyBody(device=device)
+        if name == "anny-local":
+            return AnnyBody(device=device, local_changes=LOCAL_SHAPE)
         return AnnyBody(device=device, local_changes=PROPORTIONS, name=name)
-    raise ValueError(f"unknown body model {name!r} (available: 'anny', 'anny-local', 'anny-proportions')")
+
+
+@contextlib.contextmanager
+def _build_lock():
+    """An exclusive lock file in anny's cache folder for the time of a model's build or load
+    (POSIX ``flock``; nothing where it is not available)."""
+    from humanfield.paths import anny_cache_dir
+
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    with open(anny_cache_dir() / ".humanfield-build.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # Local modifiers a scan can show (lengths, girths, torso, hips, stomach, chest, head, hands

@@ -61,10 +61,7 @@ def _regress(r: Request, progress: Progress, echo: Echo):
 
     _check_camera(r.options)
     check_out_dir(r.out)
-    res = regress(r.inputs, r.options, progress=progress)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(regress(r.inputs, r.options, progress=progress), r, echo)
 
 
 def _fit(r: Request, progress: Progress, echo: Echo):
@@ -80,40 +77,35 @@ def _fit(r: Request, progress: Progress, echo: Echo):
     return res
 
 
+def _said(res, r: Request, echo: Echo, **write_options):
+    """Write ``res`` to the request's ``out`` and echo its summary line."""
+    res.write(r.out, **write_options)
+    echo(res.summary(r.out))
+    return res
+
+
 def _repose(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.scan import repose
 
-    res = repose(r.inputs[0], r.options, progress=progress)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(repose(r.inputs[0], r.options, progress=progress), r, echo)
 
 
 def _animate(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.motion import animate
 
-    res = animate(r.inputs[0], r.options, out_name=r.out)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(animate(r.inputs[0], r.options, out_name=r.out), r, echo)
 
 
 def _mesh(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.body import mesh
 
-    res = mesh(r.inputs[0], r.options, progress=progress)
-    res.write(r.out, report=r.options.report)
-    echo(res.summary(r.out))
-    return res
+    return _said(mesh(r.inputs[0], r.options, progress=progress), r, echo, report=r.options.report)
 
 
 def _render(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.body import render
 
-    res = render(r.options, out_name=r.out, progress=progress)
-    res.write(r.out, report=r.options.report)
-    echo(res.summary(r.out))
-    return res
+    return _said(render(r.options, out_name=r.out, progress=progress), r, echo, report=r.options.report)
 
 
 def _sample(r: Request, progress: Progress, echo: Echo):
@@ -127,28 +119,19 @@ def _sample(r: Request, progress: Progress, echo: Echo):
 def _synthetic_scan(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.body import synthetic_scan
 
-    res = synthetic_scan(r.options)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(synthetic_scan(r.options), r, echo)
 
 
 def _mocap_import(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.motion import mocap_import
 
-    res = mocap_import(r.inputs[0], r.options, out_name=r.out)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(mocap_import(r.inputs[0], r.options, out_name=r.out), r, echo)
 
 
 def _mocap_preview(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.motion import mocap_preview
 
-    res = mocap_preview(r.inputs[0], r.options)
-    res.write(r.out)
-    echo(res.summary(r.out))
-    return res
+    return _said(mocap_preview(r.inputs[0], r.options), r, echo)
 
 
 JOBS: dict[str, JobSpec] = {s.name: s for s in (
