@@ -68,7 +68,7 @@ def test_no_import_cycle_in_the_package():
     assert _cyclic({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c"]  # the checker finds one
     mods = _modules()
     graph = {m: _imports(m, f, mods) for m, f in mods.items()}
-    assert "humanfield.jobs.photo" in graph["humanfield.jobs"] and "humanfield.jobs" in graph["humanfield.cli.photo"]
+    assert "humanfield.jobs.runner" in graph["humanfield.cli.common"] and "humanfield.jobs" in graph["humanfield.cli.photo"]
     assert not _cyclic(graph), f"modules on an import cycle: {_cyclic(graph)}"
 
 
@@ -78,7 +78,8 @@ def test_faces_import_no_cli_and_inference_no_trainer():
     for m in faces:
         bad = [t for t in _imports(m, mods[m], mods) if t == "humanfield.cli" or t.startswith("humanfield.cli.")]
         assert not bad, (m, bad)
-    trainers = {"humanfield.models.train", "humanfield.models.imphmr_train", "humanfield.models.deephuman_train", "humanfield.models.deephuman_data"}
+    trainers = {"humanfield.models.train", "humanfield.models.imphmr_train", "humanfield.models.deephuman_train", "humanfield.models.deephuman_data",
+                "humanfield.models.pose_prior_train"}
     inference = ["humanfield.models.imphmr", "humanfield.models.deephuman", "humanfield.models.deephuman_detail", "humanfield.models.imghum",
                  "humanfield.fields.neural"] + [m for m in mods if m.startswith(("humanfield.fit", "humanfield.jobs"))]  # fmt: skip
     for m in inference:

@@ -189,7 +189,8 @@ def _train_pose_prior(args: argparse.Namespace) -> None:
     import torch
 
     from humanfield.body import load_body_model
-    from humanfield.models.pose_prior import PosePriorConfig, train_pose_prior
+    from humanfield.models.pose_prior import PosePriorConfig
+    from humanfield.models.pose_prior_train import train_pose_prior
 
     if args.threads:
         torch.set_num_threads(args.threads)

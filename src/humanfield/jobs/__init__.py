@@ -26,26 +26,35 @@ runner and the web app. This module imports nothing heavy: torch and the models 
 job runs.
 """
 
-from humanfield.errors import HumanfieldError, InputError
-from humanfield.jobs.body import MeshResult, RenderResult, SampleResult, SyntheticScanResult, mesh, render, sample, synthetic_scan
-from humanfield.jobs.motion import AnimateResult, MocapResult, PreviewResult, animate, mocap_import, mocap_preview
-from humanfield.jobs.options import (
-    AnimateOptions,
-    FitOptions,
-    FitPointsOptions,
-    MeshOptions,
-    MocapImportOptions,
-    MocapPreviewOptions,
-    ReconstructOptions,
-    RegressOptions,
-    RenderOptions,
-    ReposeOptions,
-    SampleOptions,
-    SyntheticScanOptions,
-)
-from humanfield.jobs.photo import PhotoResult, RegressResult, reconstruct, regress
-from humanfield.jobs.runner import JOBS, Request, run
-from humanfield.jobs.scan import FitResult, ReposeResult, fit_points, fit_scan, repose
+import importlib
+
+# Where each public name lives; loaded on first use, so that the CLI (which builds a Request
+# before it knows whether the daemon will run it) imports only the options.
+_WHERE = {
+    "HumanfieldError": "humanfield.errors", "InputError": "humanfield.errors",
+    "JOBS": "humanfield.jobs.runner", "Request": "humanfield.jobs.runner", "run": "humanfield.jobs.runner",
+    **dict.fromkeys(("reconstruct", "regress", "PhotoResult", "RegressResult"), "humanfield.jobs.photo"),
+    **dict.fromkeys(("fit_scan", "fit_points", "repose", "FitResult", "ReposeResult"), "humanfield.jobs.scan"),
+    **dict.fromkeys(("mesh", "render", "sample", "synthetic_scan", "MeshResult", "RenderResult", "SampleResult", "SyntheticScanResult"),
+                    "humanfield.jobs.body"),
+    **dict.fromkeys(("animate", "mocap_import", "mocap_preview", "AnimateResult", "MocapResult", "PreviewResult"), "humanfield.jobs.motion"),
+    **dict.fromkeys(("ReconstructOptions", "RegressOptions", "FitOptions", "FitPointsOptions", "ReposeOptions", "AnimateOptions",
+                     "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions",
+                     "MocapPreviewOptions"), "humanfield.jobs.options"),
+}  # fmt: skip
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(_WHERE[name]), name)
+        globals()[name] = value  # the next lookup is a plain attribute
+        return value
+    raise AttributeError(f"module 'humanfield.jobs' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))
+
 
 __all__ = [
     "HumanfieldError", "InputError", "JOBS", "Request", "run",
