@@ -82,6 +82,8 @@ def test_faces_import_no_cli_and_inference_no_trainer():
                 "humanfield.models.pose_prior_train"}
     inference = ["humanfield.models.imphmr", "humanfield.models.deephuman", "humanfield.models.deephuman_detail", "humanfield.models.imghum",
                  "humanfield.fields.neural"] + [m for m in mods if m.startswith(("humanfield.fit", "humanfield.jobs"))]  # fmt: skip
+    # The evaluation job (humanfield eval) runs the trainers' own validation code: not inference.
+    inference.remove("humanfield.jobs.learn")
     for m in inference:
         bad = sorted(_imports(m, mods[m], mods) & trainers)
         assert not bad, (m, bad)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from humanfield.cli.common import UserError, _progress, _training_progress
+from humanfield.cli.common import UserError, _training_progress, cmd_job
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -211,80 +211,14 @@ def _train_pose_prior(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}/pose_prior.safetensors: {meta['steps']} steps, {meta['seconds']:.0f} s, sigma {meta['sigma']:.4f}")
 
 
-def cmd_eval(args: argparse.Namespace) -> None:
-    """humanfield eval imghum: the network's meshes against the exact bodies of held-out samples."""
-    from humanfield.io import save_json
-    from humanfield.models.evaluate import evaluate_imghum, summary_lines
+def request_eval(args: argparse.Namespace):
+    """humanfield eval imghum|pose-prior|imphmr: a learned model against held-out data (the job
+    :func:`humanfield.jobs.evaluate`)."""
+    from humanfield.jobs import EvalOptions, Request
 
-    if args.what == "pose-prior":
-        from humanfield.body import load_body_model
-        from humanfield.models.pose_prior import evaluate_pose_prior, load_pose_prior
-
-        model = load_body_model()
-        prior = load_pose_prior(model, args.checkpoint)
-        report = {s: evaluate_pose_prior(model, prior, s) for s in ("val", "test")}
-        if args.report:
-            save_json(report, args.report)
-        for s, r in report.items():
-            m = r["mpjpe_mm"]
-            print(f"{s} subjects ({r['poses']} poses): AUC vs uniform sampler {r['auc_vs_uniform_sampler']:.4f}, "
-                  f"encode-decode MPJPE {m['mean']:.1f} mm mean, {m['p95']:.1f} mm p95")
-        return
-    if args.what == "imphmr":
-        return _eval_imphmr(args)
-    if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr)")
-    if args.bodies < 1:
-        raise UserError("--bodies must be at least 1")
-    if not 16 <= args.resolution <= 1024:
-        raise UserError("--resolution must lie in [16, 1024]")
-    with _progress() as progress:
-        report = evaluate_imghum(args.checkpoint, bodies=args.bodies, seed=args.seed, resolution=args.resolution, progress=progress)
-    if args.report:
-        save_json(report, args.report)
-    for line in summary_lines(report):
-        print(line)
-
-
-def _eval_imphmr(args: argparse.Namespace) -> None:
-    """humanfield eval imphmr: the regressor on the validation shards (held-out mocap subjects)."""
-    import json
-    import pathlib
-
-    from humanfield.body import load_body_model
-    from humanfield.io import save_json
-    from humanfield.models.imphmr import BodyHead, default_checkpoint, load_network
-    from humanfield.models.imphmr_train import evaluate_regressor, load
-    from humanfield.paths import cache_dir
-
-    ckpt = pathlib.Path(args.checkpoint) if args.checkpoint else default_checkpoint()
-    if not ckpt.is_file():
-        raise UserError(f"no regressor checkpoint at {ckpt}")
-    net, meta = load_network(ckpt)
-    data = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
-    model = load_body_model()
-    paths = sorted(data.glob(f"val-*-{net.cfg.input_size}-*.safetensors"))
-    if not paths:
-        if args.data:
-            raise UserError(f"no validation shards in {data} (humanfield train imphmr makes them)")
-        # Make the checkpoint's own validation set (held-out subjects, its data seed + 1).
-        from humanfield.models.imphmr_train import ImpHMRRun, generate
-
-        run = ImpHMRRun.from_dict(json.loads(meta["run"])) if "run" in meta else ImpHMRRun()
-        print(f"making {run.train.val_examples} validation examples of the held-out subjects in {data} (once)")
-        paths = generate(model, data, run.train, net.cfg.input_size, splits=("val",))["val"]
-    report = {}
-    for flip in (False, True) if args.flip else (False,):
-        r = evaluate_regressor(net, BodyHead(model), load(paths), esv_subjects=args.esv_subjects, flip=flip)
-        report["flip" if flip else "plain"] = r
-        print(f"{'mirror-averaged' if flip else 'plain'}: PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm (median {r['median_pa_mpjpe_mm']:.1f}), "
-              f"MPJPE about the hips {r['mpjpe_hips_mm']:.1f} mm, root {r['orient_deg']:.1f} deg, phenotype MAE {r['shape_mae']:.3f} "
-              f"(the mean's {r['shape_mae_of_mean']:.3f})" + (f", ESV {r['esv']:.4f}" if "esv" in r else "")
-              + (f"; the lifting path's own landmarks {r['lifted_pa_mpjpe_mm']:.1f} mm" if "lifted_pa_mpjpe_mm" in r else "")
-              + (f"; the body after inverse kinematics onto them (what `regress` gives) {r['ik_pa_mpjpe_mm']:.1f} mm, about the hips {r['ik_mpjpe_hips_mm']:.1f} mm" if "ik_pa_mpjpe_mm" in r else "")
-              + (f"; the body with the feature map hidden {r['view_hidden_pa_mpjpe_mm']:.1f} mm" if "view_hidden_pa_mpjpe_mm" in r else ""))  # fmt: skip
-    if args.report:
-        save_json({"checkpoint": str(ckpt), "step": meta.get("step"), **report}, args.report)
+    o = EvalOptions(what=args.what, data=args.data, flip=args.flip, esv_subjects=args.esv_subjects, checkpoint=args.checkpoint, bodies=args.bodies,
+                    seed=args.seed, resolution=args.resolution, report=args.report)  # fmt: skip
+    return Request("eval", [], args.report or "", o)
 
 
 def add_parsers(sub) -> None:
@@ -313,4 +247,4 @@ def add_parsers(sub) -> None:
     p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
     p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
     p.add_argument("--report", help="write the full report (per body, per part) as JSON")
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=cmd_job, request=request_eval)

@@ -20,7 +20,8 @@ job                  options                      result
 :func:`render`       :class:`RenderOptions`       :class:`RenderResult` (a PNG)
 ===================  ===========================  ====================================
 
-and :func:`sample`, :func:`synthetic_scan`, :func:`mocap_import`, :func:`mocap_preview`.
+and :func:`sample`, :func:`synthetic_scan`, :func:`mocap_import`, :func:`mocap_preview`,
+:func:`evaluate` (the learned models against held-out data).
 :class:`Request` and :func:`run` are a job as data, for the CLI, the daemon, the batch
 runner and the web app. This module imports nothing heavy: torch and the models load when a
 job runs.
@@ -40,7 +41,8 @@ _WHERE = {
     **dict.fromkeys(("animate", "mocap_import", "mocap_preview", "AnimateResult", "MocapResult", "PreviewResult"), "humanfield.jobs.motion"),
     **dict.fromkeys(("ReconstructOptions", "RegressOptions", "FitOptions", "FitPointsOptions", "ReposeOptions", "AnimateOptions",
                      "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions",
-                     "MocapPreviewOptions"), "humanfield.jobs.options"),
+                     "MocapPreviewOptions", "EvalOptions"), "humanfield.jobs.options"),
+    **dict.fromkeys(("evaluate", "EvalResult"), "humanfield.jobs.learn"),
 }  # fmt: skip
 
 
@@ -59,9 +61,9 @@ def __dir__() -> list[str]:
 __all__ = [
     "HumanfieldError", "InputError", "JOBS", "Request", "run",
     "reconstruct", "regress", "fit_scan", "fit_points", "repose", "animate", "mesh", "render",
-    "sample", "synthetic_scan", "mocap_import", "mocap_preview",
+    "sample", "synthetic_scan", "mocap_import", "mocap_preview", "evaluate",
     "ReconstructOptions", "RegressOptions", "FitOptions", "FitPointsOptions", "ReposeOptions", "AnimateOptions",
-    "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions", "MocapPreviewOptions",
+    "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions", "MocapPreviewOptions", "EvalOptions",
     "PhotoResult", "RegressResult", "FitResult", "ReposeResult", "AnimateResult", "MeshResult", "RenderResult",
-    "SampleResult", "SyntheticScanResult", "MocapResult", "PreviewResult",
+    "SampleResult", "SyntheticScanResult", "MocapResult", "PreviewResult", "EvalResult",
 ]  # fmt: skip

@@ -293,3 +293,31 @@ class MocapPreviewOptions:
     count: int = 6
     frames: Sequence[int] | None = None
     size: int = 256
+
+
+@dataclasses.dataclass
+class EvalOptions:
+    """``eval``: a learned model against held-out data.
+
+    Attributes:
+        what: "imghum" (IoU, Chamfer, NC, semantics on held-out bodies), "pose-prior" (AUC and
+            MPJPE on held-out subjects) or "imphmr" (3D errors on held-out subjects' renders).
+        data: imphmr: the training-data cache holding the validation shards.
+        flip: imphmr: also the mirror-averaged prediction.
+        esv_subjects: imphmr: ESV over the phenotypes from 360 rendered views of this many.
+        checkpoint: the model's file (None: the shipped one).
+        bodies, seed, resolution: imghum: held-out bodies, their sampler seed, the octree's
+            marching-cubes resolution.
+        report: also write the full report as JSON here.
+    """
+
+    what: str = "imghum"
+    data: str | None = None
+    flip: bool = False
+    esv_subjects: int = 0
+    checkpoint: str | None = None
+    bodies: int = 100
+    seed: int = 7
+    resolution: int = 256
+    report: str | None = None
+

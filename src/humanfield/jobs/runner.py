@@ -134,6 +134,17 @@ def _mocap_preview(r: Request, progress: Progress, echo: Echo):
     return _said(mocap_preview(r.inputs[0], r.options), r, echo)
 
 
+def _evaluate(r: Request, progress: Progress, echo: Echo):
+    from humanfield.jobs.learn import evaluate
+
+    res = evaluate(r.options, progress=progress, echo=echo)
+    if r.options.report:
+        res.write(r.options.report)
+    for line in res.summary():
+        echo(line)
+    return res
+
+
 JOBS: dict[str, JobSpec] = {s.name: s for s in (
     JobSpec("reconstruct", opts.ReconstructOptions, _reconstruct, True),
     JobSpec("regress", opts.RegressOptions, _regress, False),
@@ -147,6 +158,7 @@ JOBS: dict[str, JobSpec] = {s.name: s for s in (
     JobSpec("synthetic-scan", opts.SyntheticScanOptions, _synthetic_scan, False),
     JobSpec("mocap-import", opts.MocapImportOptions, _mocap_import, False),
     JobSpec("mocap-preview", opts.MocapPreviewOptions, _mocap_preview, False),
+    JobSpec("eval", opts.EvalOptions, _evaluate, True),
 )}  # fmt: skip
 
 
