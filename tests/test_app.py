@@ -324,11 +324,10 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
         time.sleep(2.0)
         before = _shot(page)
 
-        # The example photo: progress, then the body in the 3D view.
-        _upload(page, str(PHOTO))
-        _wait_text(page, "reconstruct ryota.png", 30)
-        # Meanwhile a second tab (its own session) sends a photo with nobody in it: it waits
-        # its turn behind the first, then gets the command's one-line refusal.
+        # A second tab (its own session) sends a photo with nobody in it right after the example
+        # photo: it waits its turn behind the first, then gets the command's one-line refusal.
+        # Both tabs are open before either upload, so the second job is queued while the first
+        # runs (reconstruct takes seconds; opening a tab on a loaded machine can take as long).
         other = browser.new_page(viewport={"width": 900, "height": 700})
         other.goto(server["url"])
         _wait_text(other, "Waiting for a file", 60)
@@ -336,12 +335,18 @@ def test_web_app_end_to_end_in_chromium(server, body_model, tmp_path):
 
         noise = io.BytesIO()
         Image.fromarray(np.random.default_rng(0).integers(0, 256, (384, 256, 3), dtype=np.uint8)).save(noise, "PNG")
+
+        # The example photo: progress, then the body in the 3D view.
+        _upload(page, str(PHOTO))
+        _wait_text(page, "reconstruct ryota.png", 30)
         other.locator("input[type=file]").set_input_files({"name": "noise.png", "mimeType": "image/png", "buffer": noise.getvalue()})
         _wait_text(other, "queued, 1 job ahead", 30)
         text = _wait_text(page, "done in", 300, fail_on="Refused: reconstruct")
         assert "Mask IoU with the detector" in text
         refusal = _wait_text(other, "Refused: reconstruct noise.png", 120, fail_on=None)
         assert "Traceback" not in refusal
+        line = next(ln for ln in refusal.splitlines() if "Refused: reconstruct noise.png" in ln)
+        assert line.startswith("Refused: reconstruct noise.png: no person found") and "/" not in line, line
         other.close()
         time.sleep(3.0)  # the view's last frames
         after = _shot(page)

@@ -175,6 +175,8 @@ class Session:
                 if not is_bad_input(exc):
                     raise
                 error = one_line(exc)
+                for given in request.inputs:  # the server's upload path means nothing to the person
+                    error = error.replace(f"{given}: ", "").replace(given, pathlib.Path(given).name)
             else:
                 error = None
             if self.closed:  # whatever the job wrote after the tab closed goes too
