@@ -1,13 +1,16 @@
 """Training data for imGHUM, synthesised from the body model and cached in shards on disk.
 
-For each body of the seeded sampler (:func:`humanfield.body.sample_bodies`):
+For each body (the seeded hand-set sampler, :func:`humanfield.body.sample_bodies`; or, with
+``poses="mocap"``/``"mix"``, real poses of the pose set's training subjects on population shapes,
+:func:`humanfield.data.poses.sample_people`):
 
 * ``surface``: points on the skin (area-uniform) with their unit normals, semantics and part;
 * ``near``: surface points moved by Gaussian noise (half with each of ``near_sigma``), with the
   exact signed distance and the semantics of the nearest surface point (``MeshField``);
 * ``uniform``: points uniform in the body's box padded by ``pad`` metres, with exact signed
   distance and semantics;
-* the body's :class:`~humanfield.models.imghum.Skeleton`, so training never runs the body model.
+* the body's :class:`~humanfield.models.imghum.Skeleton`, so training never runs the body model,
+  and its ``body_pose`` (so a network can code the pose its own way).
 
 Shard ``i`` holds the bodies ``sample_bodies(model, shard_size, seed=config.seed + i)``; a shard
 is a safetensors file named by the data configuration's hash, so changed settings never mix
@@ -30,7 +33,15 @@ from humanfield.models.imghum import PartSpec, Skeleton, build_part_spec, option
 @dataclasses.dataclass(frozen=True)
 class ImGHUMDataConfig:
     """What the training set holds. Defaults follow imGHUM's per-body sampling (512 surface,
-    256 near, 256 uniform points)."""
+    256 near, 256 uniform points).
+
+    Attributes:
+        poses: "uniform" (the hand-set sampler, the first checkpoints), "mocap" (frames of the
+            pose set's training subjects, mirrored at random, ``perturb`` radians of noise and
+            ``limb_mix`` as in :func:`humanfield.data.poses.mocap_poses`, on shapes from Anny's
+            population model, children included) or "mix" (``uniform_fraction`` of each shard
+            from the sampler, the rest from real motion).
+    """
 
     bodies: int = 4096
     shard_size: int = 256
@@ -40,8 +51,16 @@ class ImGHUMDataConfig:
     uniform: int = 256
     near_sigma: tuple[float, float] = (0.005, 0.03)
     pad: float = 0.1
+    poses: str = "uniform"
+    uniform_fraction: float = 0.25
+    perturb: float = 0.03
+    limb_mix: float = 0.3
 
     def __post_init__(self) -> None:
+        if self.poses not in ("uniform", "mocap", "mix"):
+            raise ValueError(f"poses must be 'uniform', 'mocap' or 'mix', got {self.poses!r}")
+        if not 0 <= self.uniform_fraction <= 1:
+            raise ValueError("uniform_fraction must lie in [0, 1]")
         if self.bodies < 1 or self.shard_size < 1:
             raise ValueError("bodies and shard_size must be positive")
         if min(self.surface, self.near, self.uniform) < 1:
@@ -54,6 +73,9 @@ class ImGHUMDataConfig:
     def key(self) -> str:
         d = dataclasses.asdict(self)
         d.pop("bodies")  # more bodies extend the same shards
+        if self.poses == "uniform":  # the first data sets' names stay as they were
+            for k in ("poses", "uniform_fraction", "perturb", "limb_mix"):
+                d.pop(k)
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
 
     def to_dict(self) -> dict:
@@ -108,7 +130,29 @@ def synthesize(model, params, config: ImGHUMDataConfig, seed: int, spec: PartSpe
     }
     data = {k: v.float() if v.is_floating_point() else v for k, v in data.items()}
     data.update({k: v.float() for k, v in skel.as_dict("skeleton.").items()})
+    data["params.body_pose"] = params.body_pose.float()
     return data
+
+
+def shard_people(model, config: ImGHUMDataConfig, index: int):
+    """The bodies of shard ``index`` (``shard_size`` of them; a pure function of the config)."""
+    from humanfield.body.params import BodyParams
+    from humanfield.body.sampler import sample_bodies
+    from humanfield.data.poses import _on_ground, mocap_poses, population_shapes
+
+    seed = config.seed + index
+    n = config.shard_size
+    if config.poses == "uniform":
+        return sample_bodies(model, n, seed=seed)
+    k = int(round(config.uniform_fraction * n)) if config.poses == "mix" else 0
+    orient, pose, _ = mocap_poses(model, n - k, seed=seed * 3 + 1, split="train", perturb=config.perturb, limb_mix=config.limb_mix)
+    mocap = _on_ground(model, orient, pose, population_shapes(model, n - k, seed=seed * 3 + 2))
+    if k == 0:
+        return mocap
+    uni = sample_bodies(model, k, seed=seed)
+    cat = lambda a, b: torch.cat([a.to(b.dtype), b])  # noqa: E731
+    return BodyParams(cat(uni.global_orient, mocap.global_orient), cat(uni.body_pose, mocap.body_pose), cat(uni.transl, mocap.transl),
+                      cat(uni.shape, mocap.shape), model.name)  # fmt: skip
 
 
 def shard_path(root: pathlib.Path, config: ImGHUMDataConfig, index: int) -> pathlib.Path:
@@ -122,7 +166,6 @@ def generate_shards(
     """Write the missing shards (all, or those in ``shards``) and return every shard's path."""
     from safetensors.torch import save_file
 
-    from humanfield.body.sampler import sample_bodies
     from humanfield.io import atomic_path
 
     root = pathlib.Path(root)
@@ -134,7 +177,7 @@ def generate_shards(
         paths.append(path)
         if not path.is_file():
             size = min(config.shard_size, config.bodies - i * config.shard_size)
-            params = sample_bodies(model, config.shard_size, seed=config.seed + i)[:size]
+            params = shard_people(model, config, i)[:size]
             data = synthesize(model, params, config, seed=config.seed + i, spec=spec)
             path.parent.mkdir(parents=True, exist_ok=True)
             meta = {"format": "humanfield.imghum_data/1", "config": json.dumps(config.to_dict()), "shard": str(i)}

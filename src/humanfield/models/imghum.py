@@ -95,6 +95,13 @@ class ImGHUMConfig:
         beta: Softplus sharpness (IGR / imGHUM use 100).
         local_scale: metres per unit of the networks' input coordinates (a limb's thickness,
             so that the default initialisation already resolves features of that size).
+        pose_joints: the joints whose rotations condition the parts: "sampler" (the hand-set
+            sampler's 22 posed joints, as the first checkpoints) or "driven" (every joint the
+            pose set's real motion drives: also the five spine links, the neck, the clavicles,
+            the pelvis sides and the toes; a crouch or a bow is mostly spine).
+        pose_code: how a joint's rotation is coded: "euler" (xyz Euler angles, imGHUM) or
+            "rot6d" (the first two columns of the rotation matrix minus the identity's:
+            continuous, where Euler angles jump for the large rotations of real poses).
     """
 
     parts: Literal["parts", "single"] = "parts"
@@ -105,8 +112,14 @@ class ImGHUMConfig:
     activation: Literal["softplus", "silu"] = "softplus"
     beta: float = 100.0
     local_scale: float = 0.1
+    pose_joints: Literal["sampler", "driven"] = "sampler"
+    pose_code: Literal["euler", "rot6d"] = "euler"
 
     def __post_init__(self) -> None:
+        if self.pose_joints not in ("sampler", "driven"):
+            raise ValueError(f"pose_joints must be 'sampler' or 'driven', got {self.pose_joints!r}")
+        if self.pose_code not in ("euler", "rot6d"):
+            raise ValueError(f"pose_code must be 'euler' or 'rot6d', got {self.pose_code!r}")
         if self.parts not in ("parts", "single"):
             raise ValueError(f"parts must be 'parts' or 'single', got {self.parts!r}")
         if self.width < 4 or self.depth < 1:
@@ -132,7 +145,8 @@ class Skeleton:
         frames: (B, P, 4, 4) world transforms of the parts' reference bones.
         segments: (B, S, 2, 3) routing segment end points, metres.
         radius: (B, P) capsule radius of each part (median distance of its skin to its segments).
-        pose: (B, D) Euler angles (xyz, radians) of the joints the sampler poses.
+        pose: (B, D) code of the conditioning joints' rotations (:func:`pose_code`: xyz Euler
+            angles in radians, or 6D rotation features; ``spec.code_dim`` numbers per joint).
         shape: (B, C) shape code in [0, 1].
     """
 
@@ -176,6 +190,11 @@ class PartSpec:
     seg_part: list[int]  # (S,) part of each segment
     pose_joints: list[int]  # (D / 3,) indices into body_pose of the coded joints
     part_joints: list[list[int]]  # per part: positions in pose_joints of its conditioning joints
+    code: str = "euler"  # pose code per joint: "euler" (3 numbers) or "rot6d" (6)
+
+    @property
+    def code_dim(self) -> int:
+        return 6 if self.code == "rot6d" else 3
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -185,8 +204,9 @@ class PartSpec:
         return cls(**d)
 
 
-def build_part_spec(model) -> PartSpec:
-    """The index tables for an Anny body model."""
+def build_part_spec(model, pose_joints: str = "sampler", code: str = "euler") -> PartSpec:
+    """The index tables for an Anny body model; ``pose_joints`` and ``code`` as in
+    :class:`ImGHUMConfig`."""
     from humanfield.body.sampler import hinge_limits, pose_limits
 
     bones = list(model.bone_labels)
@@ -195,7 +215,14 @@ def build_part_spec(model) -> PartSpec:
     seg = [(pi, s) for pi, p in enumerate(PART_NAMES) for s in _SEGMENTS[p]]
     ball, _, _ = pose_limits(model)
     hinges = [h[0] for h in hinge_limits(model)]
-    pose_joints = sorted(set(ball) | set(hinges))
+    joints = sorted(set(ball) | set(hinges))
+    if pose_joints == "driven":
+        from humanfield.data.poses import load_pose_set
+
+        names = model.joint_names
+        joints = sorted(set(joints) | {names.index(n) for n in load_pose_set("train").driven if n in names})
+    elif pose_joints != "sampler":
+        raise ValueError(f"pose_joints must be 'sampler' or 'driven', got {pose_joints!r}")
     # Part adjacency from the bone tree: a bone and its parent in different parts connect them.
     adj = {p: {p} for p in range(len(PART_NAMES))}
     for b, q in enumerate(parents):
@@ -203,7 +230,7 @@ def build_part_spec(model) -> PartSpec:
             pb, pq = PART_NAMES.index(bone_to_part(bones[b])), PART_NAMES.index(bone_to_part(bones[q]))
             adj[pb].add(pq)
             adj[pq].add(pb)
-    joint_part = [PART_NAMES.index(bone_to_part(bones[j + 1])) for j in pose_joints]
+    joint_part = [PART_NAMES.index(bone_to_part(bones[j + 1])) for j in joints]
     part_joints = [[i for i, jp in enumerate(joint_part) if jp in adj[p]] for p in range(len(PART_NAMES))]
     return PartSpec(
         frame_bones=frame_bones,
@@ -212,8 +239,9 @@ def build_part_spec(model) -> PartSpec:
         seg_factor=[float(s[2]) for _, s in seg],
         seg_axis=[s[3] == "axis" for _, s in seg],
         seg_part=[pi for pi, _ in seg],
-        pose_joints=pose_joints,
+        pose_joints=joints,
         part_joints=part_joints,
+        code=code,
     )
 
 
@@ -241,10 +269,15 @@ def _segments(spec: PartSpec, transforms: torch.Tensor) -> torch.Tensor:
 
 
 def pose_code(spec: PartSpec, body_pose: torch.Tensor) -> torch.Tensor:
-    """(B, J, 3) rotation vectors -> (B, 3 * len(pose_joints)) xyz Euler angles. Differentiable."""
+    """(B, J, 3) rotation vectors -> (B, code_dim * len(pose_joints)): xyz Euler angles
+    (radians) or 6D features (R[:, :2] - I[:, :2], zero at rest). Differentiable."""
     import roma
 
     rv = body_pose[:, spec.pose_joints]
+    if spec.code == "rot6d":
+        R = roma.rotvec_to_rotmat(rv)
+        eye = torch.eye(3, dtype=R.dtype, device=R.device)
+        return (R[..., :2] - eye[:, :2]).flatten(1)
     return roma.rotvec_to_euler("xyz", rv).flatten(1)
 
 
@@ -321,17 +354,17 @@ class ImGHUM(nn.Module):
         self.shape_dim = 6
         if config.parts == "parts":
             self.nets = nn.ModuleList(
-                _MLP(3 * len(j) + self.shape_dim, config.width, config.depth, config.beta, config.activation) for j in spec.part_joints
+                _MLP(spec.code_dim * len(j) + self.shape_dim, config.width, config.depth, config.beta, config.activation) for j in spec.part_joints
             )
         else:
             width = config.single_width or self._matched_width()
-            self.nets = nn.ModuleList([_MLP(3 * len(spec.pose_joints) + self.shape_dim, width, config.depth, config.beta, config.activation)])
+            self.nets = nn.ModuleList([_MLP(spec.code_dim * len(spec.pose_joints) + self.shape_dim, width, config.depth, config.beta, config.activation)])
 
     def _matched_width(self) -> int:
         target = sum(
-            _param_count(3 * len(j) + self.shape_dim, self.config.width, self.config.depth) for j in self.spec.part_joints
+            _param_count(self.spec.code_dim * len(j) + self.shape_dim, self.config.width, self.config.depth) for j in self.spec.part_joints
         )
-        cond = 3 * len(self.spec.pose_joints) + self.shape_dim
+        cond = self.spec.code_dim * len(self.spec.pose_joints) + self.shape_dim
         w = 4
         while _param_count(cond, w + 1, self.config.depth) <= target:
             w += 1
@@ -343,7 +376,7 @@ class ImGHUM(nn.Module):
         if part is None:
             return torch.cat([skel.pose, shape], dim=1)
         idx = self.spec.part_joints[part]
-        pose = skel.pose.view(skel.batch_size, -1, 3)[:, idx].flatten(1)
+        pose = skel.pose.view(skel.batch_size, -1, self.spec.code_dim)[:, idx].flatten(1)
         return torch.cat([pose, shape], dim=1)
 
     def routing(self, points: torch.Tensor, skel: Skeleton) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -475,7 +508,7 @@ def _param_count(cond: int, width: int, depth: int) -> int:
 
 def build_imghum(model, config: ImGHUMConfig = ImGHUMConfig(), seed: int = 0) -> ImGHUM:
     """A freshly initialised network for a body model (seeded)."""
-    spec = build_part_spec(model)
+    spec = build_part_spec(model, config.pose_joints, config.pose_code)
     neutral = model.neutral_params()
     with torch.no_grad():
         out = model(neutral)

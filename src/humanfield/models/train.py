@@ -277,6 +277,12 @@ def train(
     num_bodies = data["surface_points"].shape[0]
 
     net = build_imghum(model, run.model, seed=cfg.init_seed).to(dev)
+    if "params.body_pose" in data:  # the pose as this network codes it (joints, Euler or 6D)
+        from humanfield.models.imghum import pose_code
+
+        data["skeleton.pose"] = pose_code(net.spec, data.pop("params.body_pose"))
+    elif run.model.pose_joints != "sampler" or run.model.pose_code != "euler":
+        raise ValueError("these training shards hold no body poses; regenerate them for this network's pose code")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step = 0
     last = out / "last.safetensors"
