@@ -25,8 +25,10 @@ def cmd_train(args: argparse.Namespace) -> None:
         return _train_deephuman(args)
     if args.what == "deephuman-normals":
         return _train_deephuman_normals(args)
+    if args.what == "scan-start":
+        return _train_scan_start(args)
     if args.what != "imghum":
-        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman, deephuman-normals)")
+        raise UserError(f"unknown model {args.what!r} (available: imghum, pose-prior, imphmr, deephuman, deephuman-normals, scan-start)")
     run = RunConfig.load(args.config) if args.config else RunConfig()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -104,6 +106,38 @@ def _train_imphmr(args: argparse.Namespace) -> None:
         )
     last = pathlib.Path(args.out) / "last.safetensors"
     print(f"wrote {path}" + (f" (resumable state in {last})" if last.is_file() else " (a run of the lifting path alone: nothing to resume)"))
+
+
+def _train_scan_start(args: argparse.Namespace) -> None:
+    """humanfield train scan-start: the fitters' learned start on the engine's scans and views (resumable)."""
+    import pathlib
+
+    import torch
+
+    from humanfield.body import load_body_model
+    from humanfield.models.scan_start_train import ScanRunConfig, train
+    from humanfield.paths import cache_dir
+
+    run = _run_config(ScanRunConfig, args.config)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = pathlib.Path(args.data) if args.data else cache_dir() / "scan_data"
+    with _training_progress("percent") as bar:
+        data_task = bar.add_task("training data", total=1.0, terms="")
+        stop = min(args.iterations or run.train.iterations, run.train.iterations)
+        train_task = bar.add_task("training", total=stop, terms="")
+
+        def on_log(rec: dict) -> None:
+            terms = f"part {rec['part']:.3f} code {rec['code']:.4f}"
+            if "val_corr_median_m" in rec:
+                terms += f" | held-out accuracy {rec['val_part_accuracy']:.3f}, correspondence {100 * rec['val_corr_median_m']:.1f} cm"
+            bar.update(train_task, completed=rec["step"], terms=terms)
+
+        path = train(
+            load_body_model(), run, args.out, data_dir, iterations=args.iterations, max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+            on_log=on_log, on_data=lambda stage, f: bar.update(data_task, completed=f, description=stage),
+        )
+    print(f"wrote {path} (resumable state in {pathlib.Path(args.out) / 'last.safetensors'})")
 
 
 def _train_deephuman(args: argparse.Namespace) -> None:
@@ -223,8 +257,8 @@ def request_eval(args: argparse.Namespace):
 
 def add_parsers(sub) -> None:
     """Add this group's commands to the ``humanfield`` subparsers."""
-    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable; deephuman-normals: its normal refinement, resumable)")
-    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman", "deephuman-normals"])
+    p = sub.add_parser("train", help="train a learned model (imghum: the implicit body network, resumable; pose-prior: the VAE over real poses; imphmr: the image regressor, resumable; deephuman: vol2vol, resumable; deephuman-normals: its normal refinement, resumable; scan-start: the fitters' learned start, resumable)")
+    p.add_argument("what", choices=["imghum", "pose-prior", "imphmr", "deephuman", "deephuman-normals", "scan-start"])
     p.add_argument("--from", dest="from_checkpoint", help="deephuman-normals: the trained vol2vol checkpoint whose H stays frozen")
     p.add_argument("--config", help="JSON or TOML with sections model, data, train (default: the built-in defaults)")
     p.add_argument("--out", required=True, help="run directory (checkpoints, log); an existing one is resumed")
