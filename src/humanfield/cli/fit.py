@@ -13,7 +13,7 @@ def fit_options(args: argparse.Namespace):
 
     common = dict(units=args.units, up=args.up, clothing=args.dressed, residual=not args.no_residual, resolution=args.resolution,
                   effort=args.effort, seed=args.seed, retries=args.retries, pose_prior=args.pose_prior, shape_space=args.shape_space,
-                  body_field=args.body_field)  # fmt: skip
+                  body_field=args.body_field, start=args.start)  # fmt: skip
     if args.command == "fit-points":
         return FitPointsOptions(**common, complete=args.complete, viewpoint=args.viewpoint, use_viewpoint=not args.no_viewpoint)
     return FitOptions(**common)
@@ -50,6 +50,9 @@ def add_parsers(sub) -> None:
         p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "local"],
                        help="phenotypes: Anny's 6; local: also 36 MakeHuman local modifiers (limb lengths and girths, torso, hips, ...)")
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
+        p.add_argument("--start", default="search", choices=["search", "learned"],
+                       help="search: the hypotheses and staged search; learned: the scan-start network places the body first "
+                            "(per-point parts and correspondences), the search is its fallback")  # fmt: skip
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
             p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),

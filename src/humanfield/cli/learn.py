@@ -251,7 +251,7 @@ def request_eval(args: argparse.Namespace):
     from humanfield.jobs import EvalOptions, Request
 
     o = EvalOptions(what=args.what, data=args.data, flip=args.flip, esv_subjects=args.esv_subjects, checkpoint=args.checkpoint, bodies=args.bodies,
-                    seed=args.seed, resolution=args.resolution, report=args.report)  # fmt: skip
+                    seed=args.seed, resolution=args.resolution, report=args.report, poses=args.poses)  # fmt: skip
     return Request("eval", [], args.report or "", o)
 
 
@@ -280,5 +280,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--bodies", type=int, default=100)
     p.add_argument("--seed", type=int, default=7, help="sampler seed of the held-out bodies (training uses 100000+)")
     p.add_argument("--resolution", type=int, default=256, help="octree marching-cubes resolution of the network's meshes")
+    p.add_argument("--poses", default="mocap", choices=["mocap", "uniform"],
+                   help="imghum: mocap (the pose set's held-out test subjects, population shapes) or uniform (the hand-set sampler, legacy)")
     p.add_argument("--report", help="write the full report (per body, per part) as JSON")
     p.set_defaults(func=cmd_job, request=request_eval)

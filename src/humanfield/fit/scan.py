@@ -86,6 +86,15 @@ class FitConfig:
         w_free: weight of the free-space term (single views with a viewpoint).
         body_field: the body's field in the full stage's data terms: "exact" (``MeshField``
             of the posed mesh) or "neural" (the imGHUM network, ``NeuralField``).
+        start: "learned": the scan-start network's per-point parts and correspondences
+            (:mod:`humanfield.models.scan_start`) place the body, the search is the fallback
+            when that fit does not converge; "search": the hypotheses and staged search only.
+        start_checkpoint: the scan-start network (default: the shipped one).
+        starts_learned: up-axis hypotheses the learned start carries (the best by its rigid fit).
+        iters_corr, w_corr, corr_scale: the most Adam steps of the learned start's fit to its
+            correspondences, their weight beside the Chamfer term in the pose stage (and
+            ``w_corr_full`` in the full stage), and
+            their robust scale (m).
     """
 
     partial: bool = False
@@ -124,6 +133,15 @@ class FitConfig:
     w_pose_learned: float = 1e-4
     w_shape: float = 0.0005
     w_free: float = 1.0
+    start: str = "search"
+    start_checkpoint: str | None = None
+    iters_corr: int = 150
+    lr_corr: float = 0.05
+    corr_prior: float = 0.1
+    starts_learned: int = 2
+    w_corr: float = 0.3
+    w_corr_full: float = 0.1
+    corr_scale: float = 0.1
 
 
 @dataclasses.dataclass
@@ -239,12 +257,9 @@ def _up_candidates(pts: torch.Tensor, config: FitConfig) -> list[tuple[torch.Ten
     return ups
 
 
-def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(), template: _Template | None = None) -> list[dict]:
-    """(frame, pose) hypotheses, best first: dicts with ``frame`` (data -> body Similarity,
-    rigidly aligned to its template), ``pose`` ((J, 3) starting pose), ``shape`` ((S,)),
-    ``score`` (robust rigid Chamfer, m) and ``label``. At most ``config.hypotheses``."""
-    template = template or _Template(model)
-    g = torch.Generator().manual_seed(config.seed)
+def _units(obs: Observation3D, config: FitConfig) -> tuple[str, float]:
+    """The data's units (``config.units`` or guessed from the extent) and metres per unit;
+    a ValueError when the data is not the size of a person."""
     pts = obs.points.double()
     ext = pts.amax(0) - pts.amin(0)
     units = config.units or guess_units(float(ext.max()))
@@ -256,6 +271,17 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(),
         across = f"{size:.3g} m" if units == "m" else f"{float(ext.max()):.3g} {units} ({size:.3g} m)"
         raise ValueError(f"{obs.source or 'the data'}: {across} across is not the size of a person "
                          f"(0.25-3 m){'' if config.units else '; give --units if the guess is wrong'}")  # fmt: skip
+    return units, scale
+
+
+def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(), template: _Template | None = None) -> list[dict]:
+    """(frame, pose) hypotheses, best first: dicts with ``frame`` (data -> body Similarity,
+    rigidly aligned to its template), ``pose`` ((J, 3) starting pose), ``shape`` ((S,)),
+    ``score`` (robust rigid Chamfer, m) and ``label``. At most ``config.hypotheses``."""
+    template = template or _Template(model)
+    g = torch.Generator().manual_seed(config.seed)
+    pts = obs.points.double()
+    units, scale = _units(obs, config)
     poses, pose_names = start_poses(model, config.pose_starts)
     tv, th = _template_bodies(model, poses, template)
     sub = _subsample(pts * scale, 300, g)
@@ -308,6 +334,101 @@ def frame_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(),
         frame = Similarity(f.scale, Rw @ f.R.double(), Rw @ f.t.double() + t[k].double())
         out.append({"frame": frame, "pose": c["pose"], "shape": c["shape"], "score": float(score[k]), "label": c["label"]})
     return out
+
+
+_NETWORKS: dict[str, object] = {}
+
+
+def scan_start_network(path: str | None = None):
+    """The scan-start network (``path``, else the shipped checkpoint), loaded once."""
+    from humanfield.models.scan_start import ScanStartNet, default_checkpoint
+
+    key = str(path or default_checkpoint())
+    if key not in _NETWORKS:
+        _NETWORKS[key] = ScanStartNet.load(key).requires_grad_(False)
+    return _NETWORKS[key]
+
+
+# The parts whose correspondences place the body rigidly: they move least with the pose.
+_TRUNK = ("torso", "pelvis", "neck", "head")
+
+
+def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(), net=None, template: _Template | None = None) -> dict:
+    """The learned start: for every up-axis candidate, the network's per-point parts and
+    correspondences on ``config.chamfer_points``-ish points of the data, a weighted Kabsch
+    alignment of the mean body's matched trunk vertices onto them (the body's orientation) and
+    the template shape of the data's height.
+
+    Returns ``{"cands": [...], "index": (N,) data point indices, "vid": (C, N) matched vertices,
+    "weight": (C, N) their weights, "seconds": float}``; each candidate is a dict as
+    :func:`frame_candidates` gives (``frame`` Z-up and centred, ``pose`` the rest pose,
+    ``shape``, ``score``: the weighted mean residual of the Kabsch fit in metres, ``label``)
+    plus the body's ``orient`` and ``transl``; candidates best first."""
+    from humanfield.body.parts import PART_NAMES
+    from humanfield.geometry.procrustes import rigid_fit
+    from humanfield.geometry.rotations import rotmat_to_rotvec
+    from humanfield.models.scan_start import correspondences, predict
+
+    t0 = time.perf_counter()
+    net = net or scan_start_network(config.start_checkpoint)
+    template = template or _Template(model)
+    g = torch.Generator().manual_seed(config.seed)
+    units, scale = _units(obs, config)
+    pts = obs.points.double() * scale
+    ups = _up_candidates(obs.points.double(), config)
+    count = 2048
+    index = torch.randint(pts.shape[0], (count,), generator=g) if pts.shape[0] < count else torch.randperm(pts.shape[0], generator=g)[:count]
+    frames, qs = [], []
+    for up, _ in ups:
+        R_up = _rotation_to_z(up)
+        q = pts[index] @ R_up.T
+        c = (q.amax(0) + q.amin(0)) / 2
+        frames.append(Similarity(scale, R_up, -c))
+        qs.append((q - c).float())
+    _, out = predict(net, torch.stack(qs), count=count, generator=g)
+    trunk = torch.tensor([PART_NAMES.index(n) for n in _TRUNK])
+    with torch.no_grad():
+        rest = model(model.neutral_params(1)).vertices[0].double()
+    cands, vids, weights = [], [], []
+    for k, (frame, q) in enumerate(zip(frames, qs)):
+        one = type(out)(out.part_logits[k], out.code[k])
+        vid, w = correspondences(model, one)
+        on_trunk = torch.isin(model.part[vid], trunk) & (w > 0)
+        wk = torch.where(on_trunk, w, torch.zeros_like(w)) if int(on_trunk.sum()) >= 30 else w
+        if float(wk.sum()) <= 0:
+            continue
+        R, t = rigid_fit(rest[vid], q.double(), wk.double())
+        resid = ((rest[vid] @ R.T + t - q.double()).norm(dim=-1) * w).sum() / w.sum().clamp_min(1e-9)
+        height = float(q[:, 2].max() - q[:, 2].min())
+        shape = template.shapes[template.nearest(height)].float()
+        orient = rotmat_to_rotvec(R.float()[None])[0]
+        with torch.no_grad():  # translation: the matched vertices' centroid onto the data's
+            v = model(BodyParams(orient[None], torch.zeros(1, model.num_joints, 3), torch.zeros(1, 3), shape[None], model.name)).vertices[0]
+        ww = (w / w.sum().clamp_min(1e-9))[:, None].float()
+        transl = (ww * (q - v[vid])).sum(0)
+        cands.append({"frame": frame, "pose": torch.zeros(model.num_joints, 3), "shape": shape, "orient": orient, "transl": transl,
+                      "score": float(resid), "label": f"units {units}, up {ups[k][1]}, learned start"})  # fmt: skip
+        vids.append(vid)
+        weights.append(w)
+    if not cands:
+        raise ValueError(f"{obs.source or 'the data'}: the learned start found no body points; try --start search")
+    # The up axes whose correspondences agree rigidly about as well as the best one's (a wrong
+    # up axis gives a network's muddled answer that fits worse); at most ``starts_learned``.
+    order = sorted(range(len(cands)), key=lambda i: cands[i]["score"])
+    order = [i for i in order if cands[i]["score"] <= 1.5 * cands[order[0]]["score"] + 0.01][: config.starts_learned]
+    return {"cands": [cands[i] for i in order], "index": index, "vid": torch.stack([vids[i] for i in order]),
+            "weight": torch.stack([weights[i] for i in order]).float(), "seconds": time.perf_counter() - t0}  # fmt: skip
+
+
+def corr_term(ctx: Context) -> torch.Tensor:
+    """(B,) weighted robust distance between the learned start's points and their matched
+    body vertices (each hypothesis's frame)."""
+    d, hyp = ctx.data, ctx.hyp
+    f = hyp.tags["frame"]
+    x = d["pts"][f][:, d["corr_index"]]
+    v = _gather(ctx.output.vertices, d["corr_vid"][f])
+    w = d["corr_weight"][f]
+    return (w * robust((x - v).norm(dim=-1), d["corr_scale"])).sum(1) / w.sum(1).clamp_min(1e-9)
 
 
 def _refined_R(w: torch.Tensor, k: int, cand: dict) -> torch.Tensor:
@@ -547,7 +668,7 @@ def _far_fraction(model, hyp: Hypotheses, pts: torch.Tensor, config: FitConfig, 
     return float((d > _fail_limit(config)).mean())
 
 
-SCAN_TERMS = {"chamfer": chamfer_term, "full": full_term, "pose_prior": pose_prior_term, "shape_prior": shape_prior_term}
+SCAN_TERMS = {"chamfer": chamfer_term, "corr": corr_term, "full": full_term, "pose_prior": pose_prior_term, "shape_prior": shape_prior_term}
 
 
 def _prior_weight(prior: PosePrior, config: FitConfig) -> float:
@@ -576,7 +697,30 @@ def fit_body(
 
     ``on_stage(name, params, frame)`` is called after each stage with the best hypothesis.
     The report holds seconds per stage, each stage's losses and kept hypotheses, the chosen
-    frame, ``converged`` and (when not) ``failure``."""
+    frame, ``converged`` and (when not) ``failure``.
+
+    With ``config.start == "learned"`` the scan-start network places the body first
+    (:func:`learned_candidates`); when that fit does not converge the search runs as above and
+    the fit that leaves less data unexplained is kept (``report["fallback"]``)."""
+    if config.start not in ("learned", "search"):
+        raise ValueError(f"start must be 'learned' or 'search', got {config.start!r}")
+    if config.start == "learned":
+        learned = learned_candidates(obs, model, config)
+        first = _fit_search(model, obs, config, progress, on_stage, pose_prior, learned=learned)
+        first.report["start"] = "learned"
+        if first.report["converged"]:
+            return first
+        second = fit_body(model, obs, dataclasses.replace(config, start="search"), progress, on_stage, pose_prior)
+        a, b = first.report, second.report
+        better = (b["data_far_fraction"], b["data_to_body_m"]) < (a["data_far_fraction"], a["data_to_body_m"])
+        best = second if better else first
+        secs = {k: a["seconds"].get(k, 0.0) + b["seconds"].get(k, 0.0) for k in set(a["seconds"]) | set(b["seconds"])}
+        best.report["seconds"] = secs
+        best.report["start"] = "learned"
+        best.report["fallback"] = {"kept": "search" if better else "learned", "far_fraction_learned": a["data_far_fraction"],
+                                   "far_fraction_search": b["data_far_fraction"], "frame_learned": a["frame"],
+                                   "seconds": b["seconds"]["total"]}  # fmt: skip
+        return best
     first = _fit_search(model, obs, config, progress, on_stage, pose_prior)
     if first.report["converged"] or not config.wide_hypotheses or config.wide_hypotheses <= config.hypotheses:
         return first
@@ -602,8 +746,11 @@ def _fit_search(
     progress: Progress | None = None,
     on_stage: Callable[[str, BodyParams, Similarity], None] | None = None,
     pose_prior: PosePrior | None = None,
+    learned: dict | None = None,
 ) -> FitResult:
-    """One search of :func:`fit_body` (hypotheses, stages, the best fit) with ``config`` as given."""
+    """One search of :func:`fit_body` (hypotheses, stages, the best fit) with ``config`` as given;
+    with ``learned`` (:func:`learned_candidates`) its hypotheses replace the search's and a fit
+    to their correspondences replaces the global and score stages."""
     from scipy.spatial import cKDTree
 
     if config.body_field not in ("exact", "neural"):
@@ -613,8 +760,8 @@ def _fit_search(
     seconds: dict[str, float] = {}
     g = torch.Generator().manual_seed(config.seed)
     template = _Template(model)
-    cands = frame_candidates(obs, model, config, template)
-    seconds["frame"] = time.perf_counter() - t_start
+    cands = frame_candidates(obs, model, config, template) if learned is None else learned["cands"]
+    seconds["frame"] = time.perf_counter() - t_start if learned is None else learned["seconds"]
     prior = pose_prior or HandSetPosePrior(model)
     w_pose = _prior_weight(prior, config)
     report: dict = {"candidates": [{"frame": c["label"], "score": round(c["score"], 5)} for c in cands[:8]]}
@@ -640,7 +787,9 @@ def _fit_search(
         "oriented": obs.mesh is not None or config.viewpoint is not None, "network": network,
         "chamfer_points": 600, "body_points": 800,
     }  # fmt: skip
-    hyp = Hypotheses(model, torch.zeros(len(cands), 3), torch.zeros(len(cands), 3), torch.stack([c["pose"] for c in cands]),
+    orient = torch.stack([c.get("orient", torch.zeros(3)) for c in cands])
+    transl = torch.stack([c.get("transl", torch.zeros(3)) for c in cands])
+    hyp = Hypotheses(model, orient, transl, torch.stack([c["pose"] for c in cands]),
                      torch.stack([c["shape"] for c in cands]), free=prior.free, labels=[c["label"] for c in cands])  # fmt: skip
     hyp.tags["frame"] = torch.arange(len(cands))
     stages_report = []
@@ -656,13 +805,27 @@ def _fit_search(
     priors = {"pose_prior": w_pose, "shape_prior": config.w_shape}
     lrs = {"transl": 0.5, "shape": 2.0, "pose": 2.0}
     t1 = time.perf_counter()
-    # Rigid first (a pose moved before the frame settles twists limbs into wrong basins).
-    hyp = stage(Stage("global", ("orient", "transl", "shape"), {"chamfer": 1.0, "shape_prior": config.w_shape}, config.iters_global,
-                      lr=0.01, lr_scale=lrs), hyp)  # fmt: skip
-    hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.01,
-                      lr_scale=lrs, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
+    pose_terms = {"chamfer": 1.0, **priors}
+    if learned is None:
+        # Rigid first (a pose moved before the frame settles twists limbs into wrong basins).
+        hyp = stage(Stage("global", ("orient", "transl", "shape"), {"chamfer": 1.0, "shape_prior": config.w_shape}, config.iters_global,
+                          lr=0.01, lr_scale=lrs), hyp)  # fmt: skip
+        hyp = stage(Stage("score", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_score, lr=0.01,
+                          lr_scale=lrs, keep=min(config.starts, hyp.size)), hyp)  # fmt: skip
+    else:
+        # The body onto the network's correspondences (IP-Net's fit to its own predictions):
+        # no nearest-point matching, so no basin to fall into; the data terms then finish it.
+        data.update(corr_index=learned["index"], corr_vid=learned["vid"], corr_weight=learned["weight"], corr_scale=config.corr_scale)
+        corr_priors = {"pose_prior": w_pose * config.corr_prior, "shape_prior": config.w_shape}
+        hyp = stage(Stage("corr", ("orient", "transl", "pose", "shape"), {"corr": 1.0, **corr_priors}, config.iters_corr, lr=config.lr_corr,
+                          lr_scale=lrs, patience=config.patience, tol=config.tol, keep=min(config.starts, hyp.size),
+                          rank_by=("corr",)), hyp)  # fmt: skip
+        report["learned_start"] = {"seconds_network": learned["seconds"], "seconds_corr": stages_report[-1]["seconds"],
+                                   "kabsch_residual_m": [c["score"] for c in cands]}  # fmt: skip
+        if config.w_corr > 0:
+            pose_terms["corr"] = config.w_corr
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
-    hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), {"chamfer": 1.0, **priors}, config.iters_pose, lr=0.01,
+    hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), pose_terms, config.iters_pose, lr=0.01,
                       lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size), hyp)  # fmt: skip
     # A limb in the wrong basin (a leg swung the wrong way, an arm down that is up) leaves
     # data far from the body: re-start the limbs from other poses and keep what explains more.
@@ -723,7 +886,10 @@ def _fit_search(
             grad = _field_gradients(MeshField(vb[b], model.faces), pts[int(f)])
             nrm[int(f)] = torch.where(((nrm[int(f)] * grad).sum(-1) < 0)[:, None], -nrm[int(f)], nrm[int(f)])
         data["nrm"] = nrm
-    hyp = stage(Stage("full", ("orient", "transl", "pose", "shape"), {"full": 1.0, **priors}, config.iters_full, lr=0.01,
+    full_terms = {"full": 1.0, **priors}
+    if learned is not None and config.w_corr_full > 0:
+        full_terms["corr"] = config.w_corr_full
+    hyp = stage(Stage("full", ("orient", "transl", "pose", "shape"), full_terms, config.iters_full, lr=0.01,
                       lr_scale=lrs, eta_min=0.1, patience=config.patience, tol=config.tol, rank_by=("full",)), hyp)  # fmt: skip
     # The fit that explains the data best (robust mean data-to-body distance).
     results = []

@@ -27,3 +27,21 @@ def procrustes_align(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     rot = u @ torch.diag_embed(diag) @ vh
     scale = (s * diag).sum(-1) / var_s
     return scale[..., None, None] * xs @ rot.transpose(-1, -2) + mu_t
+
+
+def rigid_fit(source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-squares rotation and translation (Kabsch) with ``R @ s + t ~ target``.
+
+    Args:
+        source, target: (N, 3) corresponding points; weights: (N,) non-negative (default 1).
+    Returns:
+        R (3, 3) proper rotation, t (3,).
+    """
+    w = torch.ones(source.shape[0], dtype=source.dtype) if weights is None else weights.to(source.dtype)
+    w = w / w.sum().clamp_min(1e-12)
+    mu_s, mu_t = (w[:, None] * source).sum(0), (w[:, None] * target).sum(0)
+    cov = ((target - mu_t) * w[:, None]).T @ (source - mu_s)
+    u, _, vh = torch.linalg.svd(cov)
+    d = torch.sign(torch.det(u @ vh))
+    rot = u @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ vh
+    return rot, mu_t - rot @ mu_s

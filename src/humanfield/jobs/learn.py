@@ -45,7 +45,7 @@ def evaluate(options: EvalOptions | None = None, *, progress: Progress | None = 
         raise InputError("--bodies must be at least 1")
     if not 16 <= o.resolution <= 1024:
         raise InputError("--resolution must lie in [16, 1024]")
-    report = evaluate_imghum(o.checkpoint, bodies=o.bodies, seed=o.seed, resolution=o.resolution, progress=progress or no_progress)
+    report = evaluate_imghum(o.checkpoint, bodies=o.bodies, seed=o.seed, resolution=o.resolution, progress=progress or no_progress, poses=o.poses)
     return EvalResult(report, list(summary_lines(report)))
 
 

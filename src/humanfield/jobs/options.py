@@ -94,6 +94,8 @@ class FitOptions:
         pose_prior: "hand" or "learned".
         shape_space: "phenotypes" (Anny's 6) or "local" (also 36 MakeHuman local modifiers).
         body_field: the body's field in the final data terms, "exact" or "neural".
+        start: "search" (hypotheses and a staged search) or "learned" (the scan-start network
+            places the body first; the search is its fallback).
     """
 
     units: str | None = None
@@ -107,6 +109,7 @@ class FitOptions:
     pose_prior: str = "hand"
     shape_space: str = "phenotypes"
     body_field: str = "exact"
+    start: str = "search"
 
 
 @dataclasses.dataclass
@@ -308,6 +311,8 @@ class EvalOptions:
         checkpoint: the model's file (None: the shipped one).
         bodies, seed, resolution: imghum: held-out bodies, their sampler seed, the octree's
             marching-cubes resolution.
+        poses: imghum: "mocap" (the pose set's test subjects, population shapes) or "uniform"
+            (the hand-set sampler: the legacy case).
         report: also write the full report as JSON here.
     """
 
@@ -320,4 +325,5 @@ class EvalOptions:
     seed: int = 7
     resolution: int = 256
     report: str | None = None
+    poses: str = "mocap"
 

@@ -168,6 +168,7 @@ def _fit(path, o: FitOptions, points_mode: bool, progress: Progress | None, echo
         iters_full=int(100 * o.effort),
         seed=o.seed,
         body_field=o.body_field,
+        start=o.start,
     )
     rconf = ResidualTrainConfig(steps=int(1500 * o.effort), seed=o.seed)
     fit = fit_observation(model, obs, config, residual=o.residual, residual_config=rconf, resolution=o.resolution,

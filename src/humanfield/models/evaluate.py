@@ -83,16 +83,27 @@ def evaluate_body(net, model, params, resolution: int = 256, samples: int = 20_0
 
 def evaluate_imghum(
     checkpoint=None, bodies: int = 100, seed: int = 7, resolution: int = 256, samples: int = 20_000,
-    iou_samples: int = 100_000, model=None, progress: Callable[[str, float], None] | None = None,
+    iou_samples: int = 100_000, model=None, progress: Callable[[str, float], None] | None = None, poses: str = "mocap",
 ) -> dict:
-    """The evaluation report (JSON-ready): per body, per part, and summary means / medians."""
+    """The evaluation report (JSON-ready): per body, per part, and summary means / medians.
+
+    ``poses``: "mocap" (the pose set's held-out test subjects on population shapes:
+    :func:`humanfield.data.poses.sample_people`) or "uniform" (the hand-set sampler's bodies,
+    ``sample_bodies``: the legacy case)."""
     from humanfield.body import load_body_model, sample_bodies
     from humanfield.models.imghum import ImGHUM, default_checkpoint, parameter_count
 
     model = model or load_body_model()
     net = checkpoint if isinstance(checkpoint, ImGHUM) else ImGHUM.load(checkpoint or default_checkpoint())
     net = net.eval().requires_grad_(False)
-    params = sample_bodies(model, bodies, seed=seed)
+    if poses == "mocap":
+        from humanfield.data.poses import sample_people
+
+        params = sample_people(model, bodies, seed=seed, poses="mocap", split="test")
+    elif poses == "uniform":
+        params = sample_bodies(model, bodies, seed=seed)
+    else:
+        raise ValueError(f"poses must be 'mocap' or 'uniform', got {poses!r}")
     per_body = []
     for i in range(bodies):
         per_body.append(evaluate_body(net, model, params[i], resolution, samples, iou_samples, seed=seed * 1000 + i))
@@ -117,6 +128,7 @@ def evaluate_imghum(
         "parameters": parameter_count(net),
         "bodies": bodies,
         "seed": seed,
+        "poses": poses,
         "resolution": resolution,
         "samples": samples,
         "iou_samples": iou_samples,
@@ -127,11 +139,14 @@ def evaluate_imghum(
     }
 
 
+_POSE_WORDS = {"mocap": "test subjects' poses, population shapes", "uniform": "hand-set sampler"}
+
+
 def summary_lines(report: dict) -> list[str]:
     s = report["summary"]
     lines = [
         f"imGHUM ({report['parameters']} parameters, step {report['checkpoint_step']}) on {report['bodies']} held-out bodies "
-        f"(seed {report['seed']}, meshes at {report['resolution']}^3):",
+        f"({_POSE_WORDS.get(report.get('poses', 'uniform'), report.get('poses'))}, seed {report['seed']}, meshes at {report['resolution']}^3):",
         f"  IoU {s['iou']['mean']:.4f} mean / {s['iou']['median']:.4f} median",
         f"  Chamfer x1e-3 {s['chamfer_x1e3']['mean']:.4f} mean / {s['chamfer_x1e3']['median']:.4f} median",
         f"  normal consistency {s['nc']['mean']:.4f} mean",

@@ -1,0 +1,167 @@
+"""The learned scan start: its correspondences, its place in the fitter (and the fallback when
+it is wrong), its training (resumable, able to overfit) and the shipped checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import pytest
+import torch
+
+from humanfield.models.scan_start import OUTLIER, ScanStartConfig, ScanStartNet, ScanStartOutput, correspondences
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = ScanStartConfig(grid=16, point_features=8, channels=(8, 16, 32), head=32)
+
+
+class _Given(torch.nn.Module):
+    """A stand-in network that answers fixed per-point predictions (for every up axis)."""
+
+    def __init__(self, logits: torch.Tensor, code: torch.Tensor) -> None:
+        super().__init__()
+        self.logits, self.code = logits, code
+
+    def forward(self, x: torch.Tensor) -> ScanStartOutput:
+        b = x.shape[0]
+        return ScanStartOutput(self.logits[None].expand(b, -1, -1), self.code[None].expand(b, -1, -1))
+
+
+def _one_hot(part: torch.Tensor) -> torch.Tensor:
+    logits = torch.full((part.shape[0], OUTLIER + 1), -10.0)
+    logits[torch.arange(part.shape[0]), part] = 10.0
+    return logits
+
+
+def _given_for(model, scan, obs, config, wrong: bool = False) -> _Given:
+    """The true parts and codes of the points the fitter's learned start will look at (the same
+    seeded subset), or (``wrong``) every point called the top of the head."""
+    g = torch.Generator().manual_seed(config.seed)
+    m = obs.points.shape[0]
+    idx = torch.randperm(m, generator=g)[:2048] if m >= 2048 else torch.randint(m, (2048,), generator=g)
+    body = scan.to_scan.inverse().apply(obs.points.double()[idx]).float()
+    vid = torch.cdist(body, scan.vertices.float()).argmin(1)
+    part, code = model.part[vid], model.semantics[vid]
+    if wrong:
+        top = int(model.semantics[:, 2].argmax())
+        part, code = torch.full_like(part, int(model.part[top])), model.semantics[top].expand(2048, 3).clone()
+    return _Given(_one_hot(part), code)
+
+
+def test_exact_predictions_give_back_the_true_vertices(body_model):
+    """Codes and parts read off the body's own vertices match those very vertices (or a vertex
+    within a millimetre of its rest position: seams duplicate a few), and outliers and unsure points are dropped."""
+    g = torch.Generator().manual_seed(0)
+    vid = torch.randperm(body_model.semantics.shape[0], generator=g)[:500]
+    logits = _one_hot(body_model.part[vid])
+    logits[:50] = _one_hot(torch.full((50,), OUTLIER))
+    logits[50:60] = 0.0  # uniform: probability 1/17
+    got, w = correspondences(body_model, ScanStartOutput(logits, body_model.semantics[vid]))
+    same = (body_model.semantics[got[60:]] - body_model.semantics[vid[60:]]).norm(dim=-1) < 1e-3  # cdist in float32
+    assert bool(same.all()) and float((got[60:] == vid[60:]).float().mean()) > 0.95
+    assert bool((w[:60] == 0).all()) and bool((w[60:] > 0.99).all())
+
+
+def test_network_shapes_and_files(tmp_path):
+    net = ScanStartNet(TINY)
+    x = torch.randn(2, 300, 3) * 0.4
+    out = net(x)
+    assert out.part_logits.shape == (2, 300, OUTLIER + 1) and out.code.shape == (2, 300, 3)
+    assert float(out.code.min()) >= 0 and float(out.code.max()) <= 1
+    net.save(tmp_path / "n.safetensors", {"step": "3"})
+    back = ScanStartNet.load(tmp_path / "n.safetensors")
+    assert back.meta["step"] == "3" and back.config == TINY
+    with torch.no_grad():
+        assert torch.allclose(back(x).part_logits, net.eval()(x).part_logits, atol=1e-6)
+    with pytest.raises(ValueError, match="not a scan-start checkpoint"):
+        from safetensors.torch import save_file
+
+        save_file({"a": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "x"})
+        ScanStartNet.load(tmp_path / "other.safetensors")
+
+
+def test_learned_start_on_true_correspondences_finds_a_crouch(body_model):
+    """With the truth as its predictions, the learned path places a held-out crouching person
+    that the fitter's search is known to miss (benchmarks: fit:naked:2:hard)."""
+    from humanfield.data.synthetic import make_scan
+    from humanfield.fit import FitConfig
+    from humanfield.fit.scan import _fit_search, learned_candidates
+    from humanfield.observe import scan_observation
+
+    scan = make_scan(body_model, 100, "naked", resolution=96, poses="hard:crouch")
+    obs = scan_observation(scan.mesh)
+    config = FitConfig(start="learned", iters_pose=60, iters_full=40)
+    given = _given_for(body_model, scan, obs, config)
+    start = learned_candidates(obs, body_model, config, net=given)
+    fit = _fit_search(body_model, obs, config, learned=start)
+    v = scan.to_scan.inverse().compose(fit.to_body.inverse()).apply(fit.vertices.double())
+    pve = float((v - scan.vertices).norm(dim=-1).mean())
+    assert fit.report["converged"], fit.report.get("failure")
+    assert pve < 0.02, pve
+    assert "learned_start" in fit.report and fit.report["stages"][0]["stage"] == "corr"
+
+
+def test_a_wrong_learned_start_falls_back_to_the_search(body_model, monkeypatch):
+    """Every point called the top of the head: the learned fit does not converge, the search
+    runs and its fit is kept and reported (a person in the hand-set sampler's pose, whom the
+    search finds on its own, so that the test is of the fallback)."""
+    from humanfield.data.synthetic import make_scan
+    from humanfield.fit import FitConfig
+    import humanfield.fit.scan as fs
+    from humanfield.observe import scan_observation
+
+    scan = make_scan(body_model, 2, "naked", resolution=128)  # test_fit's scan
+    obs = scan_observation(scan.mesh)
+    config = FitConfig(start="learned", iters_pose=45, iters_full=30, retries=0)  # as fit-scan --effort 0.3 --retries 0
+    wrong = _given_for(body_model, scan, obs, config, wrong=True)
+    monkeypatch.setattr(fs, "scan_start_network", lambda path=None: wrong)
+    fit = fs.fit_body(body_model, obs, config)
+    v = scan.to_scan.inverse().compose(fit.to_body.inverse()).apply(fit.vertices.double())
+    pve = float((v - scan.vertices).norm(dim=-1).mean())
+    assert fit.report["fallback"]["kept"] == "search"
+    assert fit.report["fallback"]["far_fraction_learned"] > config.fail_fraction
+    assert fit.report["converged"] and pve < 0.02, pve
+
+
+def _tiny_run(tmp_path, iterations: int):
+    from humanfield.data.scan_data import ScanDataConfig
+    from humanfield.models.scan_start_train import ScanRunConfig, ScanTrainConfig
+
+    data = ScanDataConfig(points=512, dressed=0.0, holes=0, outliers=0.0, noise=(0.0, 0.0))
+    train = ScanTrainConfig(iterations=iterations, batch=4, lr=5e-3, lr_final=1.0, pool=8, shard=8, val=4,
+                            checkpoint_every=iterations, log_every=iterations)  # fmt: skip
+    return ScanRunConfig(model=TINY, data=data, train=train)
+
+
+def test_training_resumes_exactly(body_model, tmp_path):
+    """20 steps in one go equal 10 steps, a restart, and 10 more (model, Adam and data order)."""
+    from humanfield.models.scan_start_train import train
+
+    run = _tiny_run(tmp_path, 20)
+    a = train(body_model, run, tmp_path / "a", tmp_path / "data")
+    train(body_model, run, tmp_path / "b", tmp_path / "data", iterations=10)
+    b = train(body_model, run, tmp_path / "b", tmp_path / "data")
+    na, nb = ScanStartNet.load(a), ScanStartNet.load(b)
+    for (k, x), (_, y) in zip(na.state_dict().items(), nb.state_dict().items()):
+        assert torch.allclose(x, y, atol=1e-6), k
+
+
+def test_a_tiny_run_overfits_a_handful_of_scans(body_model, tmp_path):
+    """Eight examples, 400 steps of a tiny network: the part labels of its own training points
+    come out far better than chance (1/17) and than before training."""
+    from humanfield.models.scan_start_train import batch_at, pool, train
+
+    run = _tiny_run(tmp_path, 400)
+    path = train(body_model, run, tmp_path / "run", tmp_path / "data")
+    data = pool(body_model, tmp_path / "data", run.data, run.train, "train", run.train.pool)
+    batch = batch_at(data, run.train, 0)
+    torch.manual_seed(run.train.seed)
+    before = ScanStartNet(run.model)
+    after = ScanStartNet.load(path)
+    with torch.no_grad():
+        acc0 = float((before(batch["points"]).part_logits.argmax(-1) == batch["label"]).float().mean())
+        acc1 = float((after(batch["points"]).part_logits.argmax(-1) == batch["label"]).float().mean())
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert acc1 > 0.5 and acc1 > acc0 + 0.3, (acc0, acc1)
+    assert log[-1]["step"] == 400 and "val_part_accuracy" in log[-1]
