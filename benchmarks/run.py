@@ -37,7 +37,7 @@ CASES = {
     "body": ("fields", lambda b: fields.case_body(int(b))),
     "render": ("fields", lambda n, poses="uniform": fields.case_render(int(n), poses)),
     "silhouette": ("fields", lambda n: fields.case_silhouette(int(n))),
-    "fit": ("scan", lambda k, n, poses="uniform", prior="hand": scan.case_fit(k, int(n), poses, prior)),
+    "fit": ("scan", lambda k, n, poses="mocap", prior="hand", start="search": scan.case_fit(k, int(n), poses, prior, start)),
     "photo": ("photo", lambda k, n=20, prior="hand", shape="phenotypes", init="fit": photo.case_photo(k, int(n), prior, shape, init)),
     "imphmr-speed": ("imphmr", lambda n=50: imphmr.case_imphmr_speed(int(n))),
     "esv": ("imphmr", lambda s=4, v=12: imphmr.case_esv(int(s), int(v))),
@@ -45,7 +45,7 @@ CASES = {
     "deephuman-real": ("deephuman", lambda: deephuman.case_deephuman_real()),
     "deephuman-noise": ("deephuman", lambda n=3: deephuman.case_deephuman_noise(int(n))),
     "deephuman-speed": ("deephuman", lambda n=3: deephuman.case_deephuman_speed(int(n))),
-    "imghum": ("imghum", lambda n=100, r=256: imghum.case_imghum(int(n), int(r))),
+    "imghum": ("imghum", lambda n=100, r=256, poses="mocap", ckpt="": imghum.case_imghum(int(n), int(r), poses, ckpt or None)),
 }  # fmt: skip
 
 

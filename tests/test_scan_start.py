@@ -165,3 +165,46 @@ def test_a_tiny_run_overfits_a_handful_of_scans(body_model, tmp_path):
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert acc1 > 0.5 and acc1 > acc0 + 0.3, (acc0, acc1)
     assert log[-1]["step"] == 400 and "val_part_accuracy" in log[-1]
+
+
+def _shipped():
+    from humanfield.models.scan_start import default_checkpoint
+
+    return ScanStartNet.load(default_checkpoint()), json.loads(default_checkpoint().with_suffix(".json").read_text())
+
+
+def test_the_shipped_checkpoint_agrees_with_its_stored_output():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from ship_scan_start import reference_input
+
+    net, prov = _shipped()
+    ref = json.loads((ROOT / "tests" / "data" / "scan_start_reference.json").read_text())
+    x = reference_input()
+    assert torch.allclose(x[0, :8], torch.tensor(ref["points"]), atol=1e-5)  # the same input
+    with torch.no_grad():
+        out = net(x)
+    assert torch.allclose(out.part_logits[0, :8], torch.tensor(ref["part_logits"]), atol=1e-3)
+    assert torch.allclose(out.code[0, :8], torch.tensor(ref["code"]), atol=1e-4)
+    agree = (out.part_logits[0].argmax(-1) == torch.tensor(ref["part_argmax_all"])).float().mean()
+    assert float(agree) > 0.99
+    assert prov["steps"] == int(net.meta["step"]) and prov["held_out"]["step"] == prov["steps"]
+
+
+def test_the_shipped_network_finds_a_held_out_body_within_its_measured_error(body_model):
+    """Bodies of the validation subjects (full scans and single views, as in training): the
+    correspondences' error and the part accuracy are what the provenance says was measured
+    on the held-out set (within sampling spread), not a number set here."""
+    from humanfield.data.scan_data import ScanDataConfig, make_batch
+    from humanfield.models.scan_start_train import evaluate
+
+    net, prov = _shipped()
+    b = make_batch(body_model, ScanDataConfig(batch_size=6, split="val"), seed=12345, index=0)
+    from humanfield.models.scan_start import OUTLIER as OUT
+
+    data = {"points": b.points, "codes": b.codes, "label": torch.where(b.outlier, torch.full_like(b.part, OUT), b.part), "single": b.single}
+    got = evaluate(net, body_model, data)
+    held = prov["held_out"]
+    assert got["part_accuracy"] > held["val_part_accuracy"] - 0.1, (got, held)
+    assert got["corr_median_m"] < 1.5 * held["val_corr_median_m"] + 0.01, (got, held)

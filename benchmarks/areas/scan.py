@@ -35,14 +35,17 @@ def _failure_picture(path: pathlib.Path, truth_v, fit_v, faces, data_pts=None, s
     save_image(strip(panels, gap=6), path)
 
 
-def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand") -> dict:
+def case_fit(kind: str, count: int, poses: str = "mocap", prior: str = "hand", start: str = "search") -> dict:
     """Fit synthetic scans with known truth (humanfield.data.synthetic): ``kind`` naked scans,
     dressed scans (body under the clothes + residual surface), limb-difference scans (a
     forearm or lower leg cut off; PVE on the present parts), single-view partial clouds (view
-    direction from the seed), repose. ``poses``: uniform (the hand-set sampler), mocap
-    (held-out test subjects), hard (``count`` each of arms_up, knee_raised, crouch, sitting,
-    lying from held-out subjects) or hard:KIND. Rows go to results/rows/<case>.jsonl; a
-    gross failure (PVE > 30 mm) also writes results/failures/<case>-<seed>.png."""
+    direction from the seed), repose. ``poses``: mocap (held-out test subjects with
+    population shapes: the default), uniform (the hand-set sampler: the legacy case), hard
+    (``count`` each of arms_up, knee_raised, crouch, sitting, lying from held-out subjects) or
+    hard:KIND. ``start``: the fitter's start, search or learned (then each row also has the
+    learned start's own PVE and seconds: the body fitted to the network's correspondences
+    alone, before any data term). Rows go to results/rows/<case>.jsonl; a gross failure
+    (PVE > 30 mm) also writes results/failures/<case>-<seed>.png."""
     from humanfield.body import load_body_model, sample_bodies
     from humanfield.body.sampler import SamplerConfig
     from humanfield.data.poses import HARD_POSES
@@ -67,7 +70,8 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         from humanfield.models.pose_prior import load_pose_prior
 
         pose_prior = load_pose_prior(model)
-    name = f"fit-{kind}-{count}{_suffix(poses.replace(':', '-'))}" + ("" if prior == "hand" else f"-{prior}")
+    name = (f"fit-{kind}-{count}{_suffix(poses.replace(':', '-'))}" + ("" if prior == "hand" else f"-{prior}")
+            + ("" if start == "search" else f"-{start}"))  # fmt: skip
     if poses == "hard":
         jobs = [(seed, f"hard:{k}") for k in HARD_POSES for seed in range(100, 100 + count)]
     else:
@@ -82,9 +86,18 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
         t = time.perf_counter()
         row = {"seed": seed, "poses": pose_kind}
         data_pts = None
+        watched: dict = {}
+
+        def watch(stage, params, frame, scan=scan, watched=watched):
+            if stage == "corr" and "corr" not in watched:  # the learned start's own body
+                with torch.no_grad():
+                    vv = model(params).vertices[0].double()
+                back = scan.to_scan.inverse().compose(frame.inverse())
+                watched["corr"] = 1000 * float((back.apply(vv) - scan.vertices).norm(dim=-1).mean())
+
         if kind == "naked" or space:
             obs = scan_observation(scan.mesh)
-            fit = fit_body(model, obs, FitConfig(), pose_prior=pose_prior)
+            fit = fit_body(model, obs, FitConfig(start=start), pose_prior=pose_prior, on_stage=watch)
         elif kind in ("partial", "partial-est"):
             yaw = float((seed * 37) % 360)
             pts, sensor = partial_view(scan, yaw_deg=yaw, seed=seed)
@@ -99,11 +112,12 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
                 row["sensor_angle_error_deg"] = math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b / (a.norm() * b.norm()))))))
                 row["sensor_confident"] = est.confident
                 sensor = est.position
-            fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist())), pose_prior=pose_prior)
+            fit = fit_body(model, obs, FitConfig(partial=True, robust_scale=0.03, viewpoint=tuple(sensor.tolist()), start=start),
+                           pose_prior=pose_prior, on_stage=watch)  # fmt: skip
             data_pts = scan.to_scan.inverse().apply(obs.points.double())
         else:
             obs = scan_observation(scan.mesh)
-            full = fit_observation(model, obs, FitConfig(clothing=kind == "dressed"), pose_prior=pose_prior)
+            full = fit_observation(model, obs, FitConfig(clothing=kind == "dressed", start=start), pose_prior=pose_prior, on_stage=watch)
             fit = full.fit
             row["outfit"] = scan.outfit
             row["body_p2s_mm_residual_case"] = 1000 * full.report["body_vs_data"]["p2s_m"]
@@ -126,6 +140,11 @@ def case_fit(kind: str, count: int, poses: str = "uniform", prior: str = "hand")
                     sd = nb(moved.vertices[None].float(), with_semantics=False).sdf[0]
                     row["repose_within_garment"] = float(((sd > -0.005) & (sd < scan.max_offset + 0.01)).double().mean())
         row["seconds"] = time.perf_counter() - t
+        if "corr" in watched:
+            row["start_pve_mm"] = watched["corr"]
+            ls = fit.report.get("learned_start") or {}
+            row["start_seconds"] = ls.get("seconds_network", 0.0) + ls.get("seconds_corr", 0.0)
+            row["fallback"] = fit.report.get("fallback", {}).get("kept")
         back = scan.to_scan.inverse().compose(fit.to_body.inverse())
         v = back.apply(fit.vertices.double())
         with torch.no_grad():

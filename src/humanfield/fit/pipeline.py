@@ -111,10 +111,11 @@ def fit_observation(
     resolution: int = 256,
     progress: Progress | None = None,
     pose_prior=None,
+    on_stage=None,
 ) -> ScanFit:
     """Fit the body, then (``residual``) the residual layer, extract the dressed surface, and
-    measure both against the data. Metrics are in metres in the body world. ``pose_prior``:
-    see :func:`~humanfield.fit.scan.fit_body`.
+    measure both against the data. Metrics are in metres in the body world. ``pose_prior``,
+    ``on_stage``: see :func:`~humanfield.fit.scan.fit_body`.
 
     The report says ``converged`` (and ``failure`` when not): a body fit that leaves part of
     the data unexplained gets no residual layer. A residual surface farther from the data
@@ -123,7 +124,7 @@ def fit_observation(
 
     progress = progress or (lambda stage, fraction: None)
     t0 = time.perf_counter()
-    fit = fit_body(model, obs, config, progress, pose_prior=pose_prior)
+    fit = fit_body(model, obs, config, progress, on_stage=on_stage, pose_prior=pose_prior)
     frame = fit.to_body
     report = {"frame": fit.report["frame"], "to_body": frame.to_dict(), "notes": list(obs.notes), "source": obs.source}
     report["seconds"] = dict(fit.report["seconds"])

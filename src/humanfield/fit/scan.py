@@ -410,8 +410,8 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
                       "score": float(resid), "label": f"units {units}, up {ups[k][1]}, learned start"})  # fmt: skip
         vids.append(vid)
         weights.append(w)
-    if not cands:
-        raise ValueError(f"{obs.source or 'the data'}: the learned start found no body points; try --start search")
+    if not cands:  # nothing confident: the caller falls back to the search
+        return {"cands": [], "seconds": time.perf_counter() - t0}
     # The up axes whose correspondences agree rigidly about as well as the best one's (a wrong
     # up axis gives a network's muddled answer that fits worse); at most ``starts_learned``.
     order = sorted(range(len(cands)), key=lambda i: cands[i]["score"])
@@ -706,6 +706,11 @@ def fit_body(
         raise ValueError(f"start must be 'learned' or 'search', got {config.start!r}")
     if config.start == "learned":
         learned = learned_candidates(obs, model, config)
+        if not learned["cands"]:
+            fit = fit_body(model, obs, dataclasses.replace(config, start="search"), progress, on_stage, pose_prior)
+            fit.report["start"] = "learned"
+            fit.report["fallback"] = {"kept": "search", "reason": "the learned start saw no body points it was sure of"}
+            return fit
         first = _fit_search(model, obs, config, progress, on_stage, pose_prior, learned=learned)
         first.report["start"] = "learned"
         if first.report["converged"]:

@@ -190,9 +190,13 @@ def correspondences(model, out: ScanStartOutput, min_prob: float = 0.5) -> tuple
     conf, part = prob.max(-1)
     sem = model.semantics.to(out.code.dtype)
     vpart = model.part
-    d = torch.cdist(out.code, sem)  # (N, V)
-    d = d.masked_fill(vpart[None, :] != part[:, None], float("inf"))
-    vid = d.argmin(1)
+    vid = torch.zeros(part.shape[0], dtype=torch.long)
+    for p in torch.unique(part).tolist():  # nearest code among the part's own vertices
+        if p == OUTLIER:
+            continue
+        rows, cols = torch.nonzero(part == p)[:, 0], torch.nonzero(vpart == p)[:, 0]
+        if cols.numel():
+            vid[rows] = cols[torch.cdist(out.code[rows], sem[cols]).argmin(1)]
     w = torch.where((part != OUTLIER) & (conf >= min_prob), conf, torch.zeros_like(conf))
     return vid, w
 
