@@ -1,6 +1,7 @@
 """imGHUM: the learned network, its data, trainer, checkpoint and NeuralField."""
 
 import json
+import math
 import os
 import socket
 
@@ -9,7 +10,7 @@ import torch
 
 from humanfield.body import sample_bodies
 from humanfield.models.data import ImGHUMDataConfig, generate_shards, load_shards, synthesize
-from humanfield.models.imghum import ImGHUM, ImGHUMConfig, build_imghum, default_checkpoint, skeleton_from_params
+from humanfield.models.imghum import ImGHUM, ImGHUMConfig, build_imghum, build_part_spec, default_checkpoint, skeleton_from_params
 from humanfield.models.train import RunConfig, TrainConfig, train
 
 TINY_DATA = ImGHUMDataConfig(bodies=4, shard_size=2, seed=5000, surface=48, near=24, uniform=24)
@@ -362,3 +363,43 @@ def test_cli_train_resume_and_eval(body_model, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"model": {"widht": 3}}))
     assert main(["train", "imghum", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_rot6d_pose_code_against_rotation_matrices(body_model):
+    """The 6D code is R's first two columns minus the identity's (zero at rest; R from another
+    library than the code's), for the pose
+    set's driven joints added to the sampler's."""
+    from humanfield.data.poses import load_pose_set
+    from humanfield.geometry.rotations import rotvec_to_rotmat
+    from humanfield.models.imghum import build_part_spec, pose_code
+
+    spec = build_part_spec(body_model, "driven", "rot6d")
+    names = [body_model.joint_names[j] for j in spec.pose_joints]
+    assert set(load_pose_set("train").driven) <= set(names) and spec.code_dim == 6
+    assert set(build_part_spec(body_model).pose_joints) <= set(spec.pose_joints)
+    pose = 0.4 * torch.randn(3, body_model.num_joints, 3, generator=torch.Generator().manual_seed(0))
+    code = pose_code(spec, pose).reshape(3, len(spec.pose_joints), 6)
+    R = rotvec_to_rotmat(pose[:, spec.pose_joints])
+    cols = torch.stack([R[..., 0] - torch.tensor([1.0, 0, 0]), R[..., 1] - torch.tensor([0, 1.0, 0])], -1)  # (.., 3 rows, 2 columns)
+    want = cols.flatten(-2)  # row by row, as the network reads it
+    assert torch.allclose(code, want, atol=1e-5)
+    assert float(pose_code(spec, torch.zeros(1, body_model.num_joints, 3)).abs().max()) == 0.0
+
+
+def test_training_on_real_poses_with_the_6d_code(body_model, tmp_path):
+    """Shards of the pose set's training subjects mixed with sampler bodies carry their poses;
+    a driven-joint, 6D-coded network trains on them and its checkpoint keeps the spec."""
+    import dataclasses
+
+    from safetensors.torch import load_file
+
+    data = dataclasses.replace(TINY_DATA, poses="mix", uniform_fraction=0.5)
+    run = RunConfig(model=ImGHUMConfig(width=16, depth=2, pose_joints="driven", pose_code="rot6d"), data=data,
+                    train=TrainConfig(iterations=4, bodies_per_batch=2, lr=3e-3, checkpoint_every=2, log_every=1))  # fmt: skip
+    path = train(body_model, run, tmp_path / "run", tmp_path / "data")
+    shard = load_file(str(sorted((tmp_path / "data").rglob("shard-*.safetensors"))[0]))
+    assert shard["params.body_pose"].shape[1:] == (body_model.num_joints, 3)
+    net = ImGHUM.load(path)
+    assert net.spec.code == "rot6d" and len(net.spec.pose_joints) > len(build_part_spec(body_model).pose_joints)
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4] and all(math.isfinite(r["d"]) for r in log)
