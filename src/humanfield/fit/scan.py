@@ -91,6 +91,8 @@ class FitConfig:
             when that fit does not converge; "search": the hypotheses and staged search only.
         start_checkpoint: the scan-start network (default: the shipped one).
         starts_learned: up-axis hypotheses the learned start carries (the best by its rigid fit).
+        iters_pose_learned: the most steps of the pose stage after the learned start (its
+            correspondences have done most of that stage's work).
         iters_corr, w_corr, corr_scale: the most Adam steps of the learned start's fit to its
             correspondences, their weight beside the Chamfer term in the pose stage (and
             ``w_corr_full`` in the full stage), and
@@ -139,6 +141,7 @@ class FitConfig:
     lr_corr: float = 0.05
     corr_prior: float = 0.1
     starts_learned: int = 2
+    iters_pose_learned: int = 40
     w_corr: float = 0.3
     w_corr_full: float = 0.1
     corr_scale: float = 0.1
@@ -399,7 +402,12 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
             continue
         R, t = rigid_fit(rest[vid], q.double(), wk.double())
         resid = ((rest[vid] @ R.T + t - q.double()).norm(dim=-1) * w).sum() / w.sum().clamp_min(1e-9)
-        height = float(q[:, 2].max() - q[:, 2].min())
+        # Size from the trunk's spread against the mean body's (a crouching person's extent
+        # says nothing of their height): the template of the matching height.
+        wn = wk.double() / wk.double().sum()
+        spread = lambda x: ((wn[:, None] * (x - (wn[:, None] * x).sum(0)) ** 2).sum()).sqrt()  # noqa: E731
+        ratio = float(spread(q.double()) / spread(rest[vid]).clamp_min(1e-6))
+        height = ratio * float(rest[:, 2].max() - rest[:, 2].min())
         shape = template.shapes[template.nearest(height)].float()
         orient = rotmat_to_rotvec(R.float()[None])[0]
         with torch.no_grad():  # translation: the matched vertices' centroid onto the data's
@@ -830,7 +838,8 @@ def _fit_search(
         if config.w_corr > 0:
             pose_terms["corr"] = config.w_corr
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
-    hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), pose_terms, config.iters_pose, lr=0.01,
+    iters_pose = config.iters_pose if learned is None else min(config.iters_pose, config.iters_pose_learned)
+    hyp = stage(Stage("pose", ("orient", "transl", "pose", "shape"), pose_terms, iters_pose, lr=0.01,
                       lr_scale=lrs, patience=config.patience, tol=config.tol, keep=hyp.size), hyp)  # fmt: skip
     # A limb in the wrong basin (a leg swung the wrong way, an arm down that is up) leaves
     # data far from the body: re-start the limbs from other poses and keep what explains more.
