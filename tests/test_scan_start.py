@@ -99,7 +99,7 @@ def test_learned_start_on_true_correspondences_finds_a_crouch(body_model):
     pve = float((v - scan.vertices).norm(dim=-1).mean())
     assert fit.report["converged"], fit.report.get("failure")
     assert pve < 0.02, pve
-    assert "learned_start" in fit.report and fit.report["stages"][0]["stage"] == "corr"
+    assert "learned_start" in fit.report and [st["stage"] for st in fit.report["stages"][:2]] == ["corr", "corr refine"]
 
 
 def test_a_wrong_learned_start_falls_back_to_the_search(body_model, monkeypatch):
@@ -200,11 +200,11 @@ def test_the_shipped_network_finds_a_held_out_body_within_its_measured_error(bod
     from humanfield.models.scan_start_train import evaluate
 
     net, prov = _shipped()
-    b = make_batch(body_model, ScanDataConfig(batch_size=6, split="val"), seed=12345, index=0)
+    b = make_batch(body_model, ScanDataConfig(batch_size=16, split="val"), seed=12345, index=0)
     from humanfield.models.scan_start import OUTLIER as OUT
 
     data = {"points": b.points, "codes": b.codes, "label": torch.where(b.outlier, torch.full_like(b.part, OUT), b.part), "single": b.single}
     got = evaluate(net, body_model, data)
     held = prov["held_out"]
     assert got["part_accuracy"] > held["val_part_accuracy"] - 0.1, (got, held)
-    assert got["corr_median_m"] < 1.5 * held["val_corr_median_m"] + 0.01, (got, held)
+    assert got["corr_median_m"] < 1.3 * held["val_corr_median_m"] + 0.01, (got, held)

@@ -90,7 +90,8 @@ class FitConfig:
             (:mod:`humanfield.models.scan_start`) place the body, the search is the fallback
             when that fit does not converge; "search": the hypotheses and staged search only.
         start_checkpoint: the scan-start network (default: the shipped one).
-        starts_learned: up-axis hypotheses the learned start carries (the best by its rigid fit).
+        starts_learned: up-axis hypotheses the learned start carries past the first third of
+            its correspondence fit (those whose bodies explain the data best).
         iters_pose_learned: the most steps of the pose stage after the learned start (its
             correspondences have done most of that stage's work).
         iters_corr, w_corr, corr_scale: the most Adam steps of the learned start's fit to its
@@ -370,7 +371,7 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
     from humanfield.body.parts import PART_NAMES
     from humanfield.geometry.procrustes import rigid_fit
     from humanfield.geometry.rotations import rotmat_to_rotvec
-    from humanfield.models.scan_start import correspondences, predict
+    from humanfield.models.scan_start import correspondences
 
     t0 = time.perf_counter()
     net = net or scan_start_network(config.start_checkpoint)
@@ -388,7 +389,8 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
         c = (q.amax(0) + q.amin(0)) / 2
         frames.append(Similarity(scale, R_up, -c))
         qs.append((q - c).float())
-    _, out = predict(net, torch.stack(qs), count=count, generator=g)
+    with torch.no_grad():  # the points are already the network's 2048, centred: their order is index's
+        out = net(torch.stack(qs))
     trunk = torch.tensor([PART_NAMES.index(n) for n in _TRUNK])
     with torch.no_grad():
         rest = model(model.neutral_params(1)).vertices[0].double()
@@ -420,10 +422,7 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
         weights.append(w)
     if not cands:  # nothing confident: the caller falls back to the search
         return {"cands": [], "seconds": time.perf_counter() - t0}
-    # The up axes whose correspondences agree rigidly about as well as the best one's (a wrong
-    # up axis gives a network's muddled answer that fits worse); at most ``starts_learned``.
-    order = sorted(range(len(cands)), key=lambda i: cands[i]["score"])
-    order = [i for i in order if cands[i]["score"] <= 1.5 * cands[order[0]]["score"] + 0.01][: config.starts_learned]
+    order = sorted(range(len(cands)), key=lambda i: -float(weights[i].mean()))  # the surest first (for the report)
     return {"cands": [cands[i] for i in order], "index": index, "vid": torch.stack([vids[i] for i in order]),
             "weight": torch.stack([weights[i] for i in order]).float(), "seconds": time.perf_counter() - t0}  # fmt: skip
 
@@ -830,11 +829,20 @@ def _fit_search(
         # no nearest-point matching, so no basin to fall into; the data terms then finish it.
         data.update(corr_index=learned["index"], corr_vid=learned["vid"], corr_weight=learned["weight"], corr_scale=config.corr_scale)
         corr_priors = {"pose_prior": w_pose * config.corr_prior, "shape_prior": config.w_shape}
-        hyp = stage(Stage("corr", ("orient", "transl", "pose", "shape"), {"corr": 1.0, **corr_priors}, config.iters_corr, lr=config.lr_corr,
-                          lr_scale=lrs, patience=config.patience, tol=config.tol, keep=min(config.starts, hyp.size),
-                          rank_by=("corr",)), hyp)  # fmt: skip
-        report["learned_start"] = {"seconds_network": learned["seconds"], "seconds_corr": stages_report[-1]["seconds"],
-                                   "kabsch_residual_m": [c["score"] for c in cands]}  # fmt: skip
+        # Every up axis a short while, then the ones whose bodies explain the data best (the
+        # network's own agreement cannot tell: on a person upside down its answers shrink
+        # towards the trunk and agree with themselves well), then the rest of the steps.
+        first = max(1, config.iters_corr // 3)
+        hyp = stage(Stage("corr", ("orient", "transl", "pose", "shape"), {"corr": 1.0, **corr_priors}, first, lr=config.lr_corr,
+                          lr_scale=lrs, eta_min=0.5), hyp)  # fmt: skip
+        with torch.no_grad():
+            explained = evaluate(hyp, SCAN_TERMS, {"chamfer": 1.0}, data)[0]
+        hyp = hyp.select(torch.argsort(explained)[: config.starts_learned])
+        hyp = stage(Stage("corr refine", ("orient", "transl", "pose", "shape"), {"corr": 1.0, **corr_priors}, config.iters_corr - first,
+                          lr=0.5 * config.lr_corr, lr_scale=lrs, patience=config.patience, tol=config.tol, rank_by=("corr",)), hyp)  # fmt: skip
+        report["learned_start"] = {"seconds_network": learned["seconds"], "seconds_corr": sum(r["seconds"] for r in stages_report[-2:]),
+                                   "up_axes": [c["label"] for c in cands], "chamfer_after_corr": [round(float(x), 5) for x in explained],
+                                   "kept": hyp.labels}  # fmt: skip
         if config.w_corr > 0:
             pose_terms["corr"] = config.w_corr
     data.update(chamfer_points=config.chamfer_points, body_points=2 * config.chamfer_points)
