@@ -89,9 +89,9 @@ def test_learned_start_on_true_correspondences_finds_a_crouch(body_model):
     from humanfield.fit.scan import _fit_search, learned_candidates
     from humanfield.observe import scan_observation
 
-    scan = make_scan(body_model, 100, "naked", resolution=96, poses="hard:crouch")
+    scan = make_scan(body_model, 100, "naked", resolution=128, poses="hard:crouch")
     obs = scan_observation(scan.mesh)
-    config = FitConfig(start="learned", iters_pose=60, iters_full=40)
+    config = FitConfig(start="learned", iters_full=60)
     given = _given_for(body_model, scan, obs, config)
     start = learned_candidates(obs, body_model, config, net=given)
     fit = _fit_search(body_model, obs, config, learned=start)

@@ -217,10 +217,8 @@ def build_part_spec(model, pose_joints: str = "sampler", code: str = "euler") ->
     hinges = [h[0] for h in hinge_limits(model)]
     joints = sorted(set(ball) | set(hinges))
     if pose_joints == "driven":
-        from humanfield.data.poses import load_pose_set
-
         names = model.joint_names
-        joints = sorted(set(joints) | {names.index(n) for n in load_pose_set("train").driven if n in names})
+        joints = sorted(set(joints) | {names.index(n) for n in _driven_joints() if n in names})
     elif pose_joints != "sampler":
         raise ValueError(f"pose_joints must be 'sampler' or 'driven', got {pose_joints!r}")
     # Part adjacency from the bone tree: a bone and its parent in different parts connect them.
@@ -266,6 +264,16 @@ def _segments(spec: PartSpec, transforms: torch.Tensor) -> torch.Tensor:
     axis = start + factor * length * yaxis
     use_axis = torch.tensor(spec.seg_axis, device=heads.device)[None, :, None]
     return torch.stack([start, torch.where(use_axis, axis, along)], dim=2)
+
+
+def _driven_joints() -> list[str]:
+    """The joints the shipped pose set drives (its "driven" array), read from the file itself:
+    importing ``humanfield.data.poses`` here would close an import cycle through the fields."""
+    import numpy as np
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "data" / "assets" / "cmu_poses.npz"  # = data.poses.pose_set_path()
+    with np.load(path, allow_pickle=False) as z:
+        return [str(n) for n in z["driven"]]
 
 
 def pose_code(spec: PartSpec, body_pose: torch.Tensor) -> torch.Tensor:
