@@ -48,7 +48,7 @@ def main() -> None:
         seen: dict = {}
 
         def watch(stage, params, frame, scan=scan, seen=seen):
-            if stage == "corr refine" or (stage == "global" and "start" not in seen):
+            if stage == "learned start" or (stage == "global" and "start" not in seen):
                 with torch.no_grad():
                     v = model(params).vertices[0].double()
                 seen["start"] = scan.to_scan.inverse().compose(frame.inverse()).apply(v)

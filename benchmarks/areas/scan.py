@@ -89,7 +89,7 @@ def case_fit(kind: str, count: int, poses: str = "mocap", prior: str = "hand", s
         watched: dict = {}
 
         def watch(stage, params, frame, scan=scan, watched=watched):
-            if stage == "corr refine":  # the learned start's own body: fitted to its correspondences alone
+            if stage == "learned start":  # its own body: fitted to the correspondences alone, the one explaining the data best
                 with torch.no_grad():
                     vv = model(params).vertices[0].double()
                 back = scan.to_scan.inverse().compose(frame.inverse())

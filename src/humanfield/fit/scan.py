@@ -702,7 +702,9 @@ def fit_body(
     ``pose_prior``: any :class:`~humanfield.body.priors.PosePrior` (default: the hand-set one);
     a learned prior is weighted by ``config.w_pose_learned``.
 
-    ``on_stage(name, params, frame)`` is called after each stage with the best hypothesis.
+    ``on_stage(name, params, frame)`` is called after each stage with the best hypothesis
+    (and, with the learned start, once as "learned start" with the body fitted to the
+    network's correspondences alone that explains the data best).
     The report holds seconds per stage, each stage's losses and kept hypotheses, the chosen
     frame, ``converged`` and (when not) ``failure``.
 
@@ -840,6 +842,11 @@ def _fit_search(
         hyp = hyp.select(torch.argsort(explained)[: config.starts_learned])
         hyp = stage(Stage("corr refine", ("orient", "transl", "pose", "shape"), {"corr": 1.0, **corr_priors}, config.iters_corr - first,
                           lr=0.5 * config.lr_corr, lr_scale=lrs, patience=config.patience, tol=config.tol, rank_by=("corr",)), hyp)  # fmt: skip
+        with torch.no_grad():  # the learned start's answer: the body that explains the data best
+            explained_after = evaluate(hyp, SCAN_TERMS, {"chamfer": 1.0}, data)[0]
+        hyp = hyp.select(torch.argsort(explained_after))
+        if on_stage:
+            on_stage("learned start", hyp.select([0]).params().detach(), frames[int(hyp.tags["frame"][0])])
         report["learned_start"] = {"seconds_network": learned["seconds"], "seconds_corr": sum(r["seconds"] for r in stages_report[-2:]),
                                    "up_axes": [c["label"] for c in cands], "chamfer_after_corr": [round(float(x), 5) for x in explained],
                                    "kept": hyp.labels}  # fmt: skip
