@@ -12,8 +12,14 @@ case "$what" in
   save)
     test -f "runs/$name/last.safetensors" || { echo "runs/$name/last.safetensors: nothing to save" >&2; exit 2; }
     mkdir -p "campaigns/$name"
-    cp "runs/$name/last.safetensors" "runs/$name/config.json" "runs/$name/log.jsonl" "campaigns/$name/"
-    echo "saved runs/$name -> campaigns/$name ($(du -h "campaigns/$name/last.safetensors" | cut -f1), step $(tail -1 "runs/$name/log.jsonl" | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["step"])'))"
+    cp "runs/$name/last.safetensors" "runs/$name/config.json" "campaigns/$name/"
+    # The log up to the checkpoint's step (a resumed run logs the steps after it again).
+    step=$(.venv/bin/python -c "from safetensors import safe_open; print(safe_open('campaigns/$name/last.safetensors', 'pt').metadata()['step'])")
+    .venv/bin/python -c "
+import json, sys
+lines = [l for l in open('runs/$name/log.jsonl') if l.strip() and json.loads(l)['step'] <= $step]
+open('campaigns/$name/log.jsonl', 'w').writelines(lines)"
+    echo "saved runs/$name -> campaigns/$name ($(du -h "campaigns/$name/last.safetensors" | cut -f1), step $step)"
     ;;
   restore)
     test -f "campaigns/$name/last.safetensors" || { echo "campaigns/$name: no saved campaign" >&2; exit 2; }
