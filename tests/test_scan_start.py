@@ -200,7 +200,9 @@ def test_the_shipped_network_finds_a_held_out_body_within_its_measured_error(bod
     from humanfield.models.scan_start_train import evaluate
 
     net, prov = _shipped()
-    b = make_batch(body_model, ScanDataConfig(batch_size=16, split="val"), seed=12345, index=0)
+    # The held-out set the provenance's figures were measured on: its data options, validation subjects.
+    measured = {k: v for k, v in prov["config"]["data"].items() if k not in ("batch_size", "split")}
+    b = make_batch(body_model, ScanDataConfig.from_dict({**measured, "batch_size": 16, "split": "val"}), seed=12345, index=0)
     from humanfield.models.scan_start import OUTLIER as OUT
 
     data = {"points": b.points, "codes": b.codes, "label": torch.where(b.outlier, torch.full_like(b.part, OUT), b.part), "single": b.single}
@@ -208,3 +210,31 @@ def test_the_shipped_network_finds_a_held_out_body_within_its_measured_error(bod
     held = prov["held_out"]
     assert got["part_accuracy"] > held["val_part_accuracy"] - 0.1, (got, held)
     assert got["corr_median_m"] < 1.3 * held["val_corr_median_m"] + 0.01, (got, held)
+
+
+def test_training_people_sit_and_lie_as_asked(body_model):
+    """The data's sitting and lying shares: sat people have both hips and knees flexed in the
+    stated ranges (read back from the pose), lying people's trunk (pelvis to neck joint) is
+    far from vertical, against the same people standing."""
+    import math
+
+    from humanfield.data.scan_data import ScanDataConfig, people
+
+    names = ["root"] + list(body_model.joint_names)
+    stand = people(body_model, ScanDataConfig(), 24, seed=3)
+    sit = people(body_model, ScanDataConfig(sitting=1.0), 24, seed=3)
+    lie = people(body_model, ScanDataConfig(lying=1.0), 24, seed=3)
+    hip = sit.body_pose[:, body_model.joint_names.index("upperleg01.L")]
+    assert torch.all((-hip[:, 0] >= 1.2 - 1e-5) & (-hip[:, 0] <= 1.7 + 1e-5)) and torch.all(hip[:, 1:].abs() < 1e-6)
+    knee = sit.body_pose[:, body_model.joint_names.index("lowerleg01.R")].norm(dim=-1)
+    assert torch.all((knee >= 1.2 - 1e-5) & (knee <= 1.9 + 1e-5))
+    assert torch.equal(sit.global_orient, stand.global_orient)
+
+    def tilt(p):
+        with torch.no_grad():
+            j = body_model(p).joints
+        axis = j[:, names.index("neck01")] - j[:, names.index("root")]
+        return torch.rad2deg(torch.acos((axis[:, 2] / axis.norm(dim=-1)).clamp(-1, 1)))
+
+    assert float(tilt(stand).median()) < 25 and float(tilt(lie).min()) > 25 and float(tilt(lie).median()) > 50, (tilt(stand), tilt(lie))
+    assert not math.isnan(float(tilt(lie).sum()))

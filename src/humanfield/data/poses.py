@@ -469,29 +469,50 @@ def hard_people(model, kind: str, count: int, seed: int = 0) -> BodyParams:
     hips flexed 1.3-1.6 rad and knees 1.4-1.8 rad (the pose of a person on a chair); "lying":
     the frame's pose with the root turned 80-100 degrees about a horizontal axis (on the back,
     front or side). Half of them are mirrored; heading uniform."""
-    from humanfield.body.sampler import hinge_limits
-    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 
     ps = hard_pose_frames(model, kind)
     g = torch.Generator().manual_seed(int(seed) + 31)
     orient, pose, _ = mocap_poses(model, count, seed=seed, pose_set=ps, yaw_range=np.pi)
     if kind == "sitting":
-        for b in range(count):
-            hip, knee = 1.3 + 0.3 * float(torch.rand(1, generator=g)), 1.4 + 0.4 * float(torch.rand(1, generator=g))
-            for bone in ("upperleg01.L", "upperleg01.R"):
-                pose[b, model.joint_names.index(bone)] = torch.tensor([-hip, 0.0, 0.0])
-            for i, axis, lo, hi in hinge_limits(model):
-                if model.joint_names[i].startswith("lowerleg"):
-                    pose[b, i] = knee * axis
-            for bone in ("foot.L", "foot.R"):
-                pose[b, model.joint_names.index(bone)] = 0.0
+        hip_knee = torch.rand(count, 2, generator=g)  # the draws in the order of earlier releases
+        pose = chair_pose(model, pose, 1.3 + 0.3 * hip_knee[:, 0], 1.4 + 0.4 * hip_knee[:, 1])
     if kind == "lying":
         ang = torch.deg2rad(80 + 20 * torch.rand(count, generator=g))
         az = 2 * np.pi * torch.rand(count, generator=g)
-        axis = torch.stack([torch.cos(az), torch.sin(az), torch.zeros(count)], 1)
-        orient = rotmat_to_rotvec(rotvec_to_rotmat(axis * ang[:, None]) @ rotvec_to_rotmat(orient))
+        orient = lying_orient(orient, ang, az)
     shape = population_shapes(model, count, seed=seed + 1)
     return _on_ground(model, orient, pose, shape)
+
+
+def chair_pose(model, pose: torch.Tensor, hip: torch.Tensor, knee: torch.Tensor, which: torch.Tensor | None = None) -> torch.Tensor:
+    """``pose`` (B, J, 3) with the legs of a person on a chair: both hips flexed by ``hip``
+    (B,) and both knees by ``knee`` (B,) radians, the feet at rest; rows where ``which``
+    (B,) bool is False are kept. The upper body is the frame's own. Returns a new tensor."""
+    from humanfield.body.sampler import hinge_limits
+
+    pose = pose.clone()
+    rows = torch.ones(pose.shape[0], dtype=torch.bool) if which is None else which
+    hip, knee = hip.to(pose.dtype), knee.to(pose.dtype)
+    for bone in ("upperleg01.L", "upperleg01.R"):
+        j = model.joint_names.index(bone)
+        pose[rows, j] = torch.stack([-hip, torch.zeros_like(hip), torch.zeros_like(hip)], 1)[rows]
+    for i, axis, lo, hi in hinge_limits(model):
+        if model.joint_names[i].startswith("lowerleg"):
+            pose[rows, i] = (knee[:, None] * axis.to(pose.dtype))[rows]
+    for bone in ("foot.L", "foot.R"):
+        pose[rows, model.joint_names.index(bone)] = 0.0
+    return pose
+
+
+def lying_orient(orient: torch.Tensor, angle: torch.Tensor, azimuth: torch.Tensor, which: torch.Tensor | None = None) -> torch.Tensor:
+    """Root rotations (B, 3) turned by ``angle`` (B,) radians about the horizontal axis at
+    ``azimuth`` (B,) radians: a person standing becomes one lying (on the back, front or side
+    by the axis). Rows where ``which`` (B,) bool is False are kept."""
+    from humanfield.geometry.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    axis = torch.stack([torch.cos(azimuth), torch.sin(azimuth), torch.zeros_like(azimuth)], 1).to(orient.dtype)
+    turned = rotmat_to_rotvec(rotvec_to_rotmat(axis * angle.to(orient.dtype)[:, None]) @ rotvec_to_rotmat(orient))
+    return turned if which is None else torch.where(which[:, None], turned, orient)
 
 
 def _on_ground(model, orient: torch.Tensor, pose: torch.Tensor, shape: torch.Tensor) -> BodyParams:

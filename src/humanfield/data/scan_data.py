@@ -7,7 +7,9 @@ same examples as an uninterrupted one.
 People: frames of the pose set's ``split`` subjects (mirrored, ``perturb`` radians of noise,
 ``limb_mix`` as in :func:`humanfield.data.poses.mocap_poses`), any yaw, on shapes from Anny's
 population model (children included), a share of them in the hand-set sampler's poses
-(``uniform_fraction``), ``dressed`` of them in the engine's outfits
+(``uniform_fraction``), a share sat down on a chair (``sitting``: the frame's upper body on
+flexed hips and knees) and a share lying (``lying``: the root turned 50-100 degrees about a
+horizontal axis; the pose set's subjects hardly ever sit or lie), ``dressed`` of them in the engine's outfits
 (:data:`humanfield.data.engine.OUTFITS`: shirts, jackets, trousers, skirts, dresses, hoods,
 short and long hair).
 
@@ -40,6 +42,8 @@ class ScanDataConfig:
         batch_size: examples per batch.
         split: pose-set subjects ("train"; "val" / "test" for held-out sets).
         uniform_fraction: share of people in the hand-set sampler's poses.
+        sitting: share of people sat on a chair (hips 1.2-1.7 rad, knees 1.2-1.9 rad).
+        lying: share of people lying (root turned 50-100 degrees about a horizontal axis).
         perturb, limb_mix: as :func:`humanfield.data.poses.mocap_poses`.
         dressed: probability that a person is dressed.
         single_view: probability of a single depth view instead of a full scan.
@@ -53,6 +57,8 @@ class ScanDataConfig:
     batch_size: int = 8
     split: str = "train"
     uniform_fraction: float = 0.15
+    sitting: float = 0.0
+    lying: float = 0.0
     perturb: float = 0.03
     limb_mix: float = 0.3
     dressed: float = 0.5
@@ -105,7 +111,7 @@ class ScanBatch:
 def people(model, config: ScanDataConfig, count: int, seed: int) -> BodyParams:
     """``count`` people standing on the ground, centred (a pure function of the seed)."""
     from humanfield.body.sampler import sample_bodies
-    from humanfield.data.poses import _on_ground, mocap_poses, population_shapes
+    from humanfield.data.poses import _on_ground, chair_pose, lying_orient, mocap_poses, population_shapes
 
     g = torch.Generator().manual_seed(int(seed) * 4 + 1)
     uni = torch.rand(count, generator=g) < config.uniform_fraction
@@ -114,6 +120,11 @@ def people(model, config: ScanDataConfig, count: int, seed: int) -> BodyParams:
         s = sample_bodies(model, count, seed=int(seed) * 4 + 3)
         orient = torch.where(uni[:, None], s.global_orient.to(orient.dtype), orient)
         pose = torch.where(uni[:, None, None], s.body_pose.to(pose.dtype), pose)
+    if config.sitting or config.lying:  # a generator of their own: the draws above are unchanged
+        h = torch.Generator().manual_seed(int(seed) * 4 + 5)
+        sit, lie, u = torch.rand(count, generator=h) < config.sitting, torch.rand(count, generator=h) < config.lying, torch.rand(count, 4, generator=h)
+        pose = chair_pose(model, pose, 1.2 + 0.5 * u[:, 0], 1.2 + 0.7 * u[:, 1], sit)
+        orient = lying_orient(orient, torch.deg2rad(50 + 50 * u[:, 2]), 2 * math.pi * u[:, 3], lie)
     return _on_ground(model, orient, pose, population_shapes(model, count, seed=int(seed) * 4 + 4))
 
 
