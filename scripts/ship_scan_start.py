@@ -54,10 +54,12 @@ def main() -> None:
         "train_minutes": round(minutes, 1),
         "data": {
             "people": "the pose set's training subjects (CMU 01, 03, 07, 131, 135; mirrored, 0.03 rad noise, limbs mixed "
-                      "across frames with p 0.3) and 15% hand-set sampler poses, any yaw, Anny's population shapes (ages 5-90)",
+                      "across frames with p 0.3), 15% hand-set sampler poses and, from step 4,000, 12% sat on a chair and 10% lying, "
+                      "any yaw, Anny's population shapes (ages 5-90)",
             "views": "half full scans, half single depth views from any side (elevation -15..40 deg); noise 0-4 mm, holes, "
                      "up to 3% outliers; half dressed in the engine's outfits (shirts, trousers, skirts, dresses, hoods, hair)",
-            "held_out": "the same on the validation subjects (CMU 05, 55)",
+            "held_out": "the same on the validation subjects (CMU 05, 55); from step 4,500 with the sitting and lying shares "
+                        "too (the curve's figures before and after are of different sets)",
         },
         "held_out": held[-1] if held else None,
         "held_out_curve": [{k: r[k] for k in ("step", "val_part_accuracy", "val_corr_median_m", "val_corr_mean_m")} for r in held],

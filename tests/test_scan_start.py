@@ -238,3 +238,29 @@ def test_training_people_sit_and_lie_as_asked(body_model):
 
     assert float(tilt(stand).median()) < 25 and float(tilt(lie).min()) > 25 and float(tilt(lie).median()) > 50, (tilt(stand), tilt(lie))
     assert not math.isnan(float(tilt(lie).sum()))
+
+
+def test_the_yaw_averaged_prediction_is_the_mean_over_turned_inputs():
+    """_yaw_averaged against a naive loop: the network on each turned cloud, one at a time,
+    probabilities and codes averaged; one turn is the network itself."""
+    import math
+
+    from humanfield.fit.scan import _yaw_averaged
+    from humanfield.models.scan_start import ScanStartConfig, ScanStartNet
+
+    torch.manual_seed(0)
+    net = ScanStartNet(ScanStartConfig(grid=8, point_features=4, channels=(8, 8, 8), head=16)).eval()
+    pts = torch.randn(2, 64, 3) * 0.3
+    with torch.no_grad():
+        one = _yaw_averaged(net, pts, 1)
+        assert torch.allclose(one.part_logits, net(pts).part_logits)
+        got = _yaw_averaged(net, pts, 3)
+        probs, codes = [], []
+        for k in range(3):
+            a = 2 * math.pi * k / 3
+            R = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            out = net(pts @ R.T)
+            probs.append(out.part_logits.softmax(-1))
+            codes.append(out.code)
+    assert torch.allclose(got.part_logits.exp(), torch.stack(probs).mean(0), atol=1e-5)
+    assert torch.allclose(got.code, torch.stack(codes).mean(0), atol=1e-5)

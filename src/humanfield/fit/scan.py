@@ -90,6 +90,10 @@ class FitConfig:
             (:mod:`humanfield.models.scan_start`) place the body, the search is the fallback
             when that fit does not converge; "search": the hypotheses and staged search only.
         start_checkpoint: the scan-start network (default: the shipped one).
+        start_yaws: the network sees each cloud turned about the vertical this many times
+            (evenly) and its part probabilities and codes are averaged (it is not
+            rotation-equivariant; on eight held-out scans 4 turns labelled 86.8 % of the
+            points right against 84.4 % for one, correspondence median 5.0 against 5.9 cm).
         starts_learned: up-axis hypotheses the learned start carries past the first third of
             its correspondence fit (those whose bodies explain the data best).
         iters_pose_learned: the most steps of the pose stage after the learned start (its
@@ -138,6 +142,7 @@ class FitConfig:
     w_free: float = 1.0
     start: str = "search"
     start_checkpoint: str | None = None
+    start_yaws: int = 4
     iters_corr: int = 150
     lr_corr: float = 0.05
     corr_prior: float = 0.1
@@ -390,7 +395,7 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
         frames.append(Similarity(scale, R_up, -c))
         qs.append((q - c).float())
     with torch.no_grad():  # the points are already the network's 2048, centred: their order is index's
-        out = net(torch.stack(qs))
+        out = _yaw_averaged(net, torch.stack(qs), config.start_yaws)
     trunk = torch.tensor([PART_NAMES.index(n) for n in _TRUNK])
     with torch.no_grad():
         rest = model(model.neutral_params(1)).vertices[0].double()
@@ -425,6 +430,25 @@ def learned_candidates(obs: Observation3D, model, config: FitConfig = FitConfig(
     order = sorted(range(len(cands)), key=lambda i: -float(weights[i].mean()))  # the surest first (for the report)
     return {"cands": [cands[i] for i in order], "index": index, "vid": torch.stack([vids[i] for i in order]),
             "weight": torch.stack([weights[i] for i in order]).float(), "seconds": time.perf_counter() - t0}  # fmt: skip
+
+
+def _yaw_averaged(net, points: torch.Tensor, turns: int):
+    """The network's output on ``points`` (B, N, 3, Z up) averaged over ``turns`` even turns
+    about Z: part probabilities (returned as log-probabilities) and codes (both are of the
+    body, so the same in every turn). One batched call."""
+    from humanfield.models.scan_start import ScanStartOutput
+
+    if turns <= 1:
+        return net(points)
+    b = points.shape[0]
+    a = torch.arange(turns, dtype=points.dtype) * (2 * math.pi / turns)
+    c, s = a.cos()[:, None, None], a.sin()[:, None, None]
+    x, y, z = points[None, ..., 0], points[None, ..., 1], points[None, ..., 2]
+    turned = torch.stack([c * x - s * y, s * x + c * y, z.expand(turns, -1, -1)], -1).reshape(turns * b, *points.shape[1:])
+    out = net(turned)
+    prob = out.part_prob.reshape(turns, b, *out.part_prob.shape[1:]).mean(0)
+    code = out.code.reshape(turns, b, *out.code.shape[1:]).mean(0)
+    return ScanStartOutput(prob.clamp_min(1e-12).log(), code)
 
 
 def corr_term(ctx: Context) -> torch.Tensor:
