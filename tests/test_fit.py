@@ -119,7 +119,7 @@ def test_fit_recovers_a_synthetic_scan_in_a_random_frame(body_model, scan, cli_f
     back = scan.to_scan.inverse().compose(to_body.inverse())
     v = back.apply(vertices)
     pve = float((v - scan.vertices).norm(dim=-1).mean())
-    assert pve < 0.015, pve  # 10.7 mm when measured (2026-12-22)
+    assert pve < 0.015, pve  # 11.1 mm with the learned start at step 6,500 (10.7 with the search), 2026-12-22
     # The recovered frame undoes the scan's units and rotation.
     assert abs(to_body.scale * scan.to_scan.scale - 1) < 1e-9
     est = to_body.R @ scan.to_scan.R  # ~ the identity up to the body's own yaw, now in the params

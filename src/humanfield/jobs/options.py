@@ -94,8 +94,9 @@ class FitOptions:
         pose_prior: "hand" or "learned".
         shape_space: "phenotypes" (Anny's 6) or "local" (also 36 MakeHuman local modifiers).
         body_field: the body's field in the final data terms, "exact" or "neural".
-        start: "search" (hypotheses and a staged search) or "learned" (the scan-start network
-            places the body first; the search is its fallback).
+        start: "learned" (the scan-start network places the body first; the search is its
+            fallback: the default, it measures better on scans of people in real poses, see
+            docs/benchmarks.md) or "search" (hypotheses and a staged search only).
     """
 
     units: str | None = None
@@ -109,7 +110,7 @@ class FitOptions:
     pose_prior: str = "hand"
     shape_space: str = "phenotypes"
     body_field: str = "exact"
-    start: str = "search"
+    start: str = "learned"
 
 
 @dataclasses.dataclass
@@ -122,11 +123,14 @@ class FitPointsOptions(FitOptions):
             (None: a .pcd file's VIEWPOINT, else estimated from the cloud).
         use_viewpoint: False fits a single view without a sensor position (no free-space term;
             the CLI's ``--no-viewpoint``).
+        start: as :class:`FitOptions`, but "search" by default (the learned start is not yet
+            measured on single views of real poses).
     """
 
     complete: bool = False
     viewpoint: Sequence[float] | None = None
     use_viewpoint: bool = True
+    start: str = "search"
 
 
 @dataclasses.dataclass
