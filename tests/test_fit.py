@@ -65,6 +65,36 @@ def test_pose_prior_is_zero_on_sampled_poses_and_grows_outside(body_model):
     assert (prior(twisted) > prior(poses) + 0.01).all()
 
 
+def test_the_scan_prior_holds_real_motion_that_the_hand_set_boxes_forbid(body_model):
+    from humanfield.data.poses import load_pose_set, motion_limits
+    from humanfield.fit.scan import default_scan_prior
+
+    idx, lo, hi = motion_limits(body_model)
+    # Independent reference: the quantiles by sorting, on the training frames and their mirrors.
+    from humanfield.data.poses import mirror
+
+    ps = load_pose_set("train")
+    p = ps.params()
+    both = torch.cat([p.body_pose, mirror(p, ps.joint_names, torch.ones(len(ps), dtype=torch.bool)).body_pose])
+    j = body_model.joint_names.index("clavicle.L")
+    col = both[:, j, 1].sort().values
+    k = idx.index(j)
+    assert float(lo[k, 1]) == pytest.approx(float(col[int(0.01 * (len(col) - 1))]), abs=0.02)
+    assert float(hi[k, 1]) == pytest.approx(float(col[int(0.99 * (len(col) - 1))]), abs=0.02)
+    # Held-out subjects' poses: the widened prior is (nearly) flat on them, the hand-set one is not.
+    test = load_pose_set("test").body_pose[::50].clone()
+    test[:, [i for i, n in enumerate(body_model.joint_names) if n.startswith("toe")]] = 0.0  # not fitted: toes stay at rest
+    wide, hand = default_scan_prior(body_model), HandSetPosePrior(body_model)
+    pw = wide.penalty(test) - wide.rest_weight * (test[:, wide.free] ** 2).sum((1, 2))
+    ph = hand.penalty(test) - hand.rest_weight * (test[:, hand.free] ** 2).sum((1, 2))
+    assert float(pw.median()) < 0.01 and float(ph.median()) > 0.5
+    assert float(ph.median()) > 50 * float(pw.median())
+    # Its boxes hold the hand-set ones, so the sampler's poses stay free of penalty too.
+    sampled = sample_bodies(body_model, 16, seed=4).body_pose
+    assert float((wide.penalty(sampled) - wide.rest_weight * (sampled[:, wide.free] ** 2).sum((1, 2))).max()) < 1e-8
+    assert "neck03" in [body_model.joint_names[i] for i in wide.free]  # driven by the motion, so fitted
+
+
 def test_unit_guess_and_observation_cleaning(tmp_path):
     assert guess_units(1.7) == "m" and guess_units(170.0) == "cm" and guess_units(1700.0) == "mm"
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [np.nan, 0, 0], [2, 0, 0]], float)

@@ -66,15 +66,40 @@ class HandSetPosePrior(PosePrior):
     ``widen`` > 1 scales the ball boxes about the rest pose and the hinges' flexion range (up to
     15 %), for real people who go past the sampler's ranges (a crouch flexes the hips ~2 rad,
     the sampler draws up to 1.4).
+    ``extra_limits`` (joint indices, lo (K, 3), hi (K, 3)), e.g. the ranges of real motion
+    (``humanfield.data.poses.motion_limits``): each box becomes the smallest box holding both
+    (a joint with no hand-set box gets this one and becomes free); for a hinge the box is of its
+    rotation off the hinge axis, which then costs only its excess over the box (it is at least
+    +-0.15 rad).
     """
 
-    def __init__(self, model, rest_weight: float = 0.01, widen: float = 1.0) -> None:
+    def __init__(self, model, rest_weight: float = 0.01, widen: float = 1.0,
+                 extra_limits: tuple[list[int], torch.Tensor, torch.Tensor] | None = None) -> None:  # fmt: skip
         if widen < 1.0:
             raise ValueError("widen must be at least 1")
         idx, lo, hi = pose_limits(model)
-        self.ball = torch.tensor(idx)
-        self.lo, self.hi = lo * widen, hi * widen
+        lo, hi = lo * widen, hi * widen
         hinges = hinge_limits(model)
+        # Off the hinge axis: squared (0 to 0.15 rad free) unless real motion's box says more.
+        hinge_ids = [h[0] for h in hinges]
+        self.off_lo = torch.full((len(hinges), 3), -0.15)
+        self.off_hi = torch.full((len(hinges), 3), 0.15)
+        self.off_box = torch.zeros(len(hinges), dtype=torch.bool)
+        if extra_limits is not None:
+            lo, hi = lo.clone(), hi.clone()
+            for j, elo, ehi in zip(extra_limits[0], extra_limits[1].to(lo), extra_limits[2].to(hi)):
+                if j in hinge_ids:
+                    k = hinge_ids.index(j)
+                    self.off_lo[k], self.off_hi[k] = torch.minimum(self.off_lo[k], elo), torch.maximum(self.off_hi[k], ehi)
+                    self.off_box[k] = True
+                elif j in idx:
+                    k = idx.index(j)
+                    lo[k], hi[k] = torch.minimum(lo[k], elo), torch.maximum(hi[k], ehi)
+                else:
+                    idx = idx + [j]
+                    lo, hi = torch.cat([lo, elo[None]]), torch.cat([hi, ehi[None]])
+        self.ball = torch.tensor(idx)
+        self.lo, self.hi = lo, hi
         self.hinge = torch.tensor([h[0] for h in hinges])
         self.axis = torch.stack([h[1] for h in hinges])
         self.amin = torch.tensor([h[2] for h in hinges])
@@ -106,7 +131,8 @@ class HandSetPosePrior(PosePrior):
         angle = (h * axis).sum(-1)
         off = h - angle[..., None] * axis
         e = e + (torch.relu(self.amin.to(pose) - angle) ** 2 + torch.relu(angle - self.amax.to(pose)) ** 2).sum(1)
-        e = e + (off**2).sum((1, 2))
+        box = torch.relu(self.off_lo.to(pose) - off) ** 2 + torch.relu(off - self.off_hi.to(pose)) ** 2
+        e = e + torch.where(self.off_box.to(pose.device)[:, None], box, off**2).sum((1, 2))
         e = e + (pose[:, self.fixed] ** 2).sum((1, 2))
         return e + self.rest_weight * (pose[:, self.free] ** 2).sum((1, 2))
 

@@ -148,6 +148,43 @@ def load_pose_set(split: str | None = None, path: str | pathlib.Path | None = No
     return ps.split(split) if split else ps
 
 
+@functools.lru_cache(maxsize=4)
+def _motion_limits(model, split: str, q: float) -> tuple[list[int], torch.Tensor, torch.Tensor]:
+    from humanfield.body.sampler import hinge_limits
+
+    ps = load_pose_set(split)
+    if list(ps.joint_names) != list(model.joint_names):
+        raise ValueError("the pose set was retargeted onto another skeleton than this model's")
+    p = BodyParams(ps.global_orient, ps.body_pose, ps.transl, torch.full((len(ps), 6), 0.5))
+    both = torch.cat([p.body_pose, mirror(p, ps.joint_names, torch.ones(len(ps), dtype=torch.bool)).body_pose]).float()
+    idx = [ps.joint_names.index(n) for n in ps.driven if not n.startswith("toe")]
+    vec = both[:, idx].clone()
+    for j, axis, _, _ in hinge_limits(model):  # a hinge's box is of its rotation off the hinge axis
+        if j in idx:
+            h = vec[:, idx.index(j)]
+            vec[:, idx.index(j)] = h - (h @ axis)[:, None] * axis
+    bounds = torch.quantile(vec, torch.tensor([q, 1.0 - q]), dim=0)  # (2, K, 3)
+    moves = ((bounds[1] - bounds[0]) > 1e-3).any(-1)  # the retarget leaves some at rest (pelvis sides)
+    return [j for j, m in zip(idx, moves.tolist()) if m], bounds[0][moves], bounds[1][moves]
+
+
+def motion_limits(model, split: str = "train", q: float = 0.01) -> tuple[list[int], torch.Tensor, torch.Tensor]:
+    """Per-component rotation-vector ranges of the joints the pose set drives (toes aside), over
+    its ``split`` subjects' frames and their mirrors: the ``q`` and ``1 - q`` quantiles (joints
+    the retarget never moves are left out). For the elbows and knees (the hinges of
+    :func:`humanfield.body.sampler.hinge_limits`) the ranges are of the rotation's part off
+    the hinge axis (the retargeted elbows carry 0.4 rad of it, median).
+
+    Returns (joint indices into ``body_pose``, lo (K, 3), hi (K, 3)) as
+    :func:`humanfield.body.sampler.pose_limits` does, for
+    :class:`humanfield.body.priors.HandSetPosePrior`'s ``extra_limits``. Why: people in real
+    motion leave the sampler's hand-set boxes all the time (arms hanging at the sides are 0.5-0.6
+    rad past the shoulder box, the retargeted clavicles sit 0.4-0.6 rad past theirs), and a
+    fitter whose prior forbids that pulls every arm away from the data."""
+    idx, lo, hi = _motion_limits(model, split, float(q))
+    return list(idx), lo.clone(), hi.clone()
+
+
 # --------------------------------------------------------------------------- people
 def population_shapes(model, count: int, seed: int = 0, min_age: float = 5.0, max_age: float = 90.0) -> torch.Tensor:
     """(count, S) phenotypes from Anny's own population model (``anny.shape_distribution``:

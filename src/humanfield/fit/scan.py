@@ -706,6 +706,17 @@ def _prior_weight(prior: PosePrior, config: FitConfig) -> float:
     return config.w_pose if isinstance(prior, HandSetPosePrior) else config.w_pose_learned
 
 
+def default_scan_prior(model) -> HandSetPosePrior:
+    """The scan fitters' default pose prior: the hand-set boxes widened to the ranges of the
+    pose set's training subjects (:func:`humanfield.data.poses.motion_limits`). With the
+    hand-set boxes alone every arm hanging at the side was pulled outwards (its 0.5-0.6 rad
+    past the shoulder box cost more than the data term it lost): on three naked test-subject
+    scans the upper arms ended 4-6 cm from the truth."""
+    from humanfield.data.poses import motion_limits
+
+    return HandSetPosePrior(model, extra_limits=motion_limits(model))
+
+
 def fit_body(
     model,
     obs: Observation3D,
@@ -800,7 +811,7 @@ def _fit_search(
     template = _Template(model)
     cands = frame_candidates(obs, model, config, template) if learned is None else learned["cands"]
     seconds["frame"] = time.perf_counter() - t_start if learned is None else learned["seconds"]
-    prior = pose_prior or HandSetPosePrior(model)
+    prior = pose_prior or default_scan_prior(model)
     w_pose = _prior_weight(prior, config)
     report: dict = {"candidates": [{"frame": c["label"], "score": round(c["score"], 5)} for c in cands[:8]]}
     frames = [c["frame"] for c in cands]
