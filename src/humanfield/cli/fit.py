@@ -46,7 +46,7 @@ def add_parsers(sub) -> None:
         p.add_argument("--effort", type=float, default=1.0, help="scale the optimisation steps (0.3 quick, 2 thorough)")
         p.add_argument("--seed", type=int, default=0, help="random seed of the data subsets")
         p.add_argument("--retries", type=int, default=2, help="further frame hypotheses to try when the fit stays far from the data")
-        p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
+        p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges (hand-set, widened to real motion's); learned: the VAE trained on real motion (CMU)")
         p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "local"],
                        help="phenotypes: Anny's 6; local: also 36 MakeHuman local modifiers (limb lengths and girths, torso, hips, ...)")
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
