@@ -275,6 +275,21 @@ def test_forward_in_steps_equals_annys_own_forward_and_reuses_a_fixed_shape(body
     assert torch.allclose(g_orient, g_orient2, rtol=1e-5, atol=1e-5)
 
 
+def test_a_vertex_subset_equals_the_full_forwards_vertices_and_gradients(body_model):
+    params = sample_bodies(body_model, 2, seed=12, config=SamplerConfig(pose_scale=1.0))
+    params.body_pose.requires_grad_(True)
+    params.shape.requires_grad_(True)
+    idx = torch.randint(body_model.faces.max() + 1, (700,), generator=torch.Generator().manual_seed(1))  # repeats too
+    sub = body_model.vertices_at(params, idx)
+    full = body_model(params).vertices[:, idx]
+    assert sub.shape == full.shape and torch.allclose(sub, full, atol=1e-5)
+    w = torch.randn(sub.shape, generator=torch.Generator().manual_seed(2))
+    gs = torch.autograd.grad((w * body_model.vertices_at(params, idx)).sum(), (params.body_pose, params.shape))
+    gf = torch.autograd.grad((w * body_model(params).vertices[:, idx]).sum(), (params.body_pose, params.shape))
+    for a, b in zip(gs, gf):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-3)
+
+
 @pytest.mark.parametrize("joints", ["imphmr", "left arm"])
 def test_reduced_landmarks_equal_the_body_models_landmarks(body_model, joints):
     # The reduced kinematics (only the driven joints' chain, the rest folded into constants)

@@ -60,6 +60,11 @@ class BodyModel(abc.ABC):
     def __call__(self, params: BodyParams) -> BodyOutput:
         return self.forward(params)
 
+    def vertices_at(self, params: BodyParams, index: torch.Tensor) -> torch.Tensor:
+        """(B, K, 3) posed vertices ``index`` (K,): ``self(params).vertices[:, index]`` (a model
+        may compute them alone, faster)."""
+        return self(params).vertices[:, index]
+
     @property
     def num_joints(self) -> int:
         return len(self.joint_names)
@@ -435,6 +440,20 @@ class AnnyBody(BodyModel):
         out = self._run(model, torch.cat([root[:, None], local], dim=1), params.shape)
         joints = out["bone_poses"][..., :3, 3]
         return torch.cat([r.points(joints, out["vertices"], row) for r in rigs], dim=1)
+
+    def vertices_at(self, params: BodyParams, index: torch.Tensor) -> torch.Tensor:
+        """(B, K, 3) posed vertices ``index`` ((K,) indices into this model's vertices), equal to
+        ``self(params).vertices[:, index]`` (tested), skinning only those. Differentiable like
+        :meth:`forward`; for a few thousand vertices several times faster (fitting a body to
+        point correspondences needs no other vertex)."""
+        self.check_params(params)
+        params = params.to(device=self.device)
+        support, inverse = torch.unique(index.to(self.device), return_inverse=True)
+        model = self._sliced(self._keep[support], params.dtype)
+        root = rigid_to_homogeneous(rotvec_to_rotmat(params.global_orient), params.transl)
+        local = rigid_to_homogeneous(rotvec_to_rotmat(params.body_pose))
+        v = self._run(model, torch.cat([root[:, None], local], dim=1), params.shape)["vertices"]
+        return v[:, inverse]
 
     # ---------------------------------------------------------------- forward
     def skinning(self, params: BodyParams) -> "Skinning":

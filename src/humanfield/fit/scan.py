@@ -457,7 +457,11 @@ def corr_term(ctx: Context) -> torch.Tensor:
     d, hyp = ctx.data, ctx.hyp
     f = hyp.tags["frame"]
     x = d["pts"][f][:, d["corr_index"]]
-    v = _gather(ctx.output.vertices, d["corr_vid"][f])
+    if ctx.has_output:  # the step's full body is there already (the pose and full stages)
+        v = _gather(ctx.output.vertices, d["corr_vid"][f])
+    else:  # the correspondence stages: only the matched vertices are skinned
+        support, local = d["corr_support"]
+        v = _gather(hyp.model.vertices_at(ctx.params, support), local[f])
     w = d["corr_weight"][f]
     return (w * robust((x - v).norm(dim=-1), d["corr_scale"])).sum(1) / w.sum(1).clamp_min(1e-9)
 
@@ -864,7 +868,9 @@ def _fit_search(
     else:
         # The body onto the network's correspondences (IP-Net's fit to its own predictions):
         # no nearest-point matching, so no basin to fall into; the data terms then finish it.
-        data.update(corr_index=learned["index"], corr_vid=learned["vid"], corr_weight=learned["weight"], corr_scale=config.corr_scale)
+        support, local = torch.unique(learned["vid"], return_inverse=True)
+        data.update(corr_index=learned["index"], corr_vid=learned["vid"], corr_weight=learned["weight"], corr_scale=config.corr_scale,
+                    corr_support=(support, local))  # fmt: skip
         corr_priors = {"pose_prior": w_pose * config.corr_prior, "shape_prior": config.w_shape}
         # Every up axis a short while, then the ones whose bodies explain the data best (the
         # network's own agreement cannot tell: on a person upside down its answers shrink

@@ -135,6 +135,12 @@ class Context:
         return v
 
     @property
+    def has_output(self) -> bool:
+        """Whether the body model's output was computed this step already (a term that needs a
+        few vertices only may compute them itself when it was not)."""
+        return self._output is not None
+
+    @property
     def output(self):
         if self._output is None:
             self._output = self.hyp.model(self.params)
