@@ -436,16 +436,13 @@ def _yaw_averaged(net, points: torch.Tensor, turns: int):
     """The network's output on ``points`` (B, N, 3, Z up) averaged over ``turns`` even turns
     about Z: part probabilities (returned as log-probabilities) and codes (both are of the
     body, so the same in every turn). One batched call."""
-    from humanfield.models.scan_start import ScanStartOutput
+    from humanfield.models.scan_start import ScanStartOutput, turn_about_z
 
     if turns <= 1:
         return net(points)
     b = points.shape[0]
     a = torch.arange(turns, dtype=points.dtype) * (2 * math.pi / turns)
-    c, s = a.cos()[:, None, None], a.sin()[:, None, None]
-    x, y, z = points[None, ..., 0], points[None, ..., 1], points[None, ..., 2]
-    turned = torch.stack([c * x - s * y, s * x + c * y, z.expand(turns, -1, -1)], -1).reshape(turns * b, *points.shape[1:])
-    out = net(turned)
+    out = net(turn_about_z(points.repeat(turns, 1, 1), a.repeat_interleave(b)))  # turn-major: row t * b + i
     prob = out.part_prob.reshape(turns, b, *out.part_prob.shape[1:]).mean(0)
     code = out.code.reshape(turns, b, *out.code.shape[1:]).mean(0)
     return ScanStartOutput(prob.clamp_min(1e-12).log(), code)

@@ -161,6 +161,13 @@ def centre(points: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def turn_about_z(points: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) points, each cloud turned by its ``angle`` (B,) radians about the Z axis."""
+    c, s = angle.cos()[:, None], angle.sin()[:, None]
+    x, y = points[..., 0], points[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y, points[..., 2]], -1)
+
+
 def predict(net: ScanStartNet, points: torch.Tensor, count: int = 2048, generator: torch.Generator | None = None) -> tuple[torch.Tensor, ScanStartOutput]:
     """Predictions on ``count`` of each cloud's points.
 

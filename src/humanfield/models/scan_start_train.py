@@ -24,7 +24,7 @@ from typing import Callable
 import torch
 
 from humanfield.data.scan_data import ScanDataConfig, make_batch
-from humanfield.models.scan_start import OUTLIER, ScanStartConfig, ScanStartNet, centre, correspondences
+from humanfield.models.scan_start import OUTLIER, ScanStartConfig, ScanStartNet, centre, correspondences, turn_about_z
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,12 +102,6 @@ def pool(model, root: pathlib.Path, data: ScanDataConfig, train: ScanTrainConfig
     return out
 
 
-def _yaw(points: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    c, s = angle.cos()[:, None], angle.sin()[:, None]
-    x, y = points[..., 0], points[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y, points[..., 2]], -1)
-
-
 def batch_at(data: dict[str, torch.Tensor], cfg: ScanTrainConfig, step: int) -> dict[str, torch.Tensor]:
     """The training batch of ``step``: a fixed order per epoch, each example turned by a yaw."""
     p = data["points"].shape[0]
@@ -117,7 +111,7 @@ def batch_at(data: dict[str, torch.Tensor], cfg: ScanTrainConfig, step: int) -> 
     idx = order[k * cfg.batch : (k + 1) * cfg.batch]
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
     yaw = 2 * math.pi * torch.rand(idx.numel(), generator=g)
-    return {"points": centre(_yaw(data["points"][idx], yaw)), "codes": data["codes"][idx], "label": data["label"][idx]}
+    return {"points": centre(turn_about_z(data["points"][idx], yaw)), "codes": data["codes"][idx], "label": data["label"][idx]}
 
 
 def losses(net: ScanStartNet, batch: dict[str, torch.Tensor], cfg: ScanTrainConfig) -> dict[str, torch.Tensor]:
