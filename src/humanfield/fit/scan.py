@@ -64,7 +64,9 @@ class FitConfig:
         viewpoint: the sensor position in the data frame (single-view clouds; a depth
             camera's own frame has it at the origin): normals are turned towards it, body parts
             facing it must be near the data, and the space it looked through must be free.
-        repair_rounds, repair_samples: while more than ``fail_fraction`` of the data lie
+        repair_rounds, repair_samples: while more than ``repair_fraction`` (None: ``fail_fraction``; 1 %
+            by default: a hand or forearm is 1-3 % of a scan's surface, so a fit could leave one
+            half a metre off and still pass as converged, 5 of 30 benchmark scans did) of the data lie
             farther than ``fail_distance`` from the pose stage's best body, up to
             ``repair_rounds`` times each limb is re-started from the rest pose, the real-motion
             starts and ``repair_samples`` sampler poses (and their mirrors), the ``repair_keep``
@@ -133,6 +135,7 @@ class FitConfig:
     retries: int = 1
     fail_distance: float = 0.03
     fail_fraction: float = 0.03
+    repair_fraction: float | None = 0.01
     body_field: str = "exact"
     w_normal: float = 0.05
     w_sign: float = 0.05
@@ -900,7 +903,7 @@ def _fit_search(
     losses = stages_report[-1]["losses"]
     for _ in range(config.repair_rounds):
         far = _far_fraction(model, hyp.select([0]), pts[int(hyp.tags["frame"][0])], config)
-        if far <= config.fail_fraction:
+        if far <= (config.fail_fraction if config.repair_fraction is None else config.repair_fraction):
             break
         data.update(chamfer_points=600, body_points=800)
         cand = limb_variants(hyp.select([0]), model, _limb_library(model, config))
