@@ -155,7 +155,7 @@ def _motion_limits(model, split: str, q: float) -> tuple[list[int], torch.Tensor
     ps = load_pose_set(split)
     if list(ps.joint_names) != list(model.joint_names):
         raise ValueError("the pose set was retargeted onto another skeleton than this model's")
-    p = BodyParams(ps.global_orient, ps.body_pose, ps.transl, torch.full((len(ps), 6), 0.5))
+    p = BodyParams(ps.global_orient, ps.body_pose, ps.transl, torch.full((len(ps), model.num_shape), 0.5))
     both = torch.cat([p.body_pose, mirror(p, ps.joint_names, torch.ones(len(ps), dtype=torch.bool)).body_pose]).float()
     idx = [ps.joint_names.index(n) for n in ps.driven if not n.startswith("toe")]
     vec = both[:, idx].clone()
