@@ -277,6 +277,27 @@ def test_shipped_checkpoint_represents_held_out_bodies(body_model):
         assert r["watertight"]
 
 
+def test_the_shipped_checkpoint_agrees_with_its_stored_output():
+    """The shipped network on the fixed query of scripts/ship_imghum.py (a test subject's body,
+    64 points on, near and around it) reproduces the sdf and semantics stored when it shipped;
+    its provenance names the same step."""
+    import pathlib
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "scripts"))
+    from ship_imghum import reference_output
+
+    net = ImGHUM.load(default_checkpoint()).requires_grad_(False)
+    ref = json.loads((root / "tests" / "data" / "imghum_reference.json").read_text())
+    out = reference_output(net)
+    assert torch.allclose(torch.tensor(out["points"]), torch.tensor(ref["points"]), atol=1e-5)  # the same query
+    assert torch.allclose(torch.tensor(out["sdf"]), torch.tensor(ref["sdf"]), atol=1e-5)
+    assert torch.allclose(torch.tensor(out["semantics"]), torch.tensor(ref["semantics"]), atol=1e-4)
+    prov = json.loads(default_checkpoint().with_suffix(".json").read_text())
+    assert prov["steps"] == int(net.checkpoint_metadata["step"])
+
+
 def test_cli_mesh_and_render_the_neural_field(body_model, tmp_path):
     """`humanfield mesh/render --field neural` run unchanged on the shipped network: the mesh
     spans the true body's box and the silhouette matches the exact field's."""

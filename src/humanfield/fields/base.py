@@ -59,9 +59,12 @@ class Field(abc.ABC):
             raise ValueError(f"points batch {points.shape[0]} does not match field batch {self.batch_size}")
         return self.query(points, with_semantics=with_semantics)
 
-    def sdf_and_normal(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sdf_and_normal(self, points: torch.Tensor, unsigned: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """sdf (B, N) and unit outward normals (B, N, 3) at points near the surface, both
         differentiable w.r.t. the field's parameters (for normal-alignment losses).
+
+        ``unsigned``: the caller uses only |sdf|, so a field may return the unsigned distance
+        where the sign costs extra (mesh fields: the winding number); here it is ignored.
 
         Default: the normalised autograd gradient, built with ``create_graph``. Mesh fields
         return the closest triangle's normal instead, which equals the gradient wherever the

@@ -187,6 +187,8 @@ class MeshField(Field):
         """The winding number's accuracy where the hybrid needs it: near-integer values on a
         closed mesh tolerate ``hybrid_accuracy``; next to a hole they are fractional, and the
         signs of 1.0 and 2.0 differ there (0.04 % of points around a body with an 8 cm hole)."""
+        if self._neighbours is None:
+            self._neighbours = edge_neighbours(self._f_np)
         return self.hybrid_accuracy if (self._neighbours >= 0).all() else self.accuracy
 
     def _locate(self, b: int, points: torch.Tensor, outside: bool = False):
@@ -196,16 +198,19 @@ class MeshField(Field):
         n = points.shape[0]
         mesh = self._meshes[b]
         mode = "outside" if outside else self.sign
+        accuracy = self.accuracy
         if mode == "hybrid" and n < self.faces.shape[0] and (b, "hybrid") not in self._tables:
             # Flagging the buried faces costs ~2F winding queries at the hybrid's accuracy and
             # saves most of one per point: not worth it for fewer than ~F points (e.g. the
-            # queries of one fitting step).
-            mode = "winding"
+            # queries of one fitting step). The winding number then runs at the hybrid's
+            # accuracy, which a closed mesh tolerates (2.5x faster on a posed body; the same
+            # signs as 2.0 on 4,000 points 0-5 cm off it).
+            mode, accuracy = "winding", self._fallback_accuracy()
         # The pseudo-normal kernel writes through CPU tensors; CUDA meshes take warp's own
         # pseudo-normal ("normal") or the winding number.
         tables = self._pseudo_tables(b, mode) if mode in ("hybrid", "normal") and not self.vertices.is_cuda else None
         if mode == "hybrid" and tables is None:
-            mode = "winding"
+            mode, accuracy = "winding", self._fallback_accuracy()
 
         if tables is not None:
             # Spatially coherent queries traverse the BVH faster (~25 %): visit them along a
@@ -227,7 +232,7 @@ class MeshField(Field):
             if mode == "outside":
                 f, uv, _ = closest_faces(mesh, p, "normal")
                 return f, uv, None
-            return closest_faces(mesh, p, mode, self.accuracy)
+            return closest_faces(mesh, p, mode, accuracy)
 
         parts = self._parallel(n, run)
         face = torch.cat([p[0] for p in parts]).to(points.device)
@@ -331,13 +336,14 @@ class MeshField(Field):
     def ray_cast(self, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.ray_cast_one(b, origins[b : b + 1], dirs[b : b + 1], t_max[b : b + 1]) for b in range(self.batch_size)])
 
-    def sdf_and_normal(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sdf_and_normal(self, points: torch.Tensor, unsigned: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """sdf (B, N) and the closest triangle's outward normal (B, N, 3), differentiable in the
-        vertices (and the sdf in the points)."""
+        vertices (and the sdf in the points). ``unsigned``: |sdf| without the winding-number
+        sign (about a quarter of the cost of a signed query)."""
         sdfs, normals = [], []
         for b in range(self.batch_size):
             p = points[b]
-            sdfs.append(self._query_single(b, p, False).sdf)
+            sdfs.append(self._query_single(b, p, False, outside=unsigned).sdf)
             face = self._last_face
             verts = self.vertices[b].to(p.dtype)
             tri = verts[self.faces[face]]

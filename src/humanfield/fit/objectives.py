@@ -45,7 +45,9 @@ def surface_terms(
     if normals is None:
         s = field(p[None], with_semantics=False).sdf[0]
         return weighted(s), s.new_zeros(())
-    s, g = field.sdf_and_normal(p[None])
+    # Only |S| enters unless outside points are discounted: skip the sign (a mesh field's
+    # winding number is three quarters of a query's cost).
+    s, g = field.sdf_and_normal(p[None], unsigned=outside_weight == 1.0)
     s, g = s[0], g[0]
     dist = weighted(s)
     err = (g - normals.to(g)).norm(dim=-1)
