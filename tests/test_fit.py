@@ -51,6 +51,60 @@ def test_mesh_normals_for_fitting_equal_the_gradient_inside_triangles(posed_outp
     assert torch.allclose(sdf, field(q, with_semantics=False).sdf)
 
 
+def test_unsigned_mesh_distances_equal_the_signed_ones_in_magnitude_and_gradient(posed_output):
+    """``sdf_and_normal(unsigned=True)`` (no winding number) against the signed query: |sdf|
+    and its gradient in the vertices agree, the normals are the same triangles'."""
+    v = posed_output.vertices[0].double().clone().requires_grad_(True)
+    g = torch.Generator().manual_seed(2)
+    lo, hi = v.detach().min(0).values, v.detach().max(0).values
+    q = (lo + (hi - lo) * torch.rand(400, 3, generator=g, dtype=torch.float64))[None]
+    grads = []
+    for unsigned in (False, True):
+        field = MeshField(v, posed_output.faces)
+        s, n = field.sdf_and_normal(q, unsigned=unsigned)
+        (gv,) = torch.autograd.grad(s.abs().sum(), v)
+        grads.append((s.detach(), n.detach(), gv))
+    (s0, n0, g0), (s1, n1, g1) = grads
+    assert (s0 < 0).any() and (s1 >= 0).all()  # points inside the body, and no sign in the unsigned query
+    # Near-ties (two triangles within float32 of each other) may be settled either way: the
+    # same distances to 1e-7 m, the same gradient but for those few vertices.
+    assert torch.allclose(s0.abs(), s1, atol=1e-7)
+    assert float((g0 - g1).norm() / g0.norm()) < 0.01 and float(((g0 - g1).norm(dim=-1) > 1e-9).double().mean()) < 0.01
+    # where the closest point is on an edge or a vertex, either triangle there may be named
+    assert float(((n0 - n1).norm(dim=-1) < 1e-9).double().mean()) > 0.8
+
+
+def test_the_visible_term_equals_a_brute_force_one(posed_output):
+    """The single-view visible term (facing vertices' nearest data point by a k-d tree) against
+    all-pairs distances: the same value and the same gradient in the vertices."""
+    from humanfield.fit.objectives import robust
+    from humanfield.fit.scan import _visible_term
+    from humanfield.geometry.triangles import vertex_normals
+
+    g = torch.Generator().manual_seed(3)
+    v0 = posed_output.vertices.double()
+    faces = posed_output.faces
+    x = v0[:, torch.randint(v0.shape[1], (700,), generator=g)] + 0.01 * torch.randn(1, 700, 3, generator=g, dtype=torch.float64)
+    idx = torch.randint(v0.shape[1], (500,), generator=g)
+    view = torch.tensor([[0.3, -3.0, 1.0]], dtype=torch.float64)
+
+    def brute(v):
+        vs = v[:, idx]
+        n = vertex_normals(v, faces)[:, idx]
+        facing = ((n * (view[:, None] - vs)).sum(-1) > 0).to(vs.dtype).detach()
+        dd = torch.cdist(vs, x).min(dim=2).values
+        return (facing * robust(dd, 0.03)).sum(1) / facing.sum(1).clamp_min(1)
+
+    out = []
+    for fn in (brute, lambda v: _visible_term(v, faces, idx, view, x, 0.03)):
+        v = v0.clone().requires_grad_(True)
+        val = fn(v)
+        (gv,) = torch.autograd.grad(val.sum(), v)
+        out.append((val.detach(), gv))
+    assert float(out[0][0]) > 0
+    assert torch.allclose(out[0][0], out[1][0], atol=1e-12) and torch.allclose(out[0][1], out[1][1], atol=1e-12)
+
+
 def test_pose_prior_is_zero_on_sampled_poses_and_grows_outside(body_model):
     prior = HandSetPosePrior(body_model, rest_weight=0.0)
     poses = sample_bodies(body_model, 16, seed=4).body_pose

@@ -539,23 +539,33 @@ def chamfer_term(ctx: Context) -> torch.Tensor:
     v_all = ctx.output.vertices
     vi = torch.randint(v_all.shape[1], (d["body_points"],), generator=g)
     v = v_all[:, vi]
-    nv = vertex_normals(v_all, d["faces"])[:, vi] if nx is not None else None
+    visible = d["partial"] and d["views"] is not None
+    with torch.no_grad():  # the normals only choose matches and facing vertices: no graph through them
+        n_all = vertex_normals(v_all, d["faces"]) if nx is not None or visible else None
+    nv = n_all[:, vi] if nx is not None else None
     i, j = _match(x, nx, v, nv, d["normal_match"], d["oriented"])
     loss = robust((x - _gather(v, i)).norm(dim=-1), scale).mean(1)
     if not d["partial"]:
         loss = loss + robust((v - _gather(x, j)).norm(dim=-1), scale).mean(1)
-    elif d["views"] is not None:
-        loss = loss + _visible_term(v_all, d["faces"], vi, d["views"][f], x, scale)
+    elif visible:
+        loss = loss + _visible_term(v_all, d["faces"], vi, d["views"][f], x, scale, normals=n_all)
     return loss
 
 
-def _visible_term(v: torch.Tensor, faces: torch.Tensor, idx: torch.Tensor, view: torch.Tensor, x: torch.Tensor, scale: float) -> torch.Tensor:
+def _visible_term(v: torch.Tensor, faces: torch.Tensor, idx: torch.Tensor, view: torch.Tensor, x: torch.Tensor, scale: float,
+                  normals: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) mean robust distance from the body vertices ``idx`` that face the sensor ``view``
-    (B, 3) to the data x (B, N, 3): what the sensor should have seen must be in the data."""
-    n = vertex_normals(v, faces)[:, idx]
+    (B, 3) to the data x (B, N, 3): what the sensor should have seen must be in the data.
+    ``normals``: the (B, V, 3) vertex normals of ``v`` when the caller has them already."""
+    from scipy.spatial import cKDTree
+
     vs = v[:, idx]
-    facing = ((n * (view[:, None] - vs)).sum(-1) > 0).to(vs.dtype).detach()
-    dd = torch.cdist(vs, x).min(dim=2).values
+    with torch.no_grad():  # which vertices face the sensor, and their nearest data points: indices only
+        n = (vertex_normals(v, faces) if normals is None else normals)[:, idx]
+        facing = ((n * (view[:, None] - vs)).sum(-1) > 0).to(vs.dtype)
+        near = torch.stack([torch.from_numpy(cKDTree(x[k].numpy()).query(vs[k].numpy(), workers=-1)[1]) for k in range(vs.shape[0])])
+    # the distance to the nearest data point, differentiable in the vertices as cdist's min is
+    dd = (vs - _gather(x.detach(), near)).norm(dim=-1)
     return (facing * robust(dd, scale)).sum(1) / facing.sum(1).clamp_min(1)
 
 
