@@ -197,7 +197,11 @@ def test_fit_recovers_a_synthetic_scan_in_a_random_frame(body_model, scan, cli_f
     from humanfield.geometry.transform import Similarity
 
     assert scan.to_scan.scale != 1.0 or not torch.allclose(scan.to_scan.R, torch.eye(3, dtype=torch.float64))
-    to_body = Similarity.from_dict(json.loads((cli_fit / "report.json").read_text())["to_body"])
+    rep = json.loads((cli_fit / "report.json").read_text())
+    to_body = Similarity.from_dict(rep["to_body"])
+    # the user can see which start placed the body (the CLI's default) and whether the search stepped in
+    assert rep["start"] == "learned" and rep["learned_start"]["kept"]
+    assert rep["converged"] or "fallback" in rep  # a learned fit that left data unexplained ran the search
     with torch.no_grad():
         vertices = body_model(BodyParams.load_json(cli_fit / "params.json")).vertices[0].double()
     back = scan.to_scan.inverse().compose(to_body.inverse())

@@ -131,8 +131,10 @@ def fit_observation(
     # Per-stage steps, seconds, losses and kept hypotheses, and any limb repairs: what a user
     # needs to see why a fit went where it went.
     report["stages"] = [{k: v for k, v in st.items() if k != "terms"} for st in fit.report.get("stages", [])]
-    if "repairs" in fit.report:
-        report["repairs"] = fit.report["repairs"]
+    # ... and which start placed the body, and whether the search had to step in.
+    for key in ("repairs", "start", "learned_start", "fallback", "wide_search"):
+        if key in fit.report:
+            report[key] = fit.report[key]
     with torch.no_grad():
         out = model(fit.params)
     body_mesh = Mesh(out.vertices[0].detach().double(), out.faces)
