@@ -50,10 +50,9 @@ def add_parsers(sub) -> None:
         p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "local"],
                        help="phenotypes: Anny's 6; local: also 36 MakeHuman local modifiers (limb lengths and girths, torso, hips, ...)")
         p.add_argument("--body-field", default="exact", choices=FIELDS, help="the body's field in the final data terms: exact (posed mesh) or neural (imGHUM network)")
-        start = "learned" if name == "fit-scan" else "search"
-        p.add_argument("--start", default=start, choices=["search", "learned"],
+        p.add_argument("--start", default="learned", choices=["search", "learned"],
                        help="search: the hypotheses and staged search; learned: the scan-start network places the body first "
-                            f"(per-point parts and correspondences), the search is its fallback (default: {start})")  # fmt: skip
+                            "(per-point parts and correspondences), the search is its fallback (default: learned)")  # fmt: skip
         if name == "fit-points":
             p.add_argument("--complete", action="store_true", help="the cloud covers the whole body (default: one view, unseen parts unpenalised)")
             p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
