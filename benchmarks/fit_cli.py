@@ -2,13 +2,13 @@
 synthetic scans of the pose set's test subjects (population shapes, random units, up axis,
 yaw and offset: `humanfield.data.synthetic.make_scan`).
 
-    .venv/bin/python benchmarks/fit_cli.py [--count 20] [--kind naked|dressed] [--start learned|search]
+    .venv/bin/python benchmarks/fit_cli.py [--count 20] [--kind naked|dressed] [--start learned|search] [--daemon]
                                            [--out benchmarks/results/fit_cli_DATE.json]
 
 naked scans run with `--no-residual`, dressed ones with `--dressed` and the residual layer (the
 issue-34 rows "fit-scan --no-residual" and "fit-scan with the residual layer"). Each command
 runs as a fresh process (`HUMANFIELD_DAEMON=0`): its wall time includes the imports and the
-model's loading. PVE: mean distance between body.ply's vertices and the true body's, in the
+model's loading; with `--daemon` (after `humanfield daemon start`) the commands go to the warm daemon. PVE: mean distance between body.ply's vertices and the true body's, in the
 scan's frame, converted to mm. Seeds 100.. as `benchmarks/run.py`'s fit cases.
 """
 
@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--start", choices=("learned", "search"), default="learned")
     ap.add_argument("--poses", default="mocap")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--daemon", action="store_true", help="through a running `humanfield daemon` (warm imports and models) instead of fresh processes")
     args = ap.parse_args()
 
     import torch
@@ -46,7 +47,7 @@ def main() -> None:
 
     model = load_body_model()
     rows = []
-    env = dict(os.environ, HUMANFIELD_DAEMON="0")
+    env = dict(os.environ) if args.daemon else dict(os.environ, HUMANFIELD_DAEMON="0")
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(100, 100 + args.count):
             scan = make_scan(model, seed, args.kind, poses=args.poses)
@@ -73,7 +74,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
     ok = [r for r in rows if "pve_mm" in r]
     res = {
-        "kind": args.kind, "start": args.start, "poses": args.poses, "count": args.count, "date": datetime.date.today().isoformat(),
+        "kind": args.kind, "start": args.start, "poses": args.poses, "count": args.count, "daemon": args.daemon, "date": datetime.date.today().isoformat(),
         "command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(),
         "wall_s_median": round(statistics.median(r["wall_s"] for r in rows), 1),
         "pve_mm_mean": round(statistics.mean(r["pve_mm"] for r in ok), 1) if ok else None,
