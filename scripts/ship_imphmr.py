@@ -32,13 +32,21 @@ def main() -> None:
     run = pathlib.Path(args.run)
     net, meta = load_network(run / "model.safetensors")
     data = pathlib.Path(args.data) if args.data else cache_dir() / "imphmr_data"
-    val = load(sorted(data.glob(f"val-*-{net.cfg.input_size}-*.safetensors")))
+    shards = sorted(p for p in data.glob(f"val-*-{net.cfg.input_size}-*.safetensors") if ("-w-" in p.name) == net.cfg.world_input)
+    val = load(shards)
     model = load_body_model()
     t = time.perf_counter()
     metrics = evaluate_regressor(net, BodyHead(model), val, esv_subjects=args.esv_subjects)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
+    depth_std = lifted_depth_std(net, val) if net.cfg.keypoint_vector else None
     dest = default_checkpoint()
-    shutil.copyfile(run / "model.safetensors", dest)
+    if depth_std is not None:  # the lifter's measured depth error travels with the network (fit/photo.py's depth term)
+        from humanfield.models.imphmr import save_network
+
+        extra = {k: v for k, v in meta.items() if k not in ("format", "config")}
+        save_network(dest, net, {**extra, "lifted_depth_std_m": json.dumps([round(x, 4) for x in depth_std])})
+    else:
+        shutil.copyfile(run / "model.safetensors", dest)
     prov = {
         "checkpoint": dest.name,
         "bytes": dest.stat().st_size,
@@ -50,6 +58,7 @@ def main() -> None:
         "train_subjects": meta.get("train_subjects"),
         "val_subjects": meta.get("val_subjects"),
         "validation": {"examples": int(val["mask"].shape[0]), "esv_subjects": args.esv_subjects, **metrics, "eval_seconds": time.perf_counter() - t},
+        "lifted_depth_std_m": depth_std,
         "last_log": log[-1] if log else None,
         "torch": torch.__version__,
         "note": args.note,
@@ -57,6 +66,25 @@ def main() -> None:
     dest.with_suffix(".json").write_text(json.dumps(prov, indent=2))
     print(json.dumps(prov["validation"]), file=sys.stderr)
     print(f"wrote {dest} and {dest.with_suffix('.json')}")
+
+
+def lifted_depth_std(net, val) -> list[float]:
+    """(33,) root-mean-square error (m) of the lifting path's depth about the hips per landmark
+    on the validation examples (with their world landmarks when the network reads them)."""
+    import torch
+
+    from humanfield.models.imphmr import predict_params
+    from humanfield.models.imphmr_train import ImpHMRTrainConfig, inputs, world_of
+
+    net.eval()
+    sq, n = torch.zeros(33), 0
+    for s in range(0, val["mask"].shape[0], 128):
+        b = {k: v[s : s + 128] for k, v in val.items()}
+        w = world_of(b, ImpHMRTrainConfig(), None, False)
+        p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
+        sq += ((p["lifted"][..., 2] - b["kp3d"][..., 2]) ** 2).sum(0)
+        n += b["mask"].shape[0]
+    return (sq / n).sqrt().tolist()
 
 
 if __name__ == "__main__":

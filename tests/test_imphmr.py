@@ -485,3 +485,73 @@ def test_the_regressor_refines_onto_its_lifted_landmarks_only_when_asked():
     assert float(d1) < float(d0)
     # A network without the lifting path has nothing to solve onto.
     assert Regressor(model, ImpHMR(small).eval(), ik_steps=5).ik_steps == 0
+
+
+def test_the_lifting_path_reads_the_detector_world_landmarks_when_given():
+    """With ``world_input`` the lifter also reads the detector's metric landmarks: absent or
+    flagged absent give the same output; given, they change it; a network grown to read them
+    computes exactly what it did before; and a lifter trained where depth is only in the world
+    landmarks learns depth from them."""
+    import dataclasses
+
+    from humanfield.models.imphmr_train import ImpHMRTrainConfig, grown_network, pretrain_lifter
+
+    torch.manual_seed(0)
+    small = ImpHMRConfig(channels=(16, 32, 64, 64), latent=64, field_width=64, feature=16, head_width=128, keypoint_vector=True, keypoint_width=64)
+    old = ImpHMR(small).eval()
+    for p in old.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+    net = grown_network(old, dataclasses.replace(small, world_input=True)).eval()
+    x = torch.rand(3, 34, 64, 64)
+    world = 0.3 * torch.randn(3, 33, 3)
+    with torch.no_grad():
+        before = old(x)["lifted"]
+        none = net(x)["lifted"]
+        flagged_off = net(x, world=world, world_ok=torch.zeros(3, dtype=torch.bool))["lifted"]
+        given = net(x, world=world, world_ok=torch.ones(3, dtype=torch.bool))["lifted"]
+    assert torch.allclose(before, none, atol=1e-6) and torch.allclose(none, flagged_off)
+    assert torch.allclose(given, none, atol=1e-6)  # the grown columns start at zero
+    fresh = ImpHMR(dataclasses.replace(small, world_input=True)).eval()
+    with torch.no_grad():
+        assert float((fresh(x, world=world, world_ok=torch.ones(3, dtype=torch.bool))["lifted"] - fresh(x)["lifted"]).abs().max()) > 1e-4
+    with pytest.raises(ValueError, match="needs the lifting path"):
+        ImpHMRConfig(world_input=True)
+    # Depth only in the world landmarks: 3D = the 2D positions and a depth the world gives.
+    lifter_net = ImpHMR(dataclasses.replace(small, input_size=32, world_input=True, keypoint_width=256))
+    n = 512
+    g = torch.Generator().manual_seed(1)
+    kp = torch.rand(n, 33, 2, generator=g) * 1.6 - 0.8
+    depth = 0.3 * torch.randn(n, 33, 1, generator=g)
+    kp3d = torch.cat([kp, depth], -1)
+    data = {"keypoints": kp, "confidence": torch.ones(n, 33), "kp3d": kp3d, "world": kp3d + 0.01 * torch.randn(n, 33, 3, generator=g),
+            "world_ok": torch.ones(n, dtype=torch.bool), "mask": torch.zeros(n, 64, 64, dtype=torch.uint8)}  # fmt: skip
+    cfg = ImpHMRTrainConfig(lift_pretrain=1000, lift_batch=64, lift_lr=3e-3, mirror=0.0, world_dropout=0.0)
+    state = {k: v.clone() for k, v in lifter_net.state_dict().items()}
+
+    def split(d):  # 448 to train on, 64 held out
+        return {k: v[:448] for k, v in d.items()}, {k: v[448:] for k, v in d.items()}
+
+    res = pretrain_lifter(lifter_net, *split(data), cfg)
+    lifter_net.load_state_dict(state)  # the same training without the world landmarks
+    blind = {**data, "world_ok": torch.zeros(n, dtype=torch.bool)}
+    res_blind = pretrain_lifter(lifter_net, *split(blind), cfg)
+    depth_var = float((depth[448:] ** 2).sum(-1).mean())  # what a lifter blind to depth is left with, at best
+    assert res_blind["after"] > 0.8 * depth_var, (res_blind, depth_var)
+    assert res["after"] < 0.6 * res_blind["after"], (res, res_blind)
+
+
+def test_the_regressor_reads_the_world_landmarks_of_observations_about_their_hips():
+    import numpy as np
+
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.models.imphmr import Regressor
+    from humanfield.observe.photo import Observation2D
+
+    def obs(world):
+        return Observation2D(np.zeros((33, 2)), np.ones(33), list(BLAZEPOSE33_NAMES), None, world, (0, 0, 1, 1), [], 0, (8, 8), "test")
+
+    w = np.random.default_rng(0).normal(size=(33, 3))
+    got, ok = Regressor.world([obs(w), obs(None)])
+    assert ok.tolist() == [True, False] and torch.equal(got[1], torch.zeros(33, 3))
+    want = torch.as_tensor(w - 0.5 * (w[23] + w[24]), dtype=torch.float32)
+    assert torch.allclose(got[0], want, atol=1e-6)

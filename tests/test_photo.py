@@ -379,18 +379,19 @@ def test_fit_a_render_of_a_random_body(body_model, detector):
 def test_known_height_fixes_the_scale(body_model, detector):
     from humanfield.body.regressor import default_landmarks
     from humanfield.data.synthetic import make_photo
-    from humanfield.fit.photo import PhotoFitConfig, _rest_height, fit_photo, photo_camera
+    from humanfield.body import standing_height
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo, photo_camera
     from humanfield.observe.photo import Photo, observe_photo
 
     sp = make_photo(body_model, 509)
     with torch.no_grad():
-        true_h = float(_rest_height(body_model, sp.params.shape)[0])
+        true_h = float(standing_height(body_model, sp.params.shape)[0])
     obs = observe_photo(Photo(sp.rgb), detector)
     cam, _ = photo_camera((512, 512), fov=55.0)
     cfg = PhotoFitConfig(height=true_h, iters_silhouette=0)
     fit = fit_photo(body_model, obs, cam, cfg, landmarks=default_landmarks(body_model))
     with torch.no_grad():
-        h = float(_rest_height(body_model, fit.params.shape)[0])
+        h = float(standing_height(body_model, fit.params.shape)[0])
         depth = float(fit.camera.world_to_camera(body_model(fit.params).vertices)[0, :, 2].mean())
     true_depth = float(sp.camera.world_to_camera(sp.vertices[None])[0, :, 2].mean())
     assert abs(h - true_h) < 0.03
@@ -504,3 +505,79 @@ def test_hands_found_and_fitted_on_a_real_photo(body_model, ryota_rec):
         a = rig.angles(ryota_rec.fit.params.body_pose[:, list(rig.joints)])[0]
         assert float((a - relaxed_angles()).abs().max()) > 0.05  # moved from the prior's pose
     assert ryota_rec.report["person"]["hands"]["left"]["score"] > 0.5
+
+
+def _silhouette_case(body_model, target_of, fill, moves, iters=40, lr=0.01):
+    """A rest body 3 m in front of a 64 x 96 photo camera, moved by the photo fit's silhouette
+    term alone against ``target_of(hit)`` (a mask made from the start body's own silhouette);
+    returns the body's hard silhouette and the phenotypes before and after, and the target."""
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import PHOTO_TERMS
+    from humanfield.fit.solver import Hypotheses, Stage, solve
+    from humanfield.render.silhouette import soft_silhouette
+
+    cam = Camera.photo(64, 96, 140.0)
+    base = body_model.neutral_params()
+    transl = torch.tensor([[0.0, 3.0, -0.85]])
+    hyp = Hypotheses(body_model, base.global_orient, transl, base.body_pose, torch.full((1, body_model.num_shape), 0.5))
+
+    def hit(h):
+        with torch.no_grad():
+            return soft_silhouette(MeshField.from_body(body_model(h.params())), cam, eta=1000.0, at="min")[0] > 0.5
+
+    start = hit(hyp)
+    target = torch.as_tensor(target_of(start.numpy()), dtype=torch.float32)
+    data = {"sil_camera": cam, "sil_target": target, "sil_eta": 1000.0, "sil_outside": 3.0, "sil_fill": torch.full_like(target, fill)}
+    out, _ = solve(hyp, Stage("silhouette", moves, {"silhouette": 1.0}, iters, lr=lr), PHOTO_TERMS, data)
+    return start, hit(out), out, target.numpy() > 0.5
+
+
+def test_a_body_half_outside_the_mask_is_pushed_in(body_model):
+    from humanfield.fit.reconstruct import outside_share
+
+    # The person's mask is the body's own silhouette 12 cm (5.6 px) to the side.
+    start, end, out, mask = _silhouette_case(body_model, lambda h: np.roll(h, 6, axis=1), 1.0, ("transl",))
+    assert outside_share(start.numpy(), mask) > 0.2
+    assert outside_share(end.numpy(), mask) < 0.5 * outside_share(start.numpy(), mask)
+    assert float(out.transl.detach()[0, 0]) > 0.06  # moved towards the mask (x right in the image)
+
+
+def test_a_body_inside_a_larger_mask_is_not_pulled_out_where_clothes_can_be(body_model):
+    from scipy.ndimage import binary_dilation
+
+    grow = lambda h: binary_dilation(h, iterations=3)  # noqa: E731  clothes 3 px (6 cm) all round
+    start, clothes, _, mask = _silhouette_case(body_model, grow, 0.03, ("shape",))
+    _, skin, _, _ = _silhouette_case(body_model, grow, 1.0, ("shape",))
+    grown_clothes = int(clothes.sum()) - int(start.sum())
+    grown_skin = int(skin.sum()) - int(start.sum())
+    # Skin binds: the body fills the mask; clothes: it stays (nearly) as it was, inside.
+    assert grown_skin > 40
+    assert grown_clothes < 0.25 * grown_skin
+    assert not (clothes.numpy() & ~mask).any()
+
+
+def test_a_given_gender_and_age_are_kept_and_the_report_says_where_each_phenotype_came_from(body_model, detector):
+    from humanfield.body.priors import anny_age, phenotype_prior
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo, photo_camera
+    from humanfield.observe.photo import Photo, observe_photo
+
+    sp = make_photo(body_model, 505, poses="mocap", outfit=("shirt", "trousers"))
+    obs = observe_photo(Photo(sp.rgb), detector)
+    cam, _ = photo_camera((512, 512), fov=55.0)
+    quick = dict(iters_keypoints=10, iters_refine=15, iters_silhouette=4, yaws=(0.0,), seated_yaws=(), hands=None)
+    fit = fit_photo(body_model, obs, cam, PhotoFitConfig(gender=1.0, age=40.0, **quick), landmarks=default_landmarks(body_model))
+    ph = fit.report["phenotypes"]
+    names = body_model.shape_names
+    assert ph["gender"] == {"value": 1.0, "source": "user"}
+    assert ph["age"]["source"] == "user" and abs(ph["age"]["value"] - anny_age(body_model, 40.0)) < 1e-4
+    assert float(fit.params.shape[0, names.index("gender")]) == 1.0
+    # Unknown: muscle and weight stay with the prior, the rest comes from the photo.
+    fit2 = fit_photo(body_model, obs, cam, PhotoFitConfig(**quick), landmarks=default_landmarks(body_model))
+    src = {k: v["source"] for k, v in fit2.report["phenotypes"].items()}
+    assert src == {"gender": "prior", "age": "photo", "muscle": "prior", "weight": "prior", "height": "photo", "proportions": "photo"}
+    # The prior's centre for weight is Anny's own population mean at that age (a heavier
+    # population mean for women of 60 than for men of 60, as its tables say).
+    w = names.index("weight")
+    assert float(phenotype_prior(body_model, 1.0, 60.0).centre[w]) > float(phenotype_prior(body_model, 0.0, 60.0).centre[w])

@@ -341,3 +341,37 @@ def test_rasterised_render_matches_sphere_tracing(body_model):
     for v in range(2):
         diff = np.abs(shaded_picture(a, v).astype(float) - shaded_picture(b, v))
         assert diff.mean() < 1.0
+
+
+def test_closest_approach_silhouette_gradient_agrees_with_finite_differences_in_one_view(body_model):
+    """The photo fit's silhouette (at="min", traced positions held): in a single view its
+    gradient with respect to the body's translation, depth included, matches central finite
+    differences of the same image loss (the last-point form does not: on a miss its point sits
+    at the box exit, behind the body)."""
+    from humanfield.fields import MeshField
+    from humanfield.geometry.camera import Camera
+
+    base = body_model.neutral_params()
+    with torch.no_grad():
+        out = body_model(base)
+    cam = Camera.framing(MeshField.from_body(out).bounds, torch.tensor([0.0]), 0.0, 30.0, 48, 64)
+    shift = torch.tensor([[0.02, 0.05, -0.03]])
+    with torch.no_grad():
+        target = soft_silhouette(MeshField.from_body(body_model(type(base)(base.global_orient, base.body_pose, base.transl + shift, base.shape))),
+                                 cam, eta=300.0, at="min")[0]  # fmt: skip
+
+    def loss(transl):
+        p = type(base)(base.global_orient, base.body_pose, transl, base.shape)
+        b = soft_silhouette(MeshField.from_body(body_model(p)), cam, eta=300.0, at="min")[0]
+        return ((b - target) ** 2).mean()
+
+    t = base.transl.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(loss(t), t)
+    fd = torch.zeros(3)
+    for k in range(3):
+        e = torch.zeros(1, 3)
+        e[0, k] = 0.004
+        with torch.no_grad():
+            fd[k] = (loss(base.transl + e) - loss(base.transl - e)) / 0.008
+    assert torch.nn.functional.cosine_similarity(g[0], fd, dim=0) > 0.9, (g, fd)
+    assert torch.sign(g[0, 1]) == torch.sign(fd[1])  # the depth direction

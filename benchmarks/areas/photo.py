@@ -94,7 +94,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
     from PIL import Image
 
     from humanfield.body import load_body_model
-    from humanfield.fit.reconstruct import ReconstructConfig, mask_iou, reconstruct
+    from humanfield.fit.reconstruct import ReconstructConfig, mask_iou, outside_share, reconstruct
     from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, load_photo
 
     model = load_body_model("anny-proportions" if shape == "proportions" else "anny")
@@ -111,11 +111,12 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
         gt = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png"))
         gt = (gt[..., 0] if gt.ndim == 3 else gt) > 127
         t = time.perf_counter()
-        rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt))
+        rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt, fit=_photo_config()))
         ryota = {
             "seconds": time.perf_counter() - t,
             "stage_seconds": rec.report["seconds"],
             "body_iou_vs_hand_mask": mask_iou(rec.body_hit, gt),
+            "body_outside_hand_mask": outside_share(rec.body_hit, gt),
             "dressed_iou_vs_hand_mask": mask_iou(rec.dressed_hit, gt),
             "detector_mask_iou_vs_hand_mask": mask_iou(rec.observation.mask >= 0.5, gt),
             "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
@@ -135,7 +136,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             photo = load_photo(TESTDATA / "photos_coco" / files[ann["image_id"]])
             t = time.perf_counter()
             try:
-                rec = reconstruct(photo, model, det, ReconstructConfig(bbox=(x, y, x + w, y + h), init=init, regressor=ckpt))
+                rec = reconstruct(photo, model, det, ReconstructConfig(bbox=(x, y, x + w, y + h), init=init, regressor=ckpt, fit=_photo_config()))
             except NoPersonError:
                 rows.append({"image": files[ann["image_id"]], "bbox": ann["bbox"], "found": False})
                 continue
@@ -152,6 +153,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             }
             gt_c = _coco_mask(ann, photo.height, photo.width)
             row["body_iou_vs_coco_mask"] = mask_iou(_resized(rec.body_hit, gt_c.shape), gt_c)
+            row["body_outside_coco_mask"] = outside_share(_resized(rec.body_hit, gt_c.shape), gt_c)
+            row["dressed_iou_vs_coco_mask"] = mask_iou(_resized(rec.dressed_hit, gt_c.shape), gt_c) if rec.dressed_hit is not None else None
             if reg is not None:
                 row["regressor_alone_iou_vs_coco_mask"] = mask_iou(_regressor_hit(reg, model, photo, rec.observation), gt_c)
             rows.append(row)
@@ -160,7 +163,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
         for name in ("coco1.png", "coco2.png", "coco3.png", "coco4.png", "random.jpg", "pexels-anete-lusina-4793258.jpg"):
             photo = load_photo(TESTDATA / "photos" / name)
             t = time.perf_counter()
-            rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt))
+            rec = reconstruct(photo, model, det, ReconstructConfig(init=init, regressor=ckpt, fit=_photo_config()))
             others.append({
                 "image": name, "seconds": time.perf_counter() - t, "size": [photo.width, photo.height],
                 "keypoint_error_over_height_max": rec.report["fit"]["keypoint_error_px"]["max_confident_over_height"],
@@ -179,6 +182,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "case": "photo-real" + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"), "seconds": float(np.median(secs)), "ryota": ryota,
             "coco_pck_at_0.1": total_ok / max(total_n, 1), "coco_people_labelled": labelled, "coco_people_found": found,
             "coco_body_iou_vs_coco_mask_mean": float(np.mean([r["body_iou_vs_coco_mask"] for r in rows if r.get("found")])) if found else None,
+            "coco_body_outside_coco_mask_max": float(np.max([r["body_outside_coco_mask"] for r in rows if r.get("found")])) if found else None,
+            "coco_dressed_iou_vs_coco_mask_mean": float(np.mean([r["dressed_iou_vs_coco_mask"] for r in rows if r.get("found") and r["dressed_iou_vs_coco_mask"] is not None])) if found else None,
             "coco_regressor_alone_iou_vs_coco_mask_mean": float(np.mean([r["regressor_alone_iou_vs_coco_mask"] for r in rows if r.get("found")])) if found and reg else None,
             "coco": rows, "other_photos": others,
         }
@@ -195,8 +200,13 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
 
         pose_prior = load_pose_prior(model)
     rows = []
+    if kind == "pair":
+        return _case_pair(model, det, reg, lm, pose_prior)
+    from humanfield.data.engine import OUTFITS
+
     for seed in range(500, 500 + count):
-        sp = make_photo(model, seed, poses="mocap" if kind == "mocap" else "uniform", split="test")
+        outfit = OUTFITS[seed % len(OUTFITS)] if kind == "dressed" and seed % 3 else None
+        sp = make_photo(model, seed, poses="uniform" if kind == "synthetic" else "mocap", split="test", outfit=outfit)
         t = time.perf_counter()
         try:
             obs = observe_photo(Photo(sp.rgb), det)
@@ -204,9 +214,11 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             rows.append({"seed": seed, "found": False})
             continue
         cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), fov=55.0)
-        start, reg_row = None, {}
+        start, reg_row, lifted, lifted_std = None, {}, None, None
         if reg is not None:
             (start,), timing = reg.predict([obs], [cam])
+            if timing.get("lifted") is not None:
+                lifted, lifted_std = timing["lifted"][0], reg.depth_std
             with torch.no_grad():
                 ro = model(start)
             rj = cam.world_to_camera(ro.keypoints["coco17"].float())[0].double()
@@ -214,7 +226,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             rp, tp = 0.5 * (rj[11] + rj[12]), 0.5 * (tj0[11] + tj0[12])
             reg_row = {"reg_pa_mpjpe_mm": 1000 * float(pa_mpjpe(rj, tj0)), "reg_mpjpe_pelvis_mm": 1000 * float(((rj - rp) - (tj0 - tp)).norm(dim=-1).mean()),
                        "reg_network_ms": timing["network_ms"], "reg_depth_m": float(rj[:, 2].mean())}  # fmt: skip
-        fit = fit_photo(model, obs, cam, landmarks=lm, pose_prior=pose_prior, init=start)
+        fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=lifted_std)
         secs = time.perf_counter() - t
         with torch.no_grad():
             out = model(fit.params)
@@ -235,6 +247,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "keypoint_error_over_height_max": fit.report["keypoint_error_px"]["max_confident_over_height"],
             "depth_true_m": float(tj[:, 2].mean()), "depth_fit_m": float(pj[:, 2].mean()), **reg_row,
             "init": (fit.report.get("init") or {}).get("used", "starts"),
+            "outfit": "+".join(sp.outfit) or "naked", **_body_rows(model, sp, fit, out),
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     ok = [r for r in rows if r["found"]]
@@ -244,7 +257,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
 
     res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}") + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"),
            "prior": prior, "init": init, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}  # fmt: skip
-    keys = ["pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm"] + (["reg_pa_mpjpe_mm", "reg_mpjpe_pelvis_mm", "reg_network_ms"] if reg else [])
+    keys = ["pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm", "pve_scaled_mm", "outside_share"] + (["reg_pa_mpjpe_mm", "reg_mpjpe_pelvis_mm", "reg_network_ms"] if reg else [])
     if reg:
         res["regressor_start_kept"] = sum(1 for r in ok if r["init"] == "regressor")
     for k in keys:
@@ -253,4 +266,100 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
         res[f"max_{k}"] = stat(k, np.max)
     res["fits_over_3pct_keypoint_residual"] = sum(1 for r in ok if (r["keypoint_error_over_height_max"] or 0) > 0.03)
     res["per_render"] = rows
+    return res
+
+
+def _photo_config():
+    """The fit's options, with $HUMANFIELD_PHOTO_FIT ("key=value,...", PhotoFitConfig fields)
+    for ablations (e.g. ``clothing=0,phenotype_prior=0``: the fit before issue 35)."""
+    import dataclasses
+    import os
+
+    from humanfield.fit.photo import PhotoFitConfig
+
+    cfg = PhotoFitConfig()
+    spec = os.environ.get("HUMANFIELD_PHOTO_FIT", "")
+    for item in filter(None, spec.split(",")):
+        k, v = item.split("=")
+        cur = getattr(cfg, k)
+        if v in ("None", ""):
+            val = None
+        elif isinstance(cur, bool):
+            val = bool(int(v))
+        elif isinstance(cur, str):
+            val = v
+        elif isinstance(cur, tuple) or k == "silhouette_moves":
+            val = tuple(v.split("+"))
+        elif isinstance(cur, int):
+            val = int(v)
+        else:
+            val = float(v)
+        cfg = dataclasses.replace(cfg, **{k: val})
+    return cfg
+
+
+def _body_rows(model, sp, fit, out) -> dict:
+    """The body under the clothes against the truth, in the camera frame: PVE after the best
+    scale about the camera (the depth a photo cannot fix), the share of the fitted body's
+    silhouette outside the person's true mask, and (scaled) the two-way surface distance to
+    the true naked body and the share of the body more than 2 cm outside the true dressed
+    surface."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from humanfield.fields import MeshField
+    from humanfield.fit.reconstruct import outside_share
+    from humanfield.render.raster import render_mesh
+
+    pv = fit.camera.world_to_camera(out.vertices.float())[0].double()
+    tv = sp.camera.world_to_camera(sp.vertices[None].float())[0].double()
+    s = float((pv * tv).sum() / (pv * pv).sum())
+    pvs = s * pv
+    hit = render_mesh(out.vertices[0], out.faces, fit.camera).hit[0].numpy()
+    a, b = pvs.numpy(), tv.numpy()
+    d_fit = cKDTree(b).query(a)[0]
+    d_true = cKDTree(a).query(b)[0]
+    # Outside the true clothes: the scaled body back in the world of the true camera.
+    R, t = sp.camera.R[0].double(), sp.camera.t[0].double()
+    world = (pvs - t) @ R
+    dv = sp.dressed_vertices if sp.dressed_vertices is not None else sp.vertices
+    sdf = MeshField(dv.float(), model.faces)(world.float()[None], with_semantics=False).sdf[0]
+    return {
+        "pve_scaled_mm": 1000 * float((pvs - tv).norm(dim=-1).mean()), "depth_scale": s,
+        "outside_share": outside_share(hit, sp.mask),
+        "surface_fit_to_true_mm": 1000 * float(np.mean(d_fit)), "surface_true_to_fit_mm": 1000 * float(np.mean(d_true)),
+        "outside_clothes_2cm_share": float((sdf > 0.02).float().mean()),
+    }
+
+
+def _case_pair(model, det, reg, lm, pose_prior) -> dict:
+    """One held-out person (test subject's pose, population shape) in shirt and trousers, and
+    in a skirt, turned 20 and 30 degrees off the camera, fitted with the true focal length."""
+    import math
+
+    import numpy as np
+
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import fit_photo, photo_camera
+    from humanfield.observe.photo import Photo, observe_photo
+
+    rows = []
+    for outfit in (("shirt", "trousers"), ("shirt", "skirt", "long_hair")):
+        for turn in (20.0, 30.0):
+            sp = make_photo(model, 503, poses="mocap", split="test", yaw_range=0.0, turn=math.radians(turn), outfit=outfit)
+            obs = observe_photo(Photo(sp.rgb), det)
+            cam, _ = photo_camera((sp.rgb.shape[1], sp.rgb.shape[0]), focal=float(sp.camera.fx[0]))
+            start = lifted = std = None
+            if reg is not None:
+                (start,), info = reg.predict([obs], [cam])
+                lifted, std = (info["lifted"][0], reg.depth_std) if info.get("lifted") is not None else (None, None)
+            fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=std)
+            with torch.no_grad():
+                out = model(fit.params)
+            rows.append({"outfit": "+".join(outfit), "turn_deg": turn, **_body_rows(model, sp, fit, out)})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    res = {"case": "photo-pair" + ("" if reg is None else "-regress"), "rows": rows}
+    for name in ("shirt+trousers", "shirt+skirt+long_hair"):
+        r = [x for x in rows if x["outfit"] == name]
+        res[name] = {k: float(np.mean([x[k] for x in r])) for k in ("surface_fit_to_true_mm", "surface_true_to_fit_mm", "outside_clothes_2cm_share", "outside_share")}
     return res

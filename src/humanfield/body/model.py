@@ -521,6 +521,16 @@ class AnnyBody(BodyModel):
 
 
 @functools.lru_cache(maxsize=4)
+def standing_height(model: BodyModel, shape: torch.Tensor) -> torch.Tensor:
+    """(B,) standing height (metres: top of the head to the soles) of bodies with phenotypes
+    ``shape`` (B, S) in the rest pose. Differentiable in ``shape``."""
+    from humanfield.body.params import BodyParams
+
+    p = model.neutral_params(shape.shape[0])
+    z = model(BodyParams(p.global_orient.to(shape), p.body_pose.to(shape), p.transl.to(shape), shape, model=model.name)).vertices[..., 2]
+    return z.amax(1) - z.amin(1)
+
+
 def load_body_model(name: str = "anny", device: str = "cpu") -> BodyModel:
     """The process-wide instance of a body model (built or loaded from cache once).
 

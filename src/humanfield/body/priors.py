@@ -12,6 +12,8 @@ latent space. Two implementations:
 from __future__ import annotations
 
 import abc
+import dataclasses
+import functools
 
 import torch
 
@@ -141,3 +143,109 @@ def shape_prior(shape: torch.Tensor, centre: float = 0.5) -> torch.Tensor:
     """(B,) weak squared pull of phenotypes (B, S) towards ``centre``; ranges are enforced by
     the fitters' sigmoid parameterisation."""
     return ((shape - centre) ** 2).sum(-1)
+
+
+ADULT_AGE_YEARS = 35.0  # the photo prior's age when nobody says: an adult
+
+
+@dataclasses.dataclass(frozen=True)
+class PhenotypePrior:
+    """A Gaussian prior over a body model's phenotypes, from Anny's own population model.
+
+    Attributes:
+        names: the phenotype names (the model's ``shape_names``).
+        centre: (S,) prior means (Anny's 0..1 units).
+        std: (S,) prior spreads (inf: no prior).
+        fixed: (S,) bool, the phenotypes a user gave (kept exactly at ``centre``).
+        source: per phenotype "user", "prior" or "photo" (what decides it in a fit).
+    """
+
+    names: tuple[str, ...]
+    centre: torch.Tensor
+    std: torch.Tensor
+    fixed: torch.Tensor
+    source: tuple[str, ...]
+
+    def penalty(self, shape: torch.Tensor) -> torch.Tensor:
+        """(B,) sum of squared standardised deviations of (B, S) phenotypes (fixed and unprior'd
+        ones excluded). Differentiable."""
+        w = torch.where(torch.isfinite(self.std) & ~self.fixed, 1.0 / self.std.clamp_min(1e-6) ** 2, torch.zeros_like(self.std))
+        return (w.to(shape) * (shape - self.centre.to(shape)) ** 2).sum(-1)
+
+    def apply(self, shape: torch.Tensor) -> torch.Tensor:
+        """(B, S) phenotypes with the fixed ones replaced by their given values."""
+        return torch.where(self.fixed.to(shape.device), self.centre.to(shape), shape)
+
+    def report(self) -> dict:
+        return {n: s for n, s in zip(self.names, self.source)}
+
+
+@functools.lru_cache(maxsize=2)
+def shape_distribution(base):
+    """Anny's population model (``anny.shape_distribution.SimpleShapeDistribution``) of an Anny
+    model (``AnnyBody._model(torch.float64)``), built once."""
+    import anny.shape_distribution
+
+    return anny.shape_distribution.SimpleShapeDistribution(base)
+
+
+def anny_age(model, years: float) -> float:
+    """Anny's age phenotype (0..1) of an age in years (its own morphological-age mapping)."""
+    dist = shape_distribution(model._model(torch.float64))
+    return float(dist.morphological_age_mapping.morphological_to_anny_age(torch.tensor([float(years)], dtype=torch.float64)).clamp(0, 1)[0])
+
+
+def phenotype_prior(model, gender: float | None = None, age_years: float | None = None, photo: tuple[str, ...] = ("age", "height", "proportions"),
+                    age_std: float = 0.25, gender_std: float = 0.15) -> PhenotypePrior:  # fmt: skip
+    """The population's prior over phenotypes for a photo fit (issue 35).
+
+    Given ``gender`` (Anny's 0 = male .. 1 = female) and ``age_years`` when the user knows them
+    (then kept exactly), else an androgynous 0.5 (spread ``gender_std``) and an adult of
+    :data:`ADULT_AGE_YEARS` (spread ``age_std`` in Anny's units): muscle, weight, height and
+    proportions centred on the means of Anny's WHO-calibrated Beta distributions given that age
+    (the average of the boys' and girls' tables for an unknown gender, the one side's for a
+    given one), spread by their standard deviations. Phenotypes in ``photo`` are decided by the
+    photo (no prior beyond the ranges); the others ("prior") keep the prior's pull: clothes hide
+    muscle and weight, and a single photo says little of gender. Models without Anny's six
+    phenotypes (local modifiers) get no prior on the extra ones.
+    """
+    names = tuple(model.shape_names)
+    S = len(names)
+    centre = torch.full((S,), 0.5)
+    std = torch.full((S,), float("inf"))
+    fixed = torch.zeros(S, dtype=torch.bool)
+    source = ["photo"] * S
+    dist = shape_distribution(model._model(torch.float64))
+    a = anny_age(model, age_years if age_years is not None else ADULT_AGE_YEARS)
+    age_t = torch.tensor([a], dtype=torch.float64)
+    g = 0.5 if gender is None else float(gender)
+    means, stds = {}, {}
+    for key in ("height", "weight", "muscle", "proportions"):
+        parts = []
+        for side, share in (("boys", 1.0 - g), ("girls", g)):
+            if share <= 0:
+                continue
+            b = getattr(dist, f"{side}_conditional_{key}_distribution").get_torch_distribution(age_t)
+            parts.append((share, float(b.mean[0]), float(b.variance[0])))
+        tot = sum(p[0] for p in parts)
+        m = sum(p[0] * p[1] for p in parts) / tot
+        var = sum(p[0] * (p[2] + (p[1] - m) ** 2) for p in parts) / tot
+        means[key], stds[key] = m, var**0.5
+    for i, n in enumerate(names):
+        if n == "gender":
+            centre[i], std[i] = g, gender_std
+            if gender is not None:
+                fixed[i], source[i] = True, "user"
+        elif n == "age":
+            centre[i], std[i] = a, age_std
+            if age_years is not None:
+                fixed[i], source[i] = True, "user"
+        elif n in means:
+            centre[i], std[i] = means[n], stds[n]
+        else:
+            continue
+        if not fixed[i]:
+            source[i] = "photo" if n in photo else "prior"
+            if n in photo and n != "age":
+                std[i] = float("inf")
+    return PhenotypePrior(names, centre, std, fixed, tuple(source))

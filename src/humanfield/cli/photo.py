@@ -10,7 +10,8 @@ from humanfield.cli.common import PRIORS, cmd_job
 def request_reconstruct(args: argparse.Namespace):
     from humanfield.jobs import ReconstructOptions, Request
 
-    o = ReconstructOptions(fov=args.fov, focal=args.focal, height=args.height, bbox=args.bbox, dressed=not args.no_dressed, hands=not args.no_hands,
+    o = ReconstructOptions(fov=args.fov, focal=args.focal, height=args.height, gender=args.gender, age=args.age, bbox=args.bbox,
+                           dressed=not args.no_dressed, hands=not args.no_hands,
                            shape_space=args.shape_space, pose_prior=args.pose_prior, init=args.init, checkpoint=args.checkpoint,
                            detail=args.detail, detail_checkpoint=args.detail_checkpoint)  # fmt: skip
     return Request("reconstruct", [args.photo], args.out, o)
@@ -33,14 +34,18 @@ def add_parsers(sub) -> None:
     p.add_argument("--fov", type=float, help="camera field of view across the longer side, degrees (default: EXIF, else 55)")
     p.add_argument("--focal", type=float, help="focal length in pixels (overrides --fov and EXIF)")
     p.add_argument("--height", type=float, help="the person's height in metres (a metric scale cue)")
+    p.add_argument("--gender", help="the person's gender when known: female, male, or Anny's value 0 (male) .. 1 (female); kept exactly "
+                   "(default: the population's prior, not read from the photo)")
+    p.add_argument("--age", type=float, help="the person's age in years when known, kept exactly (default: the prior of an adult, adjusted by the photo)")
     p.add_argument("--bbox", type=float, nargs=4, metavar=("U0", "V0", "U1", "V1"), help="box around the person to fit (pixels), when the photo shows several")
     p.add_argument("--no-dressed", action="store_true", help="fit the body only (no dressed surface)")
     p.add_argument("--no-hands", action="store_true", help="do not look for the hands (fingers are left relaxed)")
     p.add_argument("--shape-space", default="phenotypes", choices=["phenotypes", "proportions"],
                    help="proportions: also fit limb lengths, shoulder and hip width, torso length (the anny-proportions model)")
     p.add_argument("--pose-prior", default="hand", choices=PRIORS, help="hand: joint ranges; learned: the VAE trained on real motion (CMU)")
-    p.add_argument("--init", default="fit", choices=["fit", "regress"],
-                   help="the fit's start: fit (facing and seated starts) or regress (the learned regressor's body, the starts as a fallback)")
+    p.add_argument("--init", default="auto", choices=["auto", "fit", "regress"],
+                   help="the fit's start: regress (the learned regressor's body and its depth, the starts as a fallback), fit (facing and "
+                   "seated starts only); auto (default): regress with --shape-space phenotypes, else fit")
     p.add_argument("--checkpoint", help="with --init regress: an ImpHMR model.safetensors (default: the shipped one)")
     p.add_argument("--detail", default="none", choices=["none", "vol2vol", "full"],
                    help="vol2vol: DeepHuman's learned dressed occupancy (detailed.ply, occupancy.npz); full: its visible side moved to agree with the normal refinement")

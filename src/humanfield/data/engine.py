@@ -17,7 +17,9 @@ person at the border.
 Outputs per example, on request (:data:`OUTPUTS`): ``mask``, ``keypoints`` (BlazePose-33 as a
 detector would report them: the detector-calibrated landmarks with the per-landmark error,
 confidence, dropout and left-right swap statistics measured by running mediapipe on renders,
-``scripts/calibrate_detector_noise.py``), ``heatmaps``, ``depth``, ``normals``,
+``scripts/calibrate_detector_noise.py``), ``world`` (with ``keypoints``: the detector's metric
+3D landmarks, ``keypoints_world`` about the hips in camera axes, with the errors measured the
+same way, and ``keypoints_world_ok``), ``heatmaps``, ``depth``, ``normals``,
 ``semantic_map``, ``image`` (shaded, skin tone over a background), ``semantic_volume`` and
 ``occupancy`` (DeepHuman's 128 x 192 x 128 camera-space grid: the naked body's occupancy and
 nearest-point semantics, and the true, possibly dressed, occupancy on the same grid) and
@@ -38,7 +40,7 @@ from humanfield.body.params import BodyParams
 from humanfield.body.parts import PART_NAMES
 from humanfield.geometry.camera import Camera
 
-OUTPUTS = ("mask", "keypoints", "heatmaps", "depth", "normals", "semantic_map", "image", "semantic_volume", "occupancy", "vertices")
+OUTPUTS = ("mask", "keypoints", "world", "heatmaps", "depth", "normals", "semantic_map", "image", "semantic_volume", "occupancy", "vertices")
 P = {n: i for i, n in enumerate(PART_NAMES)}
 
 # Garments: part -> thickness (m) at the part (per-vertex offsets, smoothed over the mesh).
@@ -125,6 +127,13 @@ class EngineConfig:
             raise ValueError("batch_size must be >= 1 and the image at least 8 x 8")
         if self.detector_noise not in ("mediapipe", "none"):
             raise ValueError("detector_noise must be 'mediapipe' or 'none'")
+
+
+def standing_height(model, shape: torch.Tensor) -> torch.Tensor:
+    """(B,) standing heights (m) of phenotypes (B, S): :func:`humanfield.body.standing_height`."""
+    from humanfield.body import standing_height as height
+
+    return height(model, shape)
 
 
 def detector_noise_path() -> pathlib.Path:
@@ -297,7 +306,37 @@ class TrainingDataEngine:
             conf[:, idx] = torch.where(miss[:, None], torch.zeros(B, len(idx)), conf[:, idx])
         missed = torch.rand(B, generator=g) < nz["person_miss_rate"]
         conf = torch.where(missed[:, None], torch.zeros_like(conf), conf)
+        self._last_swap, self._last_missed = swap, missed
         return uv, conf
+
+    def _detector_world(self, true_rel: torch.Tensor, heights: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Detector-like metric landmarks (B, 33, 3) (metres, about the hips' midpoint, camera
+        axes, as mediapipe's world landmarks) and (B,) whether the detector gave any, from the
+        true ones ``true_rel`` and the people's standing ``heights`` (B,): the measured
+        similarity (a scale regressed on the height, since the detector draws a body of about
+        one size; a rotation drawn from the measured ones) and per-landmark residuals, the same
+        left-right swaps and misses as the 2D landmarks of the same batch (call after
+        :meth:`_detector_keypoints`)."""
+        from humanfield.geometry.rotations import rotvec_to_rotmat
+
+        B = true_rel.shape[0]
+        if self.noise is None:
+            return true_rel.clone(), torch.ones(B, dtype=torch.bool)
+        w = self.noise.get("world")
+        if w is None:
+            raise ValueError("the detector statistics have no 'world' entry (run scripts/calibrate_detector_noise.py --world-only)")
+        a, b = w["log_scale_vs_log_height"]
+        s = torch.exp(a + b * torch.log(heights.float().clamp_min(0.3)) + w["log_scale_spread"] * torch.randn(B, generator=g))
+        rots = torch.tensor(w["rotations"], dtype=torch.float32)
+        R = rotvec_to_rotmat(rots[torch.randint(rots.shape[0], (B,), generator=g)])
+        K = true_rel.shape[1]
+        gross = torch.rand(B, K, generator=g) < torch.tensor(w["gross_rate"])
+        scale = torch.where(gross, torch.tensor(w["gross_scale"]), torch.ones(B, K))[..., None]
+        err = torch.tensor(w["bias_m"]) + torch.tensor(w["std_m"]) * scale * torch.randn(B, K, 3, generator=g)
+        world = s[:, None, None] * true_rel.float() @ R.transpose(1, 2) + err
+        world = torch.where(self._last_swap[:, None, None], world[:, self._mirror], world)
+        world = world - 0.5 * (world[:, 23:24] + world[:, 24:25])
+        return world, ~self._last_missed
 
     # ------------------------------------------------------------------ the batch
     def batch(self, index: int) -> dict[str, torch.Tensor]:
@@ -338,7 +377,7 @@ class TrainingDataEngine:
         need_attr = bool(want & {"normals", "semantic_map", "image"})
         ras = rasterize(dressed_v, faces, cams, attributes=need_attr)
         mask = ras.mask
-        if "keypoints" in want or "heatmaps" in want:
+        if want & {"keypoints", "heatmaps", "world"}:
             ui, vi = uv[..., 0].round().long(), uv[..., 1].round().long()
             inside = (ui >= 0) & (ui < cfg.width) & (vi >= 0) & (vi < cfg.height) & (z > 0)
             bi = torch.arange(B)[:, None].expand_as(ui)
@@ -352,6 +391,14 @@ class TrainingDataEngine:
             size = torch.where(rows.any(1), (last - first + 1).float(), torch.full((B,), float(cfg.height)))
             kp, conf = self._detector_keypoints(uv, vis, size, g)
             res.update(keypoints=kp, keypoint_confidence=conf, keypoints_true=uv, keypoints_visible=vis)
+            if "world" in want:
+                # Their own generator: the other outputs stay what they were without them.
+                lm_c = lm @ cams.R.transpose(1, 2) + cams.t[:, None]
+                lm_c = lm_c - 0.5 * (lm_c[:, 23:24] + lm_c[:, 24:25])
+                with torch.no_grad():
+                    heights = standing_height(model, params.shape)
+                gw = torch.Generator().manual_seed(seed + 104729)
+                res["keypoints_world"], res["keypoints_world_ok"] = self._detector_world(lm_c, heights, gw)
             if "heatmaps" in want:
                 res["heatmaps"] = heatmaps(kp, conf, cfg.width, cfg.height, cfg.heatmap_stride, cfg.heatmap_sigma)
         if "mask" in want:

@@ -202,11 +202,10 @@ def population_shapes(model, count: int, seed: int = 0, min_age: float = 5.0, ma
                         for n in model.shape_names], dim=1).float()  # fmt: skip
 
 
-@functools.lru_cache(maxsize=2)
 def _shape_distribution(base):
-    import anny.shape_distribution
+    from humanfield.body.priors import shape_distribution
 
-    return anny.shape_distribution.SimpleShapeDistribution(base)
+    return shape_distribution(base)
 
 
 def mirror(params: BodyParams, joint_names: list[str], flip: torch.Tensor) -> BodyParams:

@@ -241,6 +241,9 @@ class SyntheticPhoto:
         mask: (H, W) bool, the body's pixels.
         camera: the camera it was rendered with (the photo camera: origin, looking along +Y).
         params: true body parameters; vertices (V, 3) and keypoints (K, 3) COCO-17 world.
+        outfit: the garments (names of :data:`humanfield.data.engine.GARMENTS` and hair), ()
+            when naked; dressed_vertices: (V, 3) the dressed surface (the body's vertices
+            when naked).
     """
 
     rgb: object
@@ -249,11 +252,13 @@ class SyntheticPhoto:
     params: BodyParams
     vertices: torch.Tensor
     coco17: torch.Tensor
+    outfit: tuple = ()
+    dressed_vertices: torch.Tensor | None = None
 
 
 def make_photo(
     model, seed: int, size: int = 512, fov: float = 55.0, yaw_range: float = math.pi / 2, pose_scale: float = 0.6,
-    poses: str = "uniform", split: str = "test", turn: float = 0.0,
+    poses: str = "uniform", split: str = "test", turn: float = 0.0, outfit: tuple[str, ...] | None = None,
 ) -> SyntheticPhoto:
     """Render body ``seed`` (yaw within +-``yaw_range``) 2.5-4 m in front of a ``fov``-degree
     camera, framed in the image, in one of four skin tones and backgrounds.
@@ -261,7 +266,10 @@ def make_photo(
     ``poses``: "uniform" (the hand-set sampler at ``pose_scale``, its phenotypes) or "mocap"
     (a real pose of the pose set's ``split`` and a person from Anny's population model; see
     :func:`humanfield.data.poses.sample_people`). ``turn``: radians added to the person's yaw
-    (about the vertical), the rest of the photo kept: the same person seen from another side."""
+    (about the vertical), the rest of the photo kept: the same person seen from another side.
+    ``outfit``: garments of the training-data engine (e.g. ``("shirt", "skirt", "long_hair")``,
+    :data:`humanfield.data.engine.OUTFITS`) as offsets along the skin's smoothed normals; the
+    clothes and hair are drawn in a cloth colour, the skin that shows in the skin tone."""
     from humanfield.body.sampler import SamplerConfig
     from humanfield.geometry.camera import Camera
     from humanfield.render import render
@@ -290,6 +298,26 @@ def make_photo(
     params = BodyParams(params.global_orient, params.body_pose, params.transl + shift, params.shape, params.model)
     with torch.no_grad():
         out = model(params)
-    res = render(MeshField(out.vertices[0], out.faces), cam, with_semantics=False)
-    rgb = shaded_picture(res, colour=SKIN[seed % len(SKIN)], background=BACKGROUNDS[(seed // 4) % len(BACKGROUNDS)])
-    return SyntheticPhoto(rgb, res.hit[0].numpy(), cam, params, out.vertices[0], out.keypoints["coco17"][0])
+    if not outfit:
+        res = render(MeshField(out.vertices[0], out.faces), cam, with_semantics=False)
+        rgb = shaded_picture(res, colour=SKIN[seed % len(SKIN)], background=BACKGROUNDS[(seed // 4) % len(BACKGROUNDS)])
+        return SyntheticPhoto(rgb, res.hit[0].numpy(), cam, params, out.vertices[0], out.keypoints["coco17"][0], (), out.vertices[0])
+    import numpy as np
+
+    from humanfield.data.engine import CLOTH, _vertex_normals, outfit_offsets
+    from humanfield.render.images import lighting
+    from humanfield.render.raster import render_mesh
+
+    v = out.vertices[0].float()
+    off = outfit_offsets(tuple(outfit), model.part, model.semantics, model.faces)
+    dressed = v + _vertex_normals(v[None], model.faces)[0] * off[:, None]
+    cloth = torch.tensor(CLOTH[(seed // 2) % len(CLOTH)], dtype=torch.float32)
+    skin = torch.tensor(SKIN[seed % len(SKIN)], dtype=torch.float32)
+    covered = (off > 0.003).float()[:, None]  # the smoothed offsets fade over a few millimetres
+    colour = covered * cloth + (1 - covered) * skin
+    res = render_mesh(dressed, model.faces, cam, semantics=colour / 255.0)
+    hit = res.hit[0].numpy()
+    img = lighting(res, 0)[..., None] * res.semantics[0].numpy() * 255.0
+    bg = np.asarray(BACKGROUNDS[(seed // 4) % len(BACKGROUNDS)], np.float64)
+    rgb = np.where(hit[..., None], img, bg).clip(0, 255).astype(np.uint8)
+    return SyntheticPhoto(rgb, hit, cam, params, out.vertices[0], out.keypoints["coco17"][0], tuple(outfit), dressed)

@@ -14,8 +14,17 @@ Stages (SMPLify-style, imGHUM §4.3 for the silhouette), run by the shared solve
    landmarks (root-relative, in camera axes: they fix limb depth order and the metric scale),
    the pose prior (joint limits) and a weak shape prior. The best start continues alone.
 3. **Silhouette**: the differentiable sphere-traced silhouette of the body's exact field
-   against the person mask, asymmetric (body outside the mask costs more than mask pixels the
-   body leaves uncovered: those are clothes and hair), with the keypoint terms kept.
+   against the person mask, clothing-aware: the mask is an upper bound on the body, not its
+   outline. Body pixels outside the mask cost ``sil_outside``; mask pixels the body leaves
+   uncovered cost only a region's fill weight (:mod:`humanfield.observe.clothing`: little over
+   the torso, thighs and hair where garments stand off, more over forearms and shins, fully
+   where the photo shows skin), with the keypoint terms kept.
+
+Phenotypes a photo cannot show (muscle, weight under clothes, gender) stay near the
+population's prior (:func:`~humanfield.body.priors.phenotype_prior`), and a gender or an age
+the user gives is held exactly. With the learned regressor's start, its lifted 3D landmarks
+also keep the depth the photo cannot decide (``w_lifted``, weighted by the lifter's measured
+per-landmark depth error).
 
 Where keypoints are missing or occluded (low confidence) the priors and the metric landmarks
 take over, so the result stays a plausible body.
@@ -31,7 +40,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from humanfield.body import BodyParams
+from humanfield.body import BodyParams, standing_height
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
 from humanfield.body.priors import HandSetPosePrior, PosePrior, shape_prior
 from humanfield.fit.hands import HandFitConfig, fit_hands, pose_anchors
@@ -100,6 +109,16 @@ class PhotoFitConfig:
             60. On the real photos, 8 silhouette steps instead of 12 left the ryota IoU and the
             COCO PCK as they were (benchmarks/run.py --only photo:real:0:hand:phenotypes:regress).
         silhouette_size: long side (pixels) of the silhouette comparison.
+        silhouette_crop: compare in a window around the person (else the whole photo).
+        silhouette_moves: the parameters the silhouette stage moves (None: all the fit's). The
+            phenotypes alone by default: on the project-rendered person in shirt and trousers
+            (benchmarks/areas/photo.py, pair) moving pose and place as well took the body's
+            share outside the mask from 4.5 to 2.6 % but its error after scale alignment from
+            42 to 46 mm (regressor start; 48 to 74 mm from the fitter's starts): one view's
+            outline is met by moving limbs and the body in depth, wrongly.
+        silhouette_at: where a ray's soft silhouette is read (:func:`~humanfield.render.silhouette.soft_silhouette`):
+            "min" (its closest approach: the gradient of the image, depth included) or
+            "last" (the paper's last point, as before issue 35).
         height: the person's height in metres, when known (a metric scale cue).
         robust_scale: Geman-McClure scale of keypoint residuals, in person heights.
         min_confidence: keypoints below it are ignored.
@@ -120,6 +139,16 @@ class PhotoFitConfig:
         retry_above, retries: when a confident keypoint stays farther than ``retry_above`` of
             the person's size after the refine stage, refine the next-best start too (up to
             ``retries`` more) and keep the lower loss.
+        clothing: the clothing-aware silhouette (region fill weights and skin, see the module
+            doc); False: every uncovered mask pixel costs 1 (the body fills the mask).
+        fill_weights: the regions' fill weights (None: ``observe.clothing.FILL_WEIGHTS``).
+        gender, age: what the user knows (Anny's gender 0 male .. 1 female; age in years),
+            held exactly; None: the prior's.
+        phenotype_prior, w_phenotype: the population prior over the phenotypes
+            (:func:`~humanfield.body.priors.phenotype_prior`) and its weight, instead of the
+            weak pull to 0.5 (``w_shape``).
+        w_lifted: weight of the depth term on the regressor's lifted landmarks (``lifted`` of
+            :func:`fit_photo`; 0: off).
         hands: how the fingers are fitted to the hands in ``obs.hands``
             (:func:`~humanfield.fit.hands.fit_hands`; hands not seen are relaxed); None leaves
             the fingers at rest.
@@ -161,6 +190,16 @@ class PhotoFitConfig:
     hands: HandFitConfig | None = dataclasses.field(default_factory=HandFitConfig)
     level: bool = True
     max_tilt: float = 35.0
+    clothing: bool = True
+    fill_weights: dict | None = None
+    silhouette_crop: bool = True
+    silhouette_moves: tuple[str, ...] | None = ("shape",)
+    silhouette_at: str = "min"
+    gender: float | None = None
+    age: float | None = None
+    phenotype_prior: bool = True
+    w_phenotype: float = 0.02
+    w_lifted: float = 0.05
 
 
 @dataclasses.dataclass
@@ -192,14 +231,6 @@ def seated_pose(model) -> torch.Tensor:
         if model.joint_names[i].startswith("lowerleg"):
             pose[i] = 1.5 * axis
     return pose
-
-
-def _rest_height(model, shape: torch.Tensor) -> torch.Tensor:
-    """(B,) standing height (m) of bodies with phenotypes (B, S) in the rest pose."""
-    p = model.neutral_params(shape.shape[0])
-    p = BodyParams(p.global_orient, p.body_pose, p.transl, shape, model=model.name)
-    z = model(p).vertices[..., 2]
-    return z.amax(1) - z.amin(1)
 
 
 # ------------------------------------------------------------------------------ terms
@@ -258,13 +289,28 @@ def shape_prior_term(ctx: Context) -> torch.Tensor:
     return shape_prior(ctx.params.shape)
 
 
+def phenotype_term(ctx: Context) -> torch.Tensor:
+    return ctx.data["phenotypes"].penalty(ctx.params.shape)
+
+
+def lifted_term(ctx: Context) -> torch.Tensor:
+    """The regressor's lifted landmarks' depths about the hips (camera axes), each in units of
+    the lifter's measured depth error there: the depth the photo cannot decide."""
+    d = ctx.data
+    pc = d["cam"].world_to_camera(_landmarks(ctx))
+    lh, rh = _IDX["left_hip"], _IDX["right_hip"]
+    z = pc[..., 2] - 0.5 * (pc[:, lh, 2:3] + pc[:, rh, 2:3])
+    return (((z - d["lifted"][..., 2]) / d["lifted_std"]) ** 2).mean(-1)
+
+
 def height_term(ctx: Context) -> torch.Tensor:
-    return (_rest_height(ctx.hyp.model, ctx.params.shape) - ctx.data["height"]) ** 2
+    return (standing_height(ctx.hyp.model, ctx.params.shape) - ctx.data["height"]) ** 2
 
 
 def silhouette_term(ctx: Context) -> torch.Tensor:
-    """The sphere-traced soft silhouette of the body's exact field against the person mask,
-    asymmetric (body outside the mask costs ``sil_outside`` times more). Batch 1."""
+    """The sphere-traced soft silhouette of the body's exact field against the person mask:
+    body outside the mask costs ``sil_outside``, mask the body leaves uncovered costs the
+    pixel's fill weight (``sil_fill``: clothing-aware; 1 without it). Batch 1."""
     from humanfield.fields import MeshField
     from humanfield.render.silhouette import soft_silhouette
 
@@ -273,14 +319,19 @@ def silhouette_term(ctx: Context) -> torch.Tensor:
     prev = d.get("sil_field")  # the last step's field: refit its BVH instead of building one
     field = prev.moved(v) if prev is not None and prev.vertices.shape[1:] == v.shape else MeshField(v, ctx.hyp.model.faces)
     d["sil_field"] = field
-    b = soft_silhouette(field, d["sil_camera"], eta=d["sil_eta"])[0]
-    wgt = torch.where(b.detach() > d["sil_target"], d["sil_outside"], 1.0)
+    # at="min": the ray's closest approach, whose derivative (traced positions held) is that of
+    # the image; the paper's last point p_T sits at the box exit on a miss, so moving the body
+    # in depth there reads as growing it (one view cannot correct that, two can).
+    b = soft_silhouette(field, d["sil_camera"], eta=d["sil_eta"], at=d.get("sil_at", "min"))[0]
+    fill = d.get("sil_fill")
+    wgt = torch.where(b.detach() > d["sil_target"], d["sil_outside"], 1.0 if fill is None else fill)
     return ((wgt * (b - d["sil_target"]) ** 2).mean() / 0.05).reshape(1)
 
 
 PHOTO_TERMS = {
     "keypoints": keypoint_term, "world": world_term, "latent": latent_term, "delta": delta_term, "pose_prior": pose_prior_term,
-    "shape_prior": shape_prior_term, "height": height_term, "silhouette": silhouette_term,
+    "shape_prior": shape_prior_term, "height": height_term, "silhouette": silhouette_term, "phenotype": phenotype_term,
+    "lifted": lifted_term,
 }  # fmt: skip
 
 
@@ -296,6 +347,8 @@ def fit_photo(
     progress: Progress | None = None,
     pose_prior: PosePrior | None = None,
     init: BodyParams | None = None,
+    lifted: torch.Tensor | None = None,
+    lifted_std: torch.Tensor | None = None,
 ) -> PhotoFit:
     """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
 
@@ -303,6 +356,10 @@ def fit_photo(
     replaces the facing and seated starts; when its refined fit still leaves a confident
     keypoint farther than ``config.retry_above`` of the person's size, the usual starts are fitted
     too and the lower loss is kept (``report["init"]`` says which won).
+
+    ``lifted``: (33, 3) the regressor's lifted landmarks (metres about the hips, camera axes)
+    and ``lifted_std`` (33,) its measured depth error per landmark (default 0.1 m): the depth
+    term ``config.w_lifted`` (with ``init`` only; the fallback starts fit without it).
 
     Raises :class:`~humanfield.observe.photo.NoPersonError` (a ValueError) when fewer than
     ``MIN_KEYPOINTS`` keypoints reach ``config.min_confidence``: too little of a person to fit.
@@ -316,7 +373,7 @@ def fit_photo(
                             f"a body fit needs {MIN_KEYPOINTS} (is the person mostly hidden or cut off?)")  # fmt: skip
     if init is None:
         return _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, None)
-    fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init)
+    fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted, lifted_std)
     first = fit.report["starts_refined"][0]
     fit.report["init"] = {"used": "regressor", "worst_keypoint_over_size": first["worst_keypoint_over_size"], "fallback": False}
     if first["worst_keypoint_over_size"] <= config.retry_above:
@@ -332,7 +389,7 @@ def fit_photo(
     return fit
 
 
-def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init) -> PhotoFit:
+def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted=None, lifted_std=None) -> PhotoFit:
     """:func:`fit_photo` from the built-in starts, or from ``init`` alone.
 
     The stages run on the shared solver (:mod:`humanfield.fit.solver`) with the terms of
@@ -387,6 +444,11 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
         centre_px = torch.tensor([(u0 + u1) / 2, (v0 + v1) / 2])
     centre = cam.unproject(centre_px.reshape(1, 1, 2), torch.tensor([[depth]]))[0, 0]
 
+    from humanfield.body.priors import phenotype_prior
+
+    gender = None if config.gender is None else float(config.gender)
+    phen = phenotype_prior(model, gender, config.age) if hasattr(model, "_model") else None
+    shape0 = phen.centre[None] if phen is not None and config.phenotype_prior else torch.full((1, model.num_shape), 0.5)
     # The starts: standing from several facing directions, and seated ones (or the given one).
     latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)
     if init is not None:
@@ -401,8 +463,10 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
         if config.seated_yaws:
             pose0[len(config.yaws) :] = seated_pose(model) * torch.zeros(model.num_joints, 1).index_fill(0, torch.tensor(prior.free), 1.0)
         orient0 = torch.tensor([[0.0, 0.0, math.radians(y)] for y in yaws])
-        hyp = Hypotheses(model, orient0, centre.float().reshape(1, 3).repeat(b, 1), pose0, torch.full((b, model.num_shape), 0.5),
+        hyp = Hypotheses(model, orient0, centre.float().reshape(1, 3).repeat(b, 1), pose0, shape0.float().repeat(b, 1),
                          free=prior.free, prior=prior if latent else None, labels=labels)  # fmt: skip
+    if phen is not None and bool(phen.fixed.any()):
+        hyp.shape_fixed = (phen.fixed, phen.centre.float())
     with torch.no_grad():  # the rest body's pelvis is not at its origin: start it at the centre
         if init is None:
             lm0 = landmarks(model(hyp.params()))
@@ -414,8 +478,12 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
     data = {
         "cam": cam, "kp": kp, "scale": config.robust_scale * size_px, "weights": {"all": w, "torso": wt}, "world": world,
         "world_weights": landmark_weights() * conf, "world_scale": config.world_scale, "rest_lm": rest_lm, "landmarks": landmarks,
-        "landmarks_of": landmarks_of, "prior": prior, "height": config.height,
+        "landmarks_of": landmarks_of, "prior": prior, "height": config.height, "phenotypes": phen,
     }  # fmt: skip
+    use_lifted = init is not None and lifted is not None and config.w_lifted > 0
+    if use_lifted:
+        data["lifted"] = torch.as_tensor(lifted, dtype=torch.float32).reshape(1, -1, 3)
+        data["lifted_std"] = (torch.full((data["lifted"].shape[1],), 0.1) if lifted_std is None else torch.as_tensor(lifted_std, dtype=torch.float32)).clamp_min(0.02)
 
     # Which terms count beyond the keypoints (the global stage has the torso keypoints alone).
     extra: dict[str, float] = {}
@@ -427,7 +495,12 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
             extra["delta"] = config.w_delta
     else:
         extra["pose_prior"] = w_pose
-    extra["shape_prior"] = config.w_shape
+    if phen is not None and config.phenotype_prior:
+        extra["phenotype"] = config.w_phenotype
+    else:
+        extra["shape_prior"] = config.w_shape
+    if use_lifted:
+        extra["lifted"] = config.w_lifted
     if config.height is not None:
         extra["height"] = config.w_height
     moving = ("orient", "transl", "pose", "shape") + (("delta",) if latent and config.w_delta is not None else ())
@@ -466,7 +539,10 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
     tried = []
     for k in range(min(hyp.size, 1 + config.retries)):
         one = stage(refine, hyp.select([k]))
-        tried.append((stages_report[-1]["losses"][0], one, one.labels[0], worst_residual(one)))
+        # Ranked without the lifted depth term (weighted), which only a regressor start has:
+        # the fallback's starts are compared on the same evidence.
+        rep = stages_report[-1]
+        tried.append((rep["losses"][0] - rep["terms"].get("lifted", [0.0])[0], one, one.labels[0], worst_residual(one)))
         if tried[-1][3] <= config.retry_above:
             break
     loss, hyp, best_label, _ = min(tried, key=lambda x: x[0])
@@ -475,13 +551,26 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
     ta = time.perf_counter()
     iters_sil = config.iters_silhouette if init is None else config.iters_silhouette_init
     if obs.mask is not None and iters_sil > 0 and config.w_sil > 0:
-        s = config.silhouette_size / max(cam.width, cam.height)
-        sw, sh = max(8, round(cam.width * s)), max(8, round(cam.height * s))
-        data.update(sil_camera=cam.resized(sw, sh), sil_target=torch.from_numpy(_area_resize(obs.mask, sw, sh).copy()),
-                    sil_eta=config.sil_eta, sil_outside=config.sil_outside)  # fmt: skip
+        # The comparison in a window around the person (``silhouette_size`` pixels across its
+        # longer side), whatever the person's share of the photo: the outline is what counts.
+        u0, v0, u1, v1 = _person_window(obs, cam.width, cam.height) if config.silhouette_crop else (0, 0, cam.width, cam.height)
+        s = config.silhouette_size / max(u1 - u0, v1 - v0)
+        sw, sh = max(8, round((u1 - u0) * s)), max(8, round((v1 - v0) * s))
+        target = _area_resize(_window(obs.mask, u0, v0, u1, v1), sw, sh)
+        data.update(sil_camera=cam.cropped(u0, v0, u1, v1).resized(sw, sh), sil_target=torch.from_numpy(target.copy()),
+                    sil_eta=config.sil_eta, sil_outside=config.sil_outside, sil_at=config.silhouette_at)  # fmt: skip
+        if config.clothing:
+            from humanfield.observe.clothing import fill_weights
+
+            skin = getattr(obs, "skin", None)
+            skin = None if skin is None else _window(skin, u0, v0, u1, v1)
+            kp_w = np.asarray(obs.keypoints, np.float64) - np.array([u0, v0])
+            fill = fill_weights(skin, kp_w, obs.confidence, sw, sh, sw / (u1 - u0), config.fill_weights)
+            data["sil_fill"] = torch.from_numpy(fill)
         # A fine-tuning: fresh Adam moves every parameter by ~lr per step whatever its
         # gradient, so a full learning rate here would first undo the keypoint fit.
-        hyp = stage(Stage("silhouette", moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, iters_sil,
+        sil_moving = moving if config.silhouette_moves is None else tuple(config.silhouette_moves)
+        hyp = stage(Stage("silhouette", sil_moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, iters_sil,
                           lr=config.lr_silhouette, lr_scale=lrs, options={"landmarks": "full"}), hyp)  # fmt: skip
     seconds["silhouette"] = time.perf_counter() - ta
 
@@ -506,6 +595,10 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
         "start_losses": [round(start_losses[lab], 5) for lab in labels],
         "starts_refined": [{"start": lab, "loss": round(l, 5), "worst_keypoint_over_size": round(r_, 4)} for l, _, lab, r_ in tried],
         "depth_init_m": round(depth, 3),
+        "phenotypes": {n: {"value": round(float(v), 4), "source": (phen.source[i] if phen is not None and config.phenotype_prior else "photo")}
+                       for i, (n, v) in enumerate(zip(model.shape_names, params.shape[0]))},
+        "silhouette": {"clothing_aware": bool(config.clothing), "skin_found": getattr(obs, "skin", None) is not None,
+                       "lifted_depth_term": bool(use_lifted)},
         "hands": hand_report,
         "camera_tilt_deg": round(tilt, 2),
         "keypoint_error_px": {
@@ -552,6 +645,29 @@ def level_camera(model, params: BodyParams, camera: Camera, max_tilt: float = 35
     R = (camera.R.double() @ Q).to(camera.R)
     cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, R, camera.t, camera.width, camera.height)
     return new, cam, angle
+
+
+def _person_window(obs, width: int, height: int, margin: float = 0.12) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1) integer pixel window around the person: the box of the mask (>= 0.5)
+    and of the person's box, grown by ``margin`` of its longer side (it may reach past the
+    photo's edges)."""
+    u0, v0, u1, v1 = obs.bbox
+    m = np.asarray(obs.mask) >= 0.5
+    if m.any():
+        ys, xs = np.nonzero(m)
+        u0, v0, u1, v1 = min(u0, xs.min()), min(v0, ys.min()), max(u1, xs.max() + 1), max(v1, ys.max() + 1)
+    g = margin * max(u1 - u0, v1 - v0, 8.0)
+    return int(np.floor(u0 - g)), int(np.floor(v0 - g)), int(np.ceil(u1 + g)), int(np.ceil(v1 + g))
+
+
+def _window(image: np.ndarray, u0: int, v0: int, u1: int, v1: int) -> np.ndarray:
+    """The (v1 - v0, u1 - u0) window of a 2D float image, zero where it reaches past the image."""
+    H, W = image.shape
+    out = np.zeros((v1 - v0, u1 - u0), np.float32)
+    a0, b0, a1, b1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+    if a1 > a0 and b1 > b0:
+        out[b0 - v0 : b1 - v0, a0 - u0 : a1 - u0] = image[b0:b1, a0:a1]
+    return out
 
 
 def _area_resize(mask: np.ndarray, width: int, height: int) -> np.ndarray:

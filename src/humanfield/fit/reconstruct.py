@@ -33,6 +33,8 @@ class ReconstructConfig:
     Attributes:
         fov, focal: the camera (degrees across the longer side / pixels); default EXIF or 55 deg.
         height: the person's height in metres, if known.
+        gender, age: what the user knows (Anny's gender 0 male .. 1 female; years), held
+            exactly by the fit (:class:`~humanfield.fit.photo.PhotoFitConfig`).
         bbox: (u0, v0, u1, v1) of the person to fit when the photo shows several.
         dressed: fit the dressed surface (residual layer) as well.
         shape_space: "phenotypes" (Anny's six) or "proportions" (also the seven local modifiers a
@@ -57,6 +59,8 @@ class ReconstructConfig:
     fov: float | None = None
     focal: float | None = None
     height: float | None = None
+    gender: float | None = None
+    age: float | None = None
     bbox: Sequence[float] | None = None
     dressed: bool = True
     hands: bool = True
@@ -97,6 +101,14 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def outside_share(body: np.ndarray, mask: np.ndarray) -> float:
+    """The share of the (H, W) boolean ``body`` silhouette's pixels outside ``mask`` (0 when
+    the body covers nothing): the clothing-aware fit's bound, the body inside the person."""
+    body, mask = np.asarray(body, bool), np.asarray(mask, bool)
+    n = body.sum()
+    return float((body & ~mask).sum() / n) if n else 0.0
 
 
 def render_camera(camera: Camera, limit: int = RENDER_MAX) -> Camera:
@@ -167,18 +179,24 @@ def reconstruct(
         progress("detect hands", 1.0)
     camera, focal_source = photo_camera(photo, config.fov, config.focal)
     fit_cfg = config.fit if config.height is None else dataclasses.replace(config.fit, height=config.height)
+    if config.gender is not None or config.age is not None:
+        fit_cfg = dataclasses.replace(fit_cfg, gender=config.gender, age=config.age)
     landmarks = landmarks or default_landmarks(model)
-    init = None
+    init = lifted = lifted_std = None
     if config.init == "regress":
         from humanfield.models.imphmr import Regressor
 
         t = time.perf_counter()
         if model.name != "anny":
             raise ValueError("the regressor start needs the 'anny' body model (--shape-space phenotypes)")
-        (init,), _ = _regressor(Regressor, model, config.regressor).predict([obs], [camera])
+        reg = _regressor(Regressor, model, config.regressor)
+        (init,), info = reg.predict([obs], [camera])
+        if info.get("lifted") is not None:
+            lifted, lifted_std = info["lifted"][0], reg.depth_std
         seconds["regress"] = time.perf_counter() - t
     t = time.perf_counter()
-    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init)
+    fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init,
+                    lifted=lifted, lifted_std=lifted_std)  # fmt: skip
     seconds["fit"] = time.perf_counter() - t
     camera = fit.camera  # levelled: a camera tilt may have replaced the body's lean
     for k, v in fit.report["seconds"].items():
@@ -261,6 +279,8 @@ def reconstruct(
             "body": mask_iou(body_hit, det_mask) if det_mask is not None else None,
             "dressed": mask_iou(dhit, det_mask) if (dhit is not None and det_mask is not None) else None,
         },
+        "body_outside_mask_share": outside_share(body_hit, det_mask) if det_mask is not None else None,
+        "init": {"used": config.init, "fallback_to_starts": bool((fit.report.get("init") or {}).get("used") == "starts")},
         "dressed": dressed_info or None,
         "semantic_volume": {"shape": list(config.volume_shape), "voxel_size_m": volume.voxel_size, "occupied": int(volume.occupancy.sum())},
         "body": {"shape": dict(zip(model.shape_names, [round(float(x), 4) for x in fit.params.shape[0]]))},

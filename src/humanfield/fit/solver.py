@@ -67,6 +67,7 @@ class Hypotheses:
         self.logit = torch.log(s / (1 - s)).clone().requires_grad_(True)
         self.labels = list(labels) if labels is not None else [str(i) for i in range(b)]
         self.tags: dict[str, torch.Tensor] = {}  # per-hypothesis tensors (B, ...) that follow select()
+        self.shape_fixed: tuple[torch.Tensor, torch.Tensor] | None = None  # (S,) bool, (S,) values: phenotypes held exactly
 
     LEAVES = ("orient", "transl", "pose", "delta", "logit")
 
@@ -84,8 +85,16 @@ class Hypotheses:
             return self.prior.decode(self.pose).index_add(1, self.free, self.delta)
         return self.base.index_copy(1, self.free, self.pose)
 
+    def shape(self) -> torch.Tensor:
+        """(B, S) phenotypes (differentiable), the held ones (``shape_fixed``) at their values."""
+        s = torch.sigmoid(self.logit)
+        if self.shape_fixed is None:
+            return s
+        fixed, value = self.shape_fixed
+        return torch.where(fixed, value.to(s), s)
+
     def params(self) -> BodyParams:
-        return BodyParams(self.orient, self.body_pose(), self.transl, torch.sigmoid(self.logit), model=self.model.name)
+        return BodyParams(self.orient, self.body_pose(), self.transl, self.shape(), model=self.model.name)
 
     def leaves(self, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
         table = {"orient": self.orient, "transl": self.transl, "pose": self.pose, "delta": self.delta, "shape": self.logit}
@@ -104,6 +113,7 @@ class Hypotheses:
             setattr(new, n, getattr(self, n).detach()[index].clone().requires_grad_(True))
         new.labels = [self.labels[int(i)] for i in index]
         new.tags = {k: v[index] for k, v in self.tags.items()}
+        new.shape_fixed = self.shape_fixed
         return new
 
     def state(self) -> dict[str, torch.Tensor]:

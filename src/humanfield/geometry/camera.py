@@ -232,6 +232,11 @@ class Camera:
             self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.R, self.t, width, height
         )
 
+    def cropped(self, u0: int, v0: int, u1: int, v1: int) -> "Camera":
+        """The same cameras seeing only the pixel window [u0, u1) x [v0, v1) (integers; it
+        may reach past the image): pixel (u, v) of the crop is pixel (u + u0, v + v0) here."""
+        return Camera(self.fx, self.fy, self.cx - u0, self.cy - v0, self.R, self.t, int(u1 - u0), int(v1 - v0))
+
     def to_dict(self, index: int = 0) -> dict:
         """JSON-ready description of camera ``index``: K, R, t, width, height (OpenCV)."""
         return {

@@ -32,13 +32,18 @@ class ReconstructOptions:
         fov: field of view across the photo's longer side, degrees (None: EXIF, else 55).
         focal: focal length in pixels (overrides ``fov`` and EXIF).
         height: the person's height in metres, a metric scale cue (0.4 to 2.6).
+        gender: what the user knows: "female", "male" or Anny's value 0 (male) .. 1 (female);
+            held exactly (None: the population's prior).
+        age: the person's age in years (1 to 100), held exactly (None: an adult's prior).
         bbox: (u0, v0, u1, v1) pixels around the person to fit when the photo shows several.
         dressed: also fit the dressed surface (``dressed.ply``, reposable).
         hands: look for the hands and fit the fingers (else they are left relaxed).
         shape_space: "phenotypes" (Anny's six) or "proportions" (also limb lengths, shoulder
             and hip width, torso length).
         pose_prior: "hand" (joint ranges) or "learned" (the VAE trained on CMU motion).
-        init: "fit" (facing and seated starts) or "regress" (the ImpHMR regressor's body first).
+        init: "auto" (the regressor's start where it applies, Anny's phenotypes, else the
+            fitter's), "fit" (facing and seated starts) or "regress" (the ImpHMR regressor's
+            body first); ``report.json``'s "init" says which ran.
         checkpoint: with ``init="regress"``, an ImpHMR ``model.safetensors`` (None: shipped).
         detail: "none", "vol2vol" (DeepHuman's learned occupancy: ``detailed.ply``,
             ``occupancy.npz``) or "full" (its visible side moved by the normal refinement).
@@ -48,12 +53,14 @@ class ReconstructOptions:
     fov: float | None = None
     focal: float | None = None
     height: float | None = None
+    gender: str | float | None = None
+    age: float | None = None
     bbox: Sequence[float] | None = None
     dressed: bool = True
     hands: bool = True
     shape_space: str = "phenotypes"
     pose_prior: str = "hand"
-    init: str = "fit"
+    init: str = "auto"
     checkpoint: str | None = None
     detail: str = "none"
     detail_checkpoint: str | None = None

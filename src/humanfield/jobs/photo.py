@@ -21,8 +21,47 @@ def _check_camera(o) -> None:
         raise InputError(f"--fov {o.fov} must lie between 1 and 170 degrees")
 
 
+def gender_value(gender) -> float | None:
+    """Anny's gender value (0 male .. 1 female) of ``--gender`` (female, male or a number in
+    [0, 1]); raises :class:`InputError`."""
+    if gender is None:
+        return None
+    named = {"female": 1.0, "woman": 1.0, "f": 1.0, "male": 0.0, "man": 0.0, "m": 0.0}
+    if isinstance(gender, str) and gender.strip().lower() in named:
+        return named[gender.strip().lower()]
+    try:
+        g = float(gender)
+    except (TypeError, ValueError):
+        raise InputError(f"--gender {gender!r}: give female, male, or a number from 0 (male) to 1 (female)") from None
+    if not 0.0 <= g <= 1.0:
+        raise InputError(f"--gender {g:g} must lie between 0 (male) and 1 (female)")
+    return g
+
+
+def _check_person(o: ReconstructOptions) -> None:
+    gender_value(o.gender)
+    if o.age is not None and not 1.0 <= o.age <= 100.0:
+        raise InputError(f"--age {o.age:g} years must lie between 1 and 100")
+
+
+AUTO_INIT = "regress"  # what --init auto means where the regressor applies (measured: docs/photo.md, issue 35)
+
+
+def resolve_init(o: ReconstructOptions) -> str:
+    """``o.init`` with "auto" resolved: the regressor's start (:data:`AUTO_INIT`) where it
+    applies (Anny's phenotypes and a checkpoint on disk), else the fitter's own starts."""
+    if o.init != "auto":
+        return o.init
+    from humanfield.models.imphmr import default_checkpoint
+
+    ckpt = pathlib.Path(o.checkpoint) if o.checkpoint else default_checkpoint()
+    return AUTO_INIT if (o.shape_space == "phenotypes" and ckpt.is_file()) else "fit"
+
+
 def _check_models(o: ReconstructOptions) -> None:
     """The checkpoints that ``init`` and ``detail`` need, before any work."""
+    if o.init not in ("auto", "fit", "regress"):
+        raise InputError(f"--init {o.init!r}: give auto, fit or regress")
     if o.init == "regress":
         from humanfield.models.imphmr import default_checkpoint
 
@@ -117,9 +156,11 @@ class PhotoResult:
         person = r["person"]
         kp = r["fit"]["keypoint_error_px"]
         extra = f", {person['people_found']} people found, fitted the {person['chosen_by']}" if person["people_found"] > 1 or self.options.bbox else ""
-        dressed = f", dressed {iou['dressed']:.3f}" if iou["dressed"] is not None else ""
+        dressed = f", dressed mask IoU {iou['dressed']:.3f}" if iou["dressed"] is not None else ""
+        out_share = r.get("body_outside_mask_share")
+        inside = f"body {100 * out_share:.1f} % outside the mask" if out_share is not None else f"mask IoU body {iou['body']:.3f}"
         return (f"wrote {out}/ ({files} files): keypoint error {kp['mean_confident']} px mean, "
-                f"mask IoU body {iou['body']:.3f}{dressed}{extra}, {r['seconds']['total']:.1f} s")  # fmt: skip
+                f"{inside}{dressed}{extra}, {r['seconds']['total']:.1f} s")  # fmt: skip
 
 
 def reconstruct(photo, options: ReconstructOptions | None = None, *, progress: Progress | None = None, **overrides) -> PhotoResult:
@@ -141,12 +182,13 @@ def reconstruct(photo, options: ReconstructOptions | None = None, *, progress: P
 
     o = dataclasses.replace(options or ReconstructOptions(), **overrides)
     _check_camera(o)
+    _check_person(o)
     _check_models(o)
     source = str(photo) if not isinstance(photo, Photo) else (photo.path or "<array>")
     if not isinstance(photo, Photo):
         photo = load_photo(photo)
-    config = ReconstructConfig(fov=o.fov, focal=o.focal, height=o.height, bbox=o.bbox, dressed=o.dressed, hands=o.hands,
-                               shape_space=o.shape_space, init=o.init, regressor=o.checkpoint, detail=o.detail,
+    config = ReconstructConfig(fov=o.fov, focal=o.focal, height=o.height, gender=gender_value(o.gender), age=o.age, bbox=o.bbox, dressed=o.dressed, hands=o.hands,
+                               shape_space=o.shape_space, init=resolve_init(o), regressor=o.checkpoint, detail=o.detail,
                                detail_checkpoint=o.detail_checkpoint)  # fmt: skip
     try:
         rec = run_reconstruction(photo, config=config, progress=progress or no_progress, pose_prior=pose_prior(o.pose_prior))

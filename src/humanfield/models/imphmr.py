@@ -78,6 +78,7 @@ class ImpHMRConfig:
     keypoint_vector: bool = False  # the lifting path (see Encoder); off in the first checkpoints
     keypoint_width: int = 512  # its width (two residual blocks)
     lifted_to_ief: bool = False  # the lifted landmarks, turned into each view, also feed the IEF regressor
+    world_input: bool = False  # the lifting path also reads the detector's metric (world) landmarks
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImpHMRConfig":
@@ -92,6 +93,8 @@ class ImpHMRConfig:
             raise ValueError("field must be 'field' (ImpHMR) or 'ptn' (Baseline-PTN)")
         if self.lifted_to_ief and not self.keypoint_vector:
             raise ValueError("lifted_to_ief needs the lifting path (keypoint_vector)")
+        if self.world_input and not self.keypoint_vector:
+            raise ValueError("world_input needs the lifting path (keypoint_vector)")
         if self.input_size % (2 ** len(self.channels)):
             raise ValueError("input_size must be divisible by 2 ** len(channels)")
 
@@ -136,18 +139,23 @@ def mirror_landmarks(lm: torch.Tensor) -> torch.Tensor:
     return lm[:, MIRROR_LANDMARKS] * lm.new_tensor([-1.0, 1.0, 1.0])
 
 
-def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False) -> dict[str, torch.Tensor]:
+def predict_params(net: "ImpHMR", x: torch.Tensor, flip: bool = False, world: torch.Tensor | None = None,
+                   world_ok: torch.Tensor | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
     """The seen view's parameters (:func:`split_params`) for inputs ``x`` (B, 34, S, S), no
     gradient; with the lifting path also "lifted", its (B, 33, 3) root-centred landmarks in
-    metres, camera axes. ``flip``: averaged with the un-mirrored prediction for the mirrored crop."""
+    metres, camera axes. ``flip``: averaged with the un-mirrored prediction for the mirrored crop.
+    ``world``, ``world_ok``: the detector's metric landmarks (B, 33, 3) and (B,) whether given
+    (networks with ``world_input``; ignored otherwise)."""
     with torch.no_grad():
         if not flip:
-            out = net(x)
+            out = net(x, world=world, world_ok=world_ok)
             p = split_params(out["params"][0])
             if out.get("lifted") is not None:
                 p["lifted"] = out["lifted"]
             return p
-        out = net(torch.cat([x, mirror_inputs(x)]))
+        if world is not None:
+            world, world_ok = torch.cat([world, mirror_landmarks(world)]), torch.cat([world_ok, world_ok])
+        out = net(torch.cat([x, mirror_inputs(x)]), world=world, world_ok=world_ok)
         both = split_params(out["params"][0])
         B = x.shape[0]
         a = {k: v[:B] for k, v in both.items()}
@@ -373,21 +381,33 @@ class KeypointLifter(nn.Module):
     seen flag, :func:`heatmap_keypoints`) -> (B, width) features and (B, 33, 3) root-centred 3D
     landmarks in metres, camera axes (Martinez et al.'s simple baseline: linear, two residual
     blocks of linear + BN + ReLU + dropout). The 3D output is supervised on its own
-    (``lambda_lift``) so that the features carry depth before the field has to route them."""
+    (``lambda_lift``) so that the features carry depth before the field has to route them.
 
-    def __init__(self, width: int) -> None:
+    With ``world`` the input also holds the detector's metric landmarks (B, 33, 3) (mediapipe's
+    world landmarks: about the hips, camera axes, metres, their depth order learnt from real
+    people) and a flag (B,) of whether the detector gave them (zeros where not)."""
+
+    def __init__(self, width: int, world: bool = False) -> None:
         super().__init__()
+        self.world = world
 
         def block() -> nn.Sequential:
             return nn.Sequential(nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(0.2),
                                  nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(0.2))  # fmt: skip
 
-        self.inp = nn.Sequential(nn.Linear(3 * KEYPOINTS, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True))
+        self.inp = nn.Sequential(nn.Linear(3 * KEYPOINTS + (3 * KEYPOINTS + 1 if world else 0), width), nn.BatchNorm1d(width), nn.ReLU(inplace=True))
         self.blocks = nn.ModuleList([block(), block()])
         self.head = nn.Linear(width, 3 * KEYPOINTS)
 
-    def forward(self, kp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.inp(kp.flatten(1))
+    def forward(self, kp: torch.Tensor, world: torch.Tensor | None = None, world_ok: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        x = kp.flatten(1)
+        if self.world:  # the new columns last (a grown network's)
+            B = x.shape[0]
+            if world is None:
+                world, world_ok = x.new_zeros(B, KEYPOINTS, 3), x.new_zeros(B)
+            ok = world_ok.to(x.dtype).reshape(B, 1)
+            x = torch.cat([x, world.flatten(1).to(x.dtype) * ok, ok], 1)
+        h = self.inp(x)
         for b in self.blocks:
             h = h + b(h)
         return h, self.head(h).view(-1, KEYPOINTS, 3)
@@ -429,16 +449,16 @@ class Encoder(nn.Module):
             c_in = c
         self.convs = nn.Sequential(*layers)
         self.attention = SpatialAttention()
-        self.kp = KeypointLifter(cfg.keypoint_width) if cfg.keypoint_vector else None
+        self.kp = KeypointLifter(cfg.keypoint_width, cfg.world_input) if cfg.keypoint_vector else None
         self.out = nn.Linear(c_in + (cfg.keypoint_width if cfg.keypoint_vector else 0), cfg.latent)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def forward(self, x: torch.Tensor, world: torch.Tensor | None = None, world_ok: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         f = self.convs(x)
         a = self.attention(f)
         pooled = (a * f).sum((2, 3)) / a.sum((2, 3)).clamp_min(1e-6)
         lifted = None
         if self.kp is not None:
-            h, lifted = self.kp(heatmap_keypoints(x[:, 1:]))
+            h, lifted = self.kp(heatmap_keypoints(x[:, 1:]), world, world_ok)
             pooled = torch.cat([pooled, h], 1)
         return self.out(pooled), a, lifted
 
@@ -563,12 +583,14 @@ class ImpHMR(nn.Module):
         seen = fmap if keep is None else fmap * keep[:, None, None]
         return fmap, self.regress(seen, lifted @ yaw_matrix(phi) if self.cfg.lifted_to_ief else None)
 
-    def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False, keep: torch.Tensor | None = None) -> dict:
+    def forward(self, x: torch.Tensor, phis: list[torch.Tensor] | None = None, silhouette: bool = False, keep: torch.Tensor | None = None,
+                world: torch.Tensor | None = None, world_ok: torch.Tensor | None = None) -> dict:  # fmt: skip
         """x: (B, 34, S, S) inputs; phis: viewing directions, each (B,) radians (default: the
         seen view only). Returns {"params": [(B, NUM_PARAMS) per view], "z", "attention",
         "silhouette": (B, 1, 128, 128) logits of the first view (when asked), "lifted": the
-        lifting path's (B, 33, 3) landmarks or None}. ``keep``: see :meth:`view`."""
-        z, att, lifted = self.encoder(x)
+        lifting path's (B, 33, 3) landmarks or None}. ``keep``: see :meth:`view`. ``world``,
+        ``world_ok``: the detector's metric landmarks (see :class:`KeypointLifter`)."""
+        z, att, lifted = self.encoder(x, world, world_ok)
         phis = [torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)] if phis is None else phis
         out, first = [], None
         for phi in phis:
@@ -678,6 +700,10 @@ class Regressor:
         # Inverse kinematics onto the lifted landmarks needs the lifting path.
         self.ik_steps = ik_steps if net.cfg.keypoint_vector else 0
         self._head = None
+        # The lifter's measured depth error per landmark (m, held-out people), for a fit's depth
+        # term; a checkpoint without the figure gets 0.1 m everywhere.
+        std = json.loads(self.meta.get("lifted_depth_std_m", "null") or "null")
+        self.depth_std = torch.tensor(std, dtype=torch.float32) if std else torch.full((KEYPOINTS,), 0.1)
 
     @classmethod
     def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS) -> "Regressor":
@@ -688,9 +714,27 @@ class Regressor:
         net, meta = load_network(path or default_checkpoint())
         return cls(model, net, meta, flip, ik_steps)
 
-    def network(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The seen view's parameters (:func:`split_params`) of inputs ``x`` (no gradient)."""
-        return predict_params(self.net, x, self.flip)
+    def network(self, x: torch.Tensor, world: torch.Tensor | None = None, world_ok: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """The seen view's parameters (:func:`split_params`) of inputs ``x`` (no gradient);
+        ``world``, ``world_ok``: :meth:`world` (networks with ``world_input``)."""
+        return predict_params(self.net, x, self.flip, world, world_ok)
+
+    @staticmethod
+    def world(observations) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 33, 3) the detector's metric landmarks of Observation2D's about their hips'
+        midpoint (zeros where the detector gave none) and (B,) whether it did."""
+        from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+
+        ws, ok = [], []
+        for obs in observations:
+            if obs.world is None:
+                ws.append(torch.zeros(len(BLAZEPOSE33_NAMES), 3))
+                ok.append(False)
+                continue
+            w = torch.as_tensor(obs.world[[obs.names.index(n) for n in BLAZEPOSE33_NAMES]], dtype=torch.float32)
+            ws.append(w - 0.5 * (w[HIPS[0]] + w[HIPS[1]]))
+            ok.append(True)
+        return torch.stack(ws), torch.tensor(ok)
 
     def refine(self, p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """:func:`lift_ik` with this regressor's ``ik_steps`` (``p`` itself when 0)."""
@@ -718,7 +762,9 @@ class Regressor:
 
     def predict(self, observations, cameras) -> tuple[list, dict]:
         """Bodies (BodyParams, one per observation, in the world of its camera) and timings
-        ({"crop_ms", "network_ms", "ik_ms", "place_ms"}). ``cameras``: one :class:`Camera` per observation."""
+        ({"crop_ms", "network_ms", "ik_ms", "place_ms"}), with "lifted": the lifting path's
+        (B, 33, 3) landmarks (metres about the hips, camera axes; None without the path).
+        ``cameras``: one :class:`Camera` per observation."""
         import time
 
         from humanfield.body.params import BodyParams
@@ -726,8 +772,9 @@ class Regressor:
 
         t0 = time.perf_counter()
         x, boxes = self.inputs(observations)
+        world, world_ok = self.world(observations) if self.net.cfg.world_input else (None, None)
         t1 = time.perf_counter()
-        p = self.network(x)
+        p = self.network(x, world, world_ok)
         t_net = time.perf_counter()
         p = self.refine(p)
         t2 = time.perf_counter()
@@ -753,4 +800,5 @@ class Regressor:
             world = R.T @ (P - t)
             bodies.append(BodyParams(orient[i : i + 1], pose[i : i + 1], (world - hips)[None], shape[i : i + 1]))
         t3 = time.perf_counter()
-        return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t_net - t1), "ik_ms": 1000 * (t2 - t_net), "place_ms": 1000 * (t3 - t2)}
+        return bodies, {"crop_ms": 1000 * (t1 - t0), "network_ms": 1000 * (t_net - t1), "ik_ms": 1000 * (t2 - t_net), "place_ms": 1000 * (t3 - t2),
+                        "lifted": p.get("lifted")}  # fmt: skip

@@ -88,6 +88,7 @@ class ImpHMRTrainConfig:
     lift_batch: int = 256
     lift_lr: float = 1e-3
     view_dropout: float = 0.0  # share of examples whose feature maps the regressor does not see (it must use the lifted landmarks)
+    world_dropout: float = 0.1  # share of training examples (world_input networks) shown without the detector's metric landmarks
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
@@ -136,7 +137,8 @@ def examples_from_batch(model, batch: dict[str, torch.Tensor], landmarks, size: 
     lm_c = lm_c - lm_c[:, list(HIPS)].mean(1, keepdim=True)
     kt = to_crop(batch["keypoints_true"], box)
     vis = batch["keypoints_visible"] & (kt.abs() <= 1).all(-1)
-    return {
+    world = {"world": batch["keypoints_world"].float(), "world_ok": batch["keypoints_world_ok"]} if "keypoints_world" in batch else {}
+    return {**world,
         "mask": (x[:, 0] * 255).round().to(torch.uint8),
         "keypoints": to_crop(kp, box).float(),
         "confidence": conf.float(),
@@ -151,9 +153,9 @@ def examples_from_batch(model, batch: dict[str, torch.Tensor], landmarks, size: 
 
 
 def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: int, progress: Callable[[str, float], None] | None = None,
-             splits: tuple[str, ...] = ("train", "val")) -> dict[str, list[pathlib.Path]]:  # fmt: skip
+             splits: tuple[str, ...] = ("train", "val"), world: bool = False) -> dict[str, list[pathlib.Path]]:  # fmt: skip
     """Write (or reuse) the training and validation shards of ``splits``; returns their paths
-    per split."""
+    per split. ``world``: also the detector's metric landmarks (the engine's "world" output)."""
     from safetensors.torch import load_file, save_file
 
     from humanfield.body.regressor import default_landmarks
@@ -170,8 +172,9 @@ def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: i
             continue
         # Pose augmentation is for training only: the validation poses stay the subjects' own.
         aug = {"perturb": cfg.perturb, "limb_mix": cfg.limb_mix} if split == "train" else {}
-        tag = "".join(f"-{k[0]}{v:g}" for k, v in aug.items() if v != EngineConfig.__dataclass_fields__[k].default)
-        eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=("mask", "keypoints"), batch_size=32, split=split, **aug), seed=seed)
+        tag = "".join(f"-{k[0]}{v:g}" for k, v in aug.items() if v != EngineConfig.__dataclass_fields__[k].default) + ("-w" if world else "")
+        outputs = ("mask", "keypoints") + (("world",) if world else ())
+        eng = TrainingDataEngine(model, EngineConfig(width=cfg.image, height=cfg.image, outputs=outputs, batch_size=32, split=split, **aug), seed=seed)
         paths[split] = []
         shards = math.ceil(count / cfg.shard)
         for s in range(shards):
@@ -209,6 +212,8 @@ def mirror_examples(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     out["kp2d"] = b["kp2d"][:, L] * flip2
     out["visible"] = b["visible"][:, L]
     out["kp3d"] = mirror_landmarks(b["kp3d"])
+    if "world" in b:
+        out["world"] = mirror_landmarks(b["world"])
     out["orient"] = mirror_rotations(b["orient"])
     out["pose"] = mirror_rotations(b["pose"][:, MIRROR_JOINTS])
     return out
@@ -247,7 +252,7 @@ def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg:
     keep = None
     if cfg.view_dropout > 0 and net.training:
         keep = (torch.rand(B, generator=g) >= cfg.view_dropout).to(x.dtype)
-    out = net(x, [torch.zeros(B), phi], silhouette=True, keep=keep)
+    out = net(x, [torch.zeros(B), phi], silhouette=True, keep=keep, **world_of(batch, cfg, g, net.training))
     seen, unseen = split_params(out["params"][0]), split_params(out["params"][1])
     lm, uv = head.landmarks(seen)
     vis = batch["visible"].float()
@@ -270,6 +275,17 @@ def loss_terms(net: ImpHMR, head: BodyHead, batch: dict[str, torch.Tensor], cfg:
         + cfg.lambda_3d * ((lm_u - kp3d_u) ** 2).sum(-1).mean()
     )
     return terms
+
+
+def world_of(batch: dict[str, torch.Tensor], cfg: ImpHMRTrainConfig, g: torch.Generator, training: bool) -> dict[str, torch.Tensor]:
+    """The network's world-landmark arguments of stored examples ({} without them); in training
+    a ``cfg.world_dropout`` share of the examples is shown without them."""
+    if "world" not in batch:
+        return {}
+    ok = batch["world_ok"].bool()
+    if training and cfg.world_dropout > 0:
+        ok = ok & (torch.rand(ok.shape[0], generator=g) >= cfg.world_dropout)
+    return {"world": batch["world"], "world_ok": ok}
 
 
 def unseen_weight(cfg: ImpHMRTrainConfig, step: int | None) -> float:
@@ -323,6 +339,20 @@ def grown_network(start: ImpHMR, cfg, name: str = "init") -> ImpHMR:
     a, b = dataclasses.asdict(start.cfg), dataclasses.asdict(cfg)
     if a == b:
         return start
+    if start.cfg.keypoint_vector and not start.cfg.world_input and cfg.world_input:
+        # The lifting path's first layer gains the world columns (zero: the same function).
+        if {k for k in a if a[k] != b[k]} != {"world_input"}:
+            raise ValueError(f"{name}: its network configuration differs from this run's model section")
+        net = ImpHMR(cfg)
+        state = start.state_dict()
+        w = state.pop("encoder.kp.inp.0.weight")
+        missing, unexpected = net.load_state_dict(state, strict=False)
+        assert missing == ["encoder.kp.inp.0.weight"] and not unexpected, (missing, unexpected)
+        with torch.no_grad():
+            new = net.encoder.kp.inp[0].weight
+            new.zero_()
+            new[:, : w.shape[1]] = w
+        return net
     grow = not start.cfg.keypoint_vector and cfg.keypoint_vector
     if not grow or {k for k in a if a[k] != b[k]} - {"keypoint_vector", "keypoint_width", "lifted_to_ief"}:
         raise ValueError(f"{name}: its network configuration differs from this run's model section")
@@ -352,6 +382,10 @@ def pretrain_lifter(net: ImpHMR, data: dict[str, torch.Tensor], val: dict[str, t
     def kp_of(b):  # = heatmap_keypoints of the heatmaps the network sees (tested), without drawing them
         return keypoint_features(b["keypoints"], b["confidence"], size, sigma)
 
+    def lift(b, g=None):
+        w = world_of(b, cfg, g, g is not None)
+        return lifter(kp_of(b), w.get("world"), w.get("world_ok"))[1]
+
     def val_loss() -> float:
         was = lifter.training
         lifter.eval()
@@ -359,7 +393,7 @@ def pretrain_lifter(net: ImpHMR, data: dict[str, torch.Tensor], val: dict[str, t
         with torch.no_grad():
             for s in range(0, val["mask"].shape[0], 256):
                 b = {k: v[s : s + 256] for k, v in val.items()}
-                acc += float(((lifter(kp_of(b))[1] - b["kp3d"]) ** 2).sum(-1).mean(1).sum())
+                acc += float(((lift(b) - b["kp3d"]) ** 2).sum(-1).mean(1).sum())
         lifter.train(was)
         return acc / val["mask"].shape[0]
 
@@ -373,12 +407,13 @@ def pretrain_lifter(net: ImpHMR, data: dict[str, torch.Tensor], val: dict[str, t
         g = torch.Generator().manual_seed(cfg.seed * 7_000_003 + step)
         idx = torch.randint(n, (cfg.lift_batch,), generator=g)
         b = mirror_some({k: v[idx] for k, v in data.items()}, cfg.mirror, g)
-        loss = ((lifter(kp_of(b))[1] - b["kp3d"]) ** 2).sum(-1).mean()
+        loss = ((lift(b, g) - b["kp3d"]) ** 2).sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         if on_log and ((step + 1) % 500 == 0 or step + 1 == cfg.lift_pretrain):
-            on_log({"lift_step": step + 1, "lift": float(loss.detach()), **({"lift_val": val_loss()} if step + 1 == cfg.lift_pretrain else {})})
+            last = step + 1 == cfg.lift_pretrain or (step + 1) % 5000 == 0  # the held-out curve
+            on_log({"lift_step": step + 1, "lift": float(loss.detach()), **({"lift_val": val_loss()} if last else {})})
     return {"before": before, "after": val_loss()}
 
 
@@ -419,7 +454,8 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
         for s in range(0, n, batch):
             b = {k: v[s : s + batch] for k, v in data.items()}
             x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
-            p = predict_params(net, x, flip)
+            w = world_of(b, ImpHMRTrainConfig(), None, False)
+            p = predict_params(net, x, flip, w.get("world"), w.get("world_ok"))
             lm, uv = head.landmarks(p)
             for i in range(lm.shape[0]):
                 rows["pa_mpjpe_mm"].append(1000 * float(pa_mpjpe(lm[i].double(), b["kp3d"][i].double())))
@@ -448,7 +484,8 @@ def evaluate_regressor(net: ImpHMR, head: BodyHead, data: dict[str, torch.Tensor
         b = {k: v[:esv_subjects] for k, v in data.items()}
         x = inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma)
         with torch.no_grad():
-            z, _, lifted = net.encoder(x)
+            w = world_of(b, ImpHMRTrainConfig(), None, False)
+            z, _, lifted = net.encoder(x, w.get("world"), w.get("world_ok"))
             shapes = []
             for k in range(esv_views):
                 phi = torch.full((x.shape[0],), 2 * math.pi * k / esv_views)
@@ -487,7 +524,7 @@ def train(
     elif rank == 0:
         cfg_path.write_text(json.dumps(run.to_dict(), indent=2))
     t_data = time.perf_counter()
-    paths = generate(model, data_dir, cfg, run.model.input_size, progress=on_data if rank == 0 else None)
+    paths = generate(model, data_dir, cfg, run.model.input_size, progress=on_data if rank == 0 else None, world=run.model.world_input)
     data_seconds = time.perf_counter() - t_data
     data, val = load(paths["train"]), load(paths["val"])
     n = data["mask"].shape[0]
@@ -507,7 +544,15 @@ def train(
     t_lift = time.perf_counter()
     if step == 0 and cfg.lift_pretrain and net.encoder.kp is not None:
         # The same seed on every process: the pretrained path is the same everywhere.
-        pretrain_lifter(net, data, val, cfg, on_log=on_log if rank == 0 else None)
+        t_p = time.perf_counter()
+
+        def lift_log(rec: dict) -> None:  # into log.jsonl too (the held-out curve), then the caller's
+            with (out / "log.jsonl").open("a") as f:
+                f.write(json.dumps({**rec, "seconds": round(time.perf_counter() - t_p, 1)}) + "\n")
+            if on_log:
+                on_log(rec)
+
+        pretrain_lifter(net, data, val, cfg, on_log=lift_log if rank == 0 else None)
     lift_seconds = time.perf_counter() - t_lift
     t0 = time.perf_counter()
     log = (out / "log.jsonl").open("a") if rank == 0 else None

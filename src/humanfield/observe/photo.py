@@ -334,6 +334,8 @@ class Observation2D:
         detector: the detector's name; seconds: detection time.
         hands: the person's hands found so far ({"left"/"right": HandObservation}; filled by
             :func:`humanfield.observe.hands.observe_hands`).
+        skin: (H, W) probability that a mask pixel shows skin
+            (:func:`humanfield.observe.clothing.skin_probability`), or None.
     """
 
     keypoints: np.ndarray
@@ -349,6 +351,7 @@ class Observation2D:
     seconds: float = 0.0
     chosen_by: str = "largest"
     hands: dict = dataclasses.field(default_factory=dict)  # side -> observe.hands.HandObservation
+    skin: np.ndarray | None = None  # (H, W) float32 skin probability in the mask (observe.clothing), None: no face seen
 
     def report(self) -> dict:
         return {
@@ -500,6 +503,11 @@ def observe_photo(
     if mask is not None and (len(people) > 1 or chosen_by == "bbox"):
         # The segmentation may cover everyone: keep the chosen person's connected part.
         mask = _person_mask(mask, det)
+    skin = None
+    if mask is not None:
+        from humanfield.observe.clothing import skin_probability
+
+        skin = skin_probability(rgb, mask, det.keypoints, det.confidence)
     return Observation2D(
         keypoints=det.keypoints,
         confidence=det.confidence,
@@ -513,6 +521,7 @@ def observe_photo(
         detector=getattr(detector, "name", type(detector).__name__),
         seconds=time.perf_counter() - t0,
         chosen_by=chosen_by,
+        skin=skin,
     )
 
 
