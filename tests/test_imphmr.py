@@ -255,7 +255,7 @@ def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
     class Stub(torch.nn.Module):
         cfg = net.cfg
 
-        def forward(self, inp):
+        def forward(self, inp, world=None, world_ok=None):
             return {"params": [x.expand(inp.shape[0], -1)]}
 
     reg.net = Stub()
@@ -269,7 +269,7 @@ def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
     depth_got = float(cam.world_to_camera(got)[0, 23:25, 2].mean())
     assert abs(depth_got / depth_true - 1) < 0.05
     assert torch.allclose(rotvec_to_rotmat(body.global_orient), rotvec_to_rotmat(truth.global_orient), atol=1e-4)
-    assert set(timing) == {"crop_ms", "network_ms", "ik_ms", "place_ms"}
+    assert set(timing) == {"crop_ms", "network_ms", "ik_ms", "place_ms", "lifted"} and timing["lifted"] is None
 
 
 def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
@@ -555,3 +555,39 @@ def test_the_regressor_reads_the_world_landmarks_of_observations_about_their_hip
     assert ok.tolist() == [True, False] and torch.equal(got[1], torch.zeros(33, 3))
     want = torch.as_tensor(w - 0.5 * (w[23] + w[24]), dtype=torch.float32)
     assert torch.allclose(got[0], want, atol=1e-6)
+
+
+def test_the_engines_detector_world_landmarks_err_as_the_calibration_measured(body_model):
+    """The engine's metric landmarks against the truth: exact without detector noise; with it,
+    after the best similarity per example, the median residual is the one measured by running
+    mediapipe on renders (detector_noise.json, "world"), and the scale follows the person's
+    height as measured (mediapipe draws a body of about one size)."""
+    import numpy as np
+
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine, load_detector_noise, standing_height
+    from humanfield.models.imphmr_train import examples_from_batch
+
+    def batch(noise):
+        cfg = EngineConfig(width=128, height=128, outputs=("mask", "keypoints", "world"), batch_size=64, split="val", detector_noise=noise)
+        b = TrainingDataEngine(body_model, cfg, seed=11).batch(0)
+        return b, examples_from_batch(body_model, b, default_landmarks(body_model), 64)
+
+    _, clean = batch("none")
+    assert torch.allclose(clean["world"], clean["kp3d"], atol=1e-5) and bool(clean["world_ok"].all())
+    b, ex = batch("mediapipe")
+    ok = ex["world_ok"]
+    res, scales = [], []
+    for i in torch.nonzero(ok).flatten().tolist():
+        t, d = ex["kp3d"][i].double().numpy(), ex["world"][i].double().numpy()
+        U, S, Vt = np.linalg.svd(t.T @ d)
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        s = np.trace(np.diag(S) @ D) / (t**2).sum()
+        res.append(np.median(np.linalg.norm(d - s * t @ R.T, axis=1)))
+        scales.append(s)
+    w = load_detector_noise()["world"]
+    assert 0.7 * w["median_residual_m"] < np.median(res) < 1.4 * w["median_residual_m"], (np.median(res), w["median_residual_m"])
+    h = standing_height(body_model, b["shape"])[ok].numpy()
+    want = np.exp(w["log_scale_vs_log_height"][0] + w["log_scale_vs_log_height"][1] * np.log(h))
+    assert np.median(np.abs(np.log(np.array(scales) / want))) < 0.15

@@ -581,3 +581,42 @@ def test_a_given_gender_and_age_are_kept_and_the_report_says_where_each_phenotyp
     # population mean for women of 60 than for men of 60, as its tables say).
     w = names.index("weight")
     assert float(phenotype_prior(body_model, 1.0, 60.0).centre[w]) > float(phenotype_prior(body_model, 0.0, 60.0).centre[w])
+
+
+def test_skin_is_found_where_a_dressed_render_shows_skin(body_model, detector):
+    """observe.clothing's skin probability against the render's own truth: the pixels of the
+    skin that shows (face, arms, hands) against those of the shirt and trousers."""
+    from humanfield.data.engine import outfit_offsets
+    from humanfield.data.synthetic import make_photo
+    from humanfield.observe.photo import Photo, observe_photo
+    from humanfield.render.raster import render_mesh
+
+    sp = make_photo(body_model, 506, poses="mocap", outfit=("shirt", "trousers"))
+    obs = observe_photo(Photo(sp.rgb), detector)
+    assert obs.skin is not None
+    off = outfit_offsets(("shirt", "trousers"), body_model.part, body_model.semantics, body_model.faces)
+    covered = (off > 0.003).float()[:, None].expand(-1, 3)
+    res = render_mesh(sp.dressed_vertices, body_model.faces, sp.camera, semantics=covered)
+    hit = res.hit[0].numpy()
+    cloth = hit & (res.semantics[0, ..., 0].numpy() > 0.99)
+    skin = hit & (res.semantics[0, ..., 0].numpy() < 0.01)
+    assert skin.sum() > 300 and cloth.sum() > 3000
+    assert obs.skin[skin].mean() > 0.5 and obs.skin[cloth].mean() < 0.15, (obs.skin[skin].mean(), obs.skin[cloth].mean())
+
+
+def test_region_weights_follow_the_nearest_bone():
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.observe.clothing import FILL_WEIGHTS, region_labels, region_weights
+
+    kp = np.zeros((33, 2))
+    conf = np.zeros(33)
+    at = {"left_shoulder": (10, 10), "right_shoulder": (30, 10), "left_hip": (12, 40), "right_hip": (28, 40),
+          "left_elbow": (4, 25), "left_wrist": (2, 40)}  # fmt: skip
+    for n, uv in at.items():
+        kp[BLAZEPOSE33_NAMES.index(n)] = uv
+        conf[BLAZEPOSE33_NAMES.index(n)] = 1.0
+    labels, names = region_labels(kp, conf, 40, 50)
+    assert names[labels[25, 20]] == "torso" and names[labels[35, 1]] == "forearm" and names[labels[16, 6]] == "upperarm"
+    w = region_weights(kp, conf, 40, 50)
+    assert w[25, 20] == pytest.approx(FILL_WEIGHTS["torso"]) and w[35, 1] == pytest.approx(FILL_WEIGHTS["forearm"])
+    assert np.allclose(region_weights(kp, np.zeros(33), 40, 50), 0.05)  # no bone seen: one weight everywhere
