@@ -397,7 +397,8 @@ def test_reconstruct_with_vol2vol_writes_the_detailed_surface(tmp_path, body_mod
     # the volume's own coarse normals, so the surface stays within a voxel of the body).
     full = tmp_path / "full.safetensors"
     save_network(full, DeepHuman(run.model), {"run": json.dumps(run.to_dict()), "refiner_val": "{}"})
-    assert main(["reconstruct", str(ryota), "--out", str(tmp_path / "o3"), "--no-hands", "--detail", "full", "--detail-checkpoint", str(full)]) == 0
+    # --init fit: the same fit as rec above (the library default), so the bodies agree.
+    assert main(["reconstruct", str(ryota), "--out", str(tmp_path / "o3"), "--no-hands", "--init", "fit", "--detail", "full", "--detail-checkpoint", str(full)]) == 0
     rep = json.loads((tmp_path / "o3" / "report.json").read_text())["detail"]
     assert rep["method"] == "full" and rep["normal_refinement"]["moved"] > 1000
     mesh = load_mesh(tmp_path / "o3" / "detailed.ply")

@@ -217,7 +217,8 @@ def test_photo_fit_recovers_proportions_the_phenotypes_cannot_express():
     truth = BodyParams(torch.tensor([[0.0, 0.0, math.radians(15)]]), pose, torch.tensor([[0.0, 3.2, 0.0]]), shape, prop.name)
     cam = Camera.photo(512, 512, 600.0)
     obs, _ = _exact_observation(prop, truth, cam)
-    cfg = PhotoFitConfig(iters_silhouette=0, level=False, hands=None)
+    # A body of phenotypes 0.5 (not a population's person): no population prior.
+    cfg = PhotoFitConfig(iters_silhouette=0, level=False, hands=None, phenotype_prior=False)
     fits = {m.name: fit_photo(m, obs, cam, cfg) for m in (plain, prop)}
     err = {n: f.report["keypoint_error_px"]["mean_confident"] for n, f in fits.items()}
     assert err["anny-proportions"] < 0.5 * err["anny"], err
