@@ -443,8 +443,12 @@ def test_cli_reconstruct_writes_every_file(tmp_path, ryota_rec, monkeypatch):
     out = tmp_path / "out"
     assert main(["reconstruct", str(RYOTA), "--out", str(out)]) == 0
     assert seen[-1].hands and seen[-1].shape_space == "phenotypes"
+    assert seen[-1].init == "regress"  # --init auto: the regressor's start with Anny's phenotypes
     assert main(["reconstruct", str(RYOTA), "--out", str(tmp_path / "o2"), "--no-hands", "--shape-space", "proportions"]) == 0
     assert not seen[-1].hands and seen[-1].shape_space == "proportions"
+    assert seen[-1].init == "fit"  # ... and the fitter's own starts without them
+    assert main(["reconstruct", str(RYOTA), "--out", str(tmp_path / "o4"), "--gender", "male", "--age", "30"]) == 0
+    assert seen[-1].gender == 0.0 and seen[-1].age == 30.0
     names = {p.name for p in out.iterdir()}
     need = {"params.json", "body.ply", "body.glb", "dressed.ply", "dressed.glb", "overlay.png", "views.png", "silhouette.png",
             "keypoints_2d.json", "semantic_map.png", "semantic_volume.npz", "report.json"}
@@ -470,6 +474,8 @@ def test_cli_reconstruct_writes_every_file(tmp_path, ryota_rec, monkeypatch):
     assert sem.shape[:2] == (512, 512) and sem[sil == 0].max() == 0 and sem[sil > 0].max() > 100
     report = json.loads((out / "report.json").read_text())
     assert report["mask_iou_vs_detector"]["dressed"] > 0.85 and "fit_keypoints" in report["seconds"]
+    assert report["init"]["used"] == ryota_rec.report["init"]["used"] and 0.0 <= report["body_outside_mask_share"] < 0.2
+    assert set(report["fit"]["phenotypes"]) == {"gender", "age", "muscle", "weight", "height", "proportions"}
 
 
 def test_cli_reconstruct_bad_input(tmp_path):
