@@ -149,7 +149,7 @@ def _true_world(model, landmarks, b):
     import torch
 
     from humanfield.body.params import BodyParams
-    from humanfield.data.engine import standing_height
+    from humanfield.body import standing_height
 
     with torch.no_grad():
         p = BodyParams(b["global_orient"], b["body_pose"], b["transl"], b["shape"])

@@ -565,7 +565,8 @@ def test_the_engines_detector_world_landmarks_err_as_the_calibration_measured(bo
     import numpy as np
 
     from humanfield.body.regressor import default_landmarks
-    from humanfield.data.engine import EngineConfig, TrainingDataEngine, load_detector_noise, standing_height
+    from humanfield.body import standing_height
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine, load_detector_noise
     from humanfield.models.imphmr_train import examples_from_batch
 
     def batch(noise):

@@ -36,6 +36,7 @@ import pathlib
 import torch
 
 from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+from humanfield.body.model import standing_height
 from humanfield.body.params import BodyParams
 from humanfield.body.parts import PART_NAMES
 from humanfield.geometry.camera import Camera
@@ -127,13 +128,6 @@ class EngineConfig:
             raise ValueError("batch_size must be >= 1 and the image at least 8 x 8")
         if self.detector_noise not in ("mediapipe", "none"):
             raise ValueError("detector_noise must be 'mediapipe' or 'none'")
-
-
-def standing_height(model, shape: torch.Tensor) -> torch.Tensor:
-    """(B,) standing heights (m) of phenotypes (B, S): :func:`humanfield.body.standing_height`."""
-    from humanfield.body import standing_height as height
-
-    return height(model, shape)
 
 
 def detector_noise_path() -> pathlib.Path:

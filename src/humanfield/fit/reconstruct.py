@@ -189,11 +189,13 @@ def reconstruct(
         t = time.perf_counter()
         if model.name != "anny":
             raise ValueError("the regressor start needs the 'anny' body model (--shape-space phenotypes)")
+        progress("regressor start", 0.0)
         reg = _regressor(Regressor, model, config.regressor)
         (init,), info = reg.predict([obs], [camera])
         if info.get("lifted") is not None:
             lifted, lifted_std = info["lifted"][0], reg.depth_std
         seconds["regress"] = time.perf_counter() - t
+        progress("regressor start", 1.0)
     t = time.perf_counter()
     fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init,
                     lifted=lifted, lifted_std=lifted_std)  # fmt: skip
