@@ -208,7 +208,7 @@ def test_a_tiny_training_run_overfits_eight_examples(body_model, tmp_path):
     lift_run = ImpHMRRun(dataclasses.replace(run.model, keypoint_vector=True, keypoint_width=64),
                          dataclasses.replace(cfg, iterations=0, init=str(path), lift_pretrain=20, lift_batch=8))  # fmt: skip
     grown, gmeta = load_network(train(body_model, lift_run, tmp_path / "lift", tmp_path / "data"))
-    assert gmeta["step"] == "0" and float(gmeta["lift_seconds"]) > 0
+    assert gmeta["step"] == "0" and gmeta["lift_steps"] == "20"
     x = inputs(val, run.model.input_size)
     with torch.no_grad():
         a, b = net(x), grown(x)

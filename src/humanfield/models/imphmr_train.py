@@ -542,6 +542,7 @@ def train(
         step = load_state(last, net, opt)
     stop = min(iterations or cfg.iterations, cfg.iterations)
     t_lift = time.perf_counter()
+    lift_steps = 0
     if step == 0 and cfg.lift_pretrain and net.encoder.kp is not None:
         # The same seed on every process: the pretrained path is the same everywhere.
         t_p = time.perf_counter()
@@ -553,6 +554,7 @@ def train(
                 on_log(rec)
 
         pretrain_lifter(net, data, val, cfg, on_log=lift_log if rank == 0 else None)
+        lift_steps = cfg.lift_pretrain
     lift_seconds = time.perf_counter() - t_lift
     t0 = time.perf_counter()
     log = (out / "log.jsonl").open("a") if rank == 0 else None
@@ -601,7 +603,7 @@ def train(
             log.close()
     if rank == 0 and stop == 0:  # a run of the lifting path alone (iterations 0): the network is its start plus that path
         meta = {"step": 0, "run": json.dumps(run.to_dict()), "train_seconds": 0.0, "data_seconds": round(data_seconds, 1),
-                "lift_seconds": round(lift_seconds, 1), "train_subjects": "pose set 'train' split", "val_subjects": "pose set 'val' split",
+                "lift_seconds": round(lift_seconds, 3), "lift_steps": lift_steps, "train_subjects": "pose set 'train' split", "val_subjects": "pose set 'val' split",
                 "threads": torch.get_num_threads(), "world": world, "host_cpus": os.cpu_count()}  # fmt: skip
         save_network(out / "model.safetensors", net, meta)
     return out / "model.safetensors"
