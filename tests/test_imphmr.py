@@ -272,7 +272,7 @@ def test_the_regressor_places_an_exact_prediction_in_the_photo(body_model):
     assert set(timing) == {"crop_ms", "network_ms", "ik_ms", "place_ms", "lifted"} and timing["lifted"] is None
 
 
-def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
+def test_cli_regress_writes_a_body_per_photo_leaves_out_photos_without_a_person_and_refuses_bad_input(tmp_path):
     import json
     import pathlib
 
@@ -300,8 +300,16 @@ def test_cli_regress_writes_a_body_per_photo_and_refuses_bad_input(tmp_path):
         assert rep["network_ms_batch"] > 0 and rep["photos_in_batch"] == len(photos)
     blank = tmp_path / "blank.png"
     Image.fromarray(np.full((200, 200, 3), 90, np.uint8)).save(blank)
+    blank2 = tmp_path / "blank2.png"
+    Image.fromarray(np.full((120, 160, 3), 200, np.uint8)).save(blank2)
     out2 = tmp_path / "o2"
-    assert main(["regress", str(ryota), str(blank), "--out", str(out2), "--checkpoint", str(ckpt)]) == 2
+    # A photo without a person is left out of a batch and named; nobody at all is an error.
+    assert main(["regress", str(ryota), str(blank), "--out", str(out2), "--checkpoint", str(ckpt)]) == 0
+    assert sorted(f.name for f in out2.iterdir()) == ["ryota", "skipped.json"]
+    assert [s["photo"] for s in json.loads((out2 / "skipped.json").read_text())["skipped"]] == [str(blank)]
+    assert json.loads((out2 / "ryota" / "report.json").read_text())["photos_in_batch"] == 1
+    out2 = tmp_path / "o3"
+    assert main(["regress", str(blank), str(blank2), "--out", str(out2), "--checkpoint", str(ckpt)]) == 2
     assert not out2.exists()
     assert main(["regress", str(ryota), "--out", str(out2), "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
     assert not out2.exists()

@@ -236,6 +236,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
         tj = sp.camera.world_to_camera(sp.coco17[None].float())[0].double()
         tv = sp.camera.world_to_camera(sp.vertices[None].float())[0].double()
         pel_p, pel_t = 0.5 * (pj[11] + pj[12]), 0.5 * (tj[11] + tj[12])
+        lm_rows = _landmark_rows(lm, sp, fit, out, obs, lifted)
         h_true = float(sp.vertices[:, 2].max() - sp.vertices[:, 2].min())
         rows.append({
             "seed": seed, "found": True, "seconds": secs,
@@ -247,7 +248,7 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             "keypoint_error_over_height_max": fit.report["keypoint_error_px"]["max_confident_over_height"],
             "depth_true_m": float(tj[:, 2].mean()), "depth_fit_m": float(pj[:, 2].mean()), **reg_row,
             "init": (fit.report.get("init") or {}).get("used", "starts"),
-            "outfit": "+".join(sp.outfit) or "naked", **_body_rows(model, sp, fit, out),
+            "outfit": "+".join(sp.outfit) or "naked", **_body_rows(model, sp, fit, out), **lm_rows,
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     ok = [r for r in rows if r["found"]]
@@ -257,7 +258,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
 
     res = {"case": f"photo-{kind}-{count}" + ("" if prior == "hand" else f"-{prior}") + ("" if shape == "phenotypes" else f"-{shape}") + ("" if init == "fit" else f"-{init}"),
            "prior": prior, "init": init, "renders": count, "found": len(ok), "seconds": stat("seconds", np.mean)}  # fmt: skip
-    keys = ["pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm", "pve_scaled_mm", "outside_share"] + (["reg_pa_mpjpe_mm", "reg_mpjpe_pelvis_mm", "reg_network_ms"] if reg else [])
+    keys = ["pa_mpjpe_mm", "pa_pve_mm", "mpjpe_pelvis_mm", "pve_pelvis_mm", "pve_scaled_mm", "outside_share", "fit_lm33_pa_mm"] + (["reg_pa_mpjpe_mm", "reg_mpjpe_pelvis_mm", "reg_network_ms"] if reg else [])
+    keys += [k for k in ("detector_world_lm33_pa_mm", "lifted_lm33_pa_mm") if all(r.get(k) is not None for r in ok)]
     if reg:
         res["regressor_start_kept"] = sum(1 for r in ok if r["init"] == "regressor")
     for k in keys:
@@ -296,6 +298,23 @@ def _photo_config():
             val = float(v)
         cfg = dataclasses.replace(cfg, **{k: val})
     return cfg
+
+
+def _landmark_rows(lm, sp, fit, out, obs, lifted) -> dict:
+    """PA-MPJPE (mm) over the 33 BlazePose landmarks against the true body's (the
+    detector-calibrated regressor on the true vertices): of the fit, of the detector's own
+    metric (world) landmarks and of the regressor's lifted ones, so that the fit can be held
+    against the 3D that the detector and the network give by themselves."""
+    from humanfield.metrics import pa_mpjpe
+
+    true = sp.camera.world_to_camera((sp.vertices[lm.indices] * lm.weights[..., None]).sum(1)[None].float())[0].double()
+    fit33 = fit.camera.world_to_camera(lm(out).float())[0].double()
+    row = {"fit_lm33_pa_mm": 1000 * float(pa_mpjpe(fit33, true)), "detector_world_lm33_pa_mm": None, "lifted_lm33_pa_mm": None}
+    if getattr(obs, "world", None) is not None:
+        row["detector_world_lm33_pa_mm"] = 1000 * float(pa_mpjpe(torch.as_tensor(obs.world).double(), true))
+    if lifted is not None:
+        row["lifted_lm33_pa_mm"] = 1000 * float(pa_mpjpe(torch.as_tensor(lifted).reshape(-1, 3).double(), true))
+    return row
 
 
 def _body_rows(model, sp, fit, out) -> dict:

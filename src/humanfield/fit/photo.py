@@ -200,6 +200,8 @@ class PhotoFitConfig:
     phenotype_prior: bool = True
     w_phenotype: float = 0.02
     w_lifted: float = 0.05
+    w_anchor: float = 0.0
+    anchor_std: float = 0.02
 
 
 @dataclasses.dataclass
@@ -303,6 +305,14 @@ def lifted_term(ctx: Context) -> torch.Tensor:
     return (((z - d["lifted"][..., 2]) / d["lifted_std"]) ** 2).mean(-1)
 
 
+def anchor_term(ctx: Context) -> torch.Tensor:
+    """The landmarks' camera depths against those the silhouette stage started from, in units
+    of ``anchor_std`` (metres): the outline may move limbs across the image, not in depth."""
+    d = ctx.data
+    z = d["cam"].world_to_camera(_landmarks(ctx))[..., 2]
+    return (((z - d["anchor_z"]) / d["anchor_std"]) ** 2).mean(-1)
+
+
 def height_term(ctx: Context) -> torch.Tensor:
     return (standing_height(ctx.hyp.model, ctx.params.shape) - ctx.data["height"]) ** 2
 
@@ -331,7 +341,7 @@ def silhouette_term(ctx: Context) -> torch.Tensor:
 PHOTO_TERMS = {
     "keypoints": keypoint_term, "world": world_term, "latent": latent_term, "delta": delta_term, "pose_prior": pose_prior_term,
     "shape_prior": shape_prior_term, "height": height_term, "silhouette": silhouette_term, "phenotype": phenotype_term,
-    "lifted": lifted_term,
+    "lifted": lifted_term, "anchor": anchor_term,
 }  # fmt: skip
 
 
@@ -570,7 +580,13 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
         # A fine-tuning: fresh Adam moves every parameter by ~lr per step whatever its
         # gradient, so a full learning rate here would first undo the keypoint fit.
         sil_moving = moving if config.silhouette_moves is None else tuple(config.silhouette_moves)
-        hyp = stage(Stage("silhouette", sil_moving, {"keypoints": 1.0, **extra, "silhouette": config.w_sil}, iters_sil,
+        sil_terms = {"keypoints": 1.0, **extra, "silhouette": config.w_sil}
+        if config.w_anchor > 0:
+            with torch.no_grad():
+                data["anchor_z"] = cam.world_to_camera(landmarks_of(hyp.params()))[..., 2]
+            data["anchor_std"] = config.anchor_std
+            sil_terms["anchor"] = config.w_anchor
+        hyp = stage(Stage("silhouette", sil_moving, sil_terms, iters_sil,
                           lr=config.lr_silhouette, lr_scale=lrs, options={"landmarks": "full"}), hyp)  # fmt: skip
     seconds["silhouette"] = time.perf_counter() - ta
 

@@ -214,10 +214,13 @@ class RegressResult:
     reports: list[dict]
     timing: dict
     started: float
+    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (path, why): photos without a person
+    multiple: bool = False  # one folder per photo (several were given)
 
     def write(self, out: str | os.PathLike) -> None:
         """``params.json``, ``body.ply``, ``overlay.png``, ``report.json`` in ``out`` (one
-        folder per photo, named by its file name, when several)."""
+        folder per photo, named by its file name, when several; ``skipped.json`` lists the
+        photos without a person)."""
         import json
 
         from humanfield.fit.reconstruct import _resize_rgb, render_camera
@@ -228,7 +231,7 @@ class RegressResult:
         check_out_dir(out)
         with atomic_dir(out) as tmp:
             for i, (photo, body, cam) in enumerate(zip(self.photos, self.bodies, self.cameras)):
-                d = tmp if len(self.photos) == 1 else tmp / self.stems[i]
+                d = tmp / self.stems[i] if self.multiple or len(self.photos) > 1 else tmp
                 d.mkdir(parents=True, exist_ok=True)
                 save_json({"body": body.to_dict(), "camera": {**cam.to_dict(), "focal_source": self.focal_sources[i]}}, d / "params.json")
                 save_mesh(body_mesh(self.outputs, i), d / "body.ply")
@@ -245,11 +248,17 @@ class RegressResult:
                 report["mask_iou_vs_detector"] = None if iou is None else round(iou, 4)
                 report["person"] = self.observations[i].report()
                 save_json(json.loads(json.dumps(report, default=float)), d / "report.json")
+            if self.skipped:
+                save_json({"skipped": [{"photo": p, "reason": why} for p, why in self.skipped]}, tmp / "skipped.json")
 
     def summary(self, out: str) -> str:
         n = len(self.photos)
         total = time.perf_counter() - self.started
-        return (f"wrote {out}/: {n} photo{'s' if n > 1 else ''}, network {self.timing['network_ms']:.1f} ms and inverse kinematics "
+        left = ""
+        if self.skipped:
+            names = ", ".join(pathlib.Path(p).name for p, _ in self.skipped[:5]) + (", ..." if len(self.skipped) > 5 else "")
+            left = f" ({len(self.skipped)} without a person left out: {names}; see skipped.json)"
+        return (f"wrote {out}/: {n} photo{'s' if n > 1 else ''}{left}, network {self.timing['network_ms']:.1f} ms and inverse kinematics "
                 f"{self.timing['ik_ms']:.0f} ms for the batch, {total:.1f} s in all")  # fmt: skip
 
 
@@ -283,9 +292,15 @@ def regress(photos: Sequence, options: RegressOptions | None = None, *, progress
     # Photos are detected on every core, one detector per thread; one photo: its mirrored pass
     # on the second core; several: the cores are the photos'. quick: one pass, the first person.
     obs = observe_photos(loaded, lambda: MediapipeDetector(flip=not o.quick, parallel=len(loaded) == 1), max_people=1 if o.quick else 4)
-    for path, ob in zip(paths, obs):
-        if isinstance(ob, NoPersonError):
-            raise InputError(f"{path}: {ob}")
+    # A photo without a person is left out of a batch (and named in the summary and
+    # skipped.json); a batch with nobody in it, or a single such photo, is an error.
+    skipped = [(path, str(ob)) for path, ob in zip(paths, obs) if isinstance(ob, NoPersonError)]
+    if len(skipped) == len(paths):
+        raise InputError(f"{paths[0]}: {skipped[0][1]}" if len(paths) == 1 else f"no person found in any of the {len(paths)} photos")
+    multiple = len(paths) > 1
+    if skipped:
+        keep = [i for i, ob in enumerate(obs) if not isinstance(ob, NoPersonError)]
+        loaded, stems, obs = [loaded[i] for i in keep], [stems[i] for i in keep], [obs[i] for i in keep]
     cams, sources = [], []
     for photo in loaded:
         cam, src = photo_camera(photo, o.fov, o.focal)
@@ -302,7 +317,7 @@ def regress(photos: Sequence, options: RegressOptions | None = None, *, progress
         "network_ms_batch": round(timing["network_ms"], 2), "ik_ms_batch": round(timing["ik_ms"], 2), "ik_steps": reg.ik_steps,
         "photos_in_batch": len(loaded),
     } for ob in obs]  # fmt: skip
-    return RegressResult(loaded, stems, bodies, cams, sources, outputs, obs, reports, timing, t0)
+    return RegressResult(loaded, stems, bodies, cams, sources, outputs, obs, reports, timing, t0, skipped, multiple)
 
 
 def _resize_mask(hit, shape):
