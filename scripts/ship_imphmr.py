@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import shutil
 import sys
 import time
 
@@ -39,14 +38,17 @@ def main() -> None:
     metrics = evaluate_regressor(net, BodyHead(model), val, esv_subjects=args.esv_subjects)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     depth_std = lifted_depth_std(net, val) if net.cfg.keypoint_vector else None
+    phen_rmse = shape_rmse(net, val)
     dest = default_checkpoint()
-    if depth_std is not None:  # the lifter's measured depth error travels with the network (fit/photo.py's depth term)
-        from humanfield.models.imphmr import save_network
+    # The measured errors travel with the network: the lifter's depth (fit/photo.py's depth
+    # term) and the phenotypes' (the fit's prior where the photo cannot decide).
+    from humanfield.models.imphmr import save_network
 
-        extra = {k: v for k, v in meta.items() if k not in ("format", "config")}
-        save_network(dest, net, {**extra, "lifted_depth_std_m": json.dumps([round(x, 4) for x in depth_std])})
-    else:
-        shutil.copyfile(run / "model.safetensors", dest)
+    extra = {k: v for k, v in meta.items() if k not in ("format", "config")}
+    extra["shape_rmse"] = json.dumps([round(x, 4) for x in phen_rmse])
+    if depth_std is not None:
+        extra["lifted_depth_std_m"] = json.dumps([round(x, 4) for x in depth_std])
+    save_network(dest, net, extra)
     prov = {
         "checkpoint": dest.name,
         "bytes": dest.stat().st_size,
@@ -59,6 +61,7 @@ def main() -> None:
         "val_subjects": meta.get("val_subjects"),
         "validation": {"examples": int(val["mask"].shape[0]), "esv_subjects": args.esv_subjects, **metrics, "eval_seconds": time.perf_counter() - t},
         "lifted_depth_std_m": depth_std,
+        "shape_rmse": phen_rmse,
         "last_log": log[-1] if log else None,
         "torch": torch.__version__,
         "note": args.note,
@@ -83,6 +86,25 @@ def lifted_depth_std(net, val) -> list[float]:
         w = world_of(b, ImpHMRTrainConfig(), None, False)
         p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
         sq += ((p["lifted"][..., 2] - b["kp3d"][..., 2]) ** 2).sum(0)
+        n += b["mask"].shape[0]
+    return (sq / n).sqrt().tolist()
+
+
+def shape_rmse(net, val) -> list[float]:
+    """(S,) root-mean-square error of the predicted phenotypes (clamped to 0..1, as the
+    regressor uses them) on the validation examples."""
+    import torch
+
+    from humanfield.models.imphmr import predict_params
+    from humanfield.models.imphmr_train import ImpHMRTrainConfig, inputs, world_of
+
+    net.eval()
+    sq, n = 0.0, 0
+    for s in range(0, val["mask"].shape[0], 128):
+        b = {k: v[s : s + 128] for k, v in val.items()}
+        w = world_of(b, ImpHMRTrainConfig(), None, False)
+        p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
+        sq = sq + ((p["shape"].clamp(0, 1) - b["shape"]) ** 2).sum(0)
         n += b["mask"].shape[0]
     return (sq / n).sqrt().tolist()
 

@@ -589,6 +589,45 @@ def test_a_given_gender_and_age_are_kept_and_the_report_says_where_each_phenotyp
     assert float(phenotype_prior(body_model, 1.0, 60.0).centre[w]) > float(phenotype_prior(body_model, 0.0, 60.0).centre[w])
 
 
+def test_a_regressor_estimate_replaces_the_prior_only_where_it_measured_better(body_model, detector):
+    import dataclasses
+
+    from humanfield.body.priors import phenotype_prior
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.photo import PhotoFitConfig, fit_photo, photo_camera
+    from humanfield.observe.photo import Photo, observe_photo
+
+    names = list(body_model.shape_names)
+    w, m, g = names.index("weight"), names.index("muscle"), names.index("gender")
+    prior = phenotype_prior(body_model, 1.0, None)  # gender given: "user"
+    est = torch.full((6,), 0.1)
+    std = prior.std.clone().clamp(max=1.0)
+    std[w] = 0.05  # weight measured far better than the population's spread
+    std[m] = 2.0 * float(prior.std[m])  # muscle measured worse: the prior stays
+    std[g] = 0.01  # the user's gender is never replaced
+    new = prior.with_estimate(est, std, "regressor")
+    assert new.source[w] == "regressor" and float(new.centre[w]) == pytest.approx(0.1) and float(new.std[w]) == pytest.approx(0.05)
+    assert new.source[m] == "prior" and float(new.centre[m]) == float(prior.centre[m]) and float(new.std[m]) == float(prior.std[m])
+    assert new.source[g] == "user" and float(new.centre[g]) == 1.0
+    assert [new.source[i] for i in range(6) if i not in (w, m, g)] == [prior.source[i] for i in range(6) if i not in (w, m, g)]
+    # In a fit: a start whose weight is 0.1 with a small measured error keeps it near 0.1.
+    sp = make_photo(body_model, 505, poses="mocap", outfit=("shirt", "trousers"))
+    obs = observe_photo(Photo(sp.rgb), detector)
+    cam, _ = photo_camera((512, 512), fov=55.0)
+    quick = PhotoFitConfig(iters_keypoints=10, iters_refine=15, iters_silhouette=4, yaws=(0.0,), seated_yaws=(), hands=None, retry_above=1.0)
+    lm = default_landmarks(body_model)
+    start = fit_photo(body_model, obs, cam, quick, landmarks=lm).params
+    shape = start.shape.clone()
+    shape[0, w] = 0.1
+    start = dataclasses.replace(start, shape=shape)
+    fit = fit_photo(body_model, obs, cam, quick, landmarks=lm, init=start, shape_std=torch.full((6,), 0.03))
+    ph = fit.report["phenotypes"]
+    assert ph["weight"]["source"] == "regressor" and abs(ph["weight"]["value"] - 0.1) < 0.05, ph["weight"]
+    plain = fit_photo(body_model, obs, cam, quick, landmarks=lm, init=start)
+    assert plain.report["phenotypes"]["weight"]["source"] == "prior" and plain.report["phenotypes"]["weight"]["value"] > 0.2
+
+
 def test_skin_is_found_where_a_dressed_render_shows_skin(body_model, detector):
     """observe.clothing's skin probability against the render's own truth: the pixels of the
     skin that shows (face, arms, hands) against those of the shirt and trousers."""

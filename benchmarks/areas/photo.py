@@ -226,7 +226,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
             rp, tp = 0.5 * (rj[11] + rj[12]), 0.5 * (tj0[11] + tj0[12])
             reg_row = {"reg_pa_mpjpe_mm": 1000 * float(pa_mpjpe(rj, tj0)), "reg_mpjpe_pelvis_mm": 1000 * float(((rj - rp) - (tj0 - tp)).norm(dim=-1).mean()),
                        "reg_network_ms": timing["network_ms"], "reg_depth_m": float(rj[:, 2].mean())}  # fmt: skip
-        fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=lifted_std)
+        fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=lifted_std,
+                        shape_std=None if reg is None else reg.shape_std)  # fmt: skip
         secs = time.perf_counter() - t
         with torch.no_grad():
             out = model(fit.params)
@@ -372,7 +373,8 @@ def _case_pair(model, det, reg, lm, pose_prior) -> dict:
             if reg is not None:
                 (start,), info = reg.predict([obs], [cam])
                 lifted, std = (info["lifted"][0], reg.depth_std) if info.get("lifted") is not None else (None, None)
-            fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=std)
+            fit = fit_photo(model, obs, cam, _photo_config(), landmarks=lm, pose_prior=pose_prior, init=start, lifted=lifted, lifted_std=std,
+                            shape_std=None if reg is None else reg.shape_std)  # fmt: skip
             with torch.no_grad():
                 out = model(fit.params)
             rows.append({"outfit": "+".join(outfit), "turn_deg": turn, **_body_rows(model, sp, fit, out)})

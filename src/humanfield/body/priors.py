@@ -166,6 +166,20 @@ class PhenotypePrior:
     fixed: torch.Tensor
     source: tuple[str, ...]
 
+    def with_estimate(self, value: torch.Tensor, std: torch.Tensor, label: str) -> "PhenotypePrior":
+        """This prior with the "prior" phenotypes whose estimate ``value`` (S,) has a measured
+        error ``std`` (S,) below the prior's spread replaced by that estimate (source
+        ``label``); the others, and the user's, as they were. ``value`` must be the posterior
+        of an estimator trained on the same population (a learned regressor), not a second
+        independent measurement: it replaces the prior rather than multiplying it."""
+        use = torch.tensor([src == "prior" for src in self.source]) & ~self.fixed & (std < self.std)
+        if not bool(use.any()):
+            return self
+        centre = torch.where(use, value.to(self.centre), self.centre)
+        spread = torch.where(use, std.to(self.std), self.std)
+        source = tuple(label if u else src for u, src in zip(use.tolist(), self.source))
+        return dataclasses.replace(self, centre=centre, std=spread, source=source)
+
     def penalty(self, shape: torch.Tensor) -> torch.Tensor:
         """(B,) sum of squared standardised deviations of (B, S) phenotypes (fixed and unprior'd
         ones excluded). Differentiable."""

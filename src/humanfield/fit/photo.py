@@ -359,6 +359,7 @@ def fit_photo(
     init: BodyParams | None = None,
     lifted: torch.Tensor | None = None,
     lifted_std: torch.Tensor | None = None,
+    shape_std: torch.Tensor | None = None,
 ) -> PhotoFit:
     """Fit ``model`` to one person's 2D evidence ``obs`` seen by ``camera`` (see module doc).
 
@@ -370,6 +371,12 @@ def fit_photo(
     ``lifted``: (33, 3) the regressor's lifted landmarks (metres about the hips, camera axes)
     and ``lifted_std`` (33,) its measured depth error per landmark (default 0.1 m): the depth
     term ``config.w_lifted`` (with ``init`` only; the fallback starts fit without it).
+
+    ``shape_std``: (S,) the regressor's measured phenotype error (RMS, held-out people). Where
+    it is below the population prior's spread, the prior of a phenotype the photo cannot
+    decide ("prior" in :func:`~humanfield.body.priors.phenotype_prior`, not given by the user)
+    is centred on ``init``'s value with that spread instead (source "regressor" in the report):
+    the regressor's estimate is the posterior the population prior stood in for.
 
     Raises :class:`~humanfield.observe.photo.NoPersonError` (a ValueError) when fewer than
     ``MIN_KEYPOINTS`` keypoints reach ``config.min_confidence``: too little of a person to fit.
@@ -383,7 +390,7 @@ def fit_photo(
                             f"a body fit needs {MIN_KEYPOINTS} (is the person mostly hidden or cut off?)")  # fmt: skip
     if init is None:
         return _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, None)
-    fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted, lifted_std)
+    fit = _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted, lifted_std, shape_std)
     first = fit.report["starts_refined"][0]
     fit.report["init"] = {"used": "regressor", "worst_keypoint_over_size": first["worst_keypoint_over_size"], "fallback": False}
     if first["worst_keypoint_over_size"] <= config.retry_above:
@@ -399,7 +406,7 @@ def fit_photo(
     return fit
 
 
-def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted=None, lifted_std=None) -> PhotoFit:
+def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init, lifted=None, lifted_std=None, shape_std=None) -> PhotoFit:
     """:func:`fit_photo` from the built-in starts, or from ``init`` alone.
 
     The stages run on the shared solver (:mod:`humanfield.fit.solver`) with the terms of
@@ -458,6 +465,8 @@ def _fit_photo(model, obs, camera, config, landmarks, progress, pose_prior, init
 
     gender = None if config.gender is None else float(config.gender)
     phen = phenotype_prior(model, gender, config.age) if hasattr(model, "_model") else None
+    if phen is not None and init is not None and shape_std is not None:
+        phen = phen.with_estimate(init.shape[0].float(), torch.as_tensor(shape_std, dtype=torch.float32), "regressor")
     shape0 = phen.centre[None] if phen is not None and config.phenotype_prior else torch.full((1, model.num_shape), 0.5)
     # The starts: standing from several facing directions, and seated ones (or the given one).
     latent = config.latent_pose and not isinstance(prior, HandSetPosePrior)

@@ -182,7 +182,7 @@ def reconstruct(
     if config.gender is not None or config.age is not None:
         fit_cfg = dataclasses.replace(fit_cfg, gender=config.gender, age=config.age)
     landmarks = landmarks or default_landmarks(model)
-    init = lifted = lifted_std = None
+    init = lifted = lifted_std = shape_std = None
     if config.init == "regress":
         from humanfield.models.imphmr import Regressor
 
@@ -194,11 +194,12 @@ def reconstruct(
         (init,), info = reg.predict([obs], [camera])
         if info.get("lifted") is not None:
             lifted, lifted_std = info["lifted"][0], reg.depth_std
+        shape_std = reg.shape_std
         seconds["regress"] = time.perf_counter() - t
         progress("regressor start", 1.0)
     t = time.perf_counter()
     fit = fit_photo(model, obs, camera, fit_cfg, landmarks=landmarks, progress=progress, pose_prior=pose_prior, init=init,
-                    lifted=lifted, lifted_std=lifted_std)  # fmt: skip
+                    lifted=lifted, lifted_std=lifted_std, shape_std=shape_std)  # fmt: skip
     seconds["fit"] = time.perf_counter() - t
     camera = fit.camera  # levelled: a camera tilt may have replaced the body's lean
     for k, v in fit.report["seconds"].items():

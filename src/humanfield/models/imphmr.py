@@ -704,6 +704,10 @@ class Regressor:
         # term; a checkpoint without the figure gets 0.1 m everywhere.
         std = json.loads(self.meta.get("lifted_depth_std_m", "null") or "null")
         self.depth_std = torch.tensor(std, dtype=torch.float32) if std else torch.full((KEYPOINTS,), 0.1)
+        # The phenotypes' measured error (RMS, held-out people); None: not measured (the fit
+        # then keeps the population prior).
+        rmse = json.loads(self.meta.get("shape_rmse", "null") or "null")
+        self.shape_std = torch.tensor(rmse, dtype=torch.float32) if rmse else None
 
     @classmethod
     def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS) -> "Regressor":
