@@ -600,3 +600,45 @@ def test_the_engines_detector_world_landmarks_err_as_the_calibration_measured(bo
     h = standing_height(body_model, b["shape"])[ok].numpy()
     want = np.exp(w["log_scale_vs_log_height"][0] + w["log_scale_vs_log_height"][1] * np.log(h))
     assert np.median(np.abs(np.log(np.array(scales) / want))) < 0.15
+
+
+def test_detected_examples_carry_the_detectors_own_outputs_and_the_engines_truth(body_model, tmp_path):
+    """generate_detected's examples: the inputs are what observe_photo finds on the render
+    (the same landmarks, in crop coordinates, and metric landmarks about the hips), the truth
+    is the engine's (the same as the simulated-noise examples of the same batch)."""
+    import numpy as np
+
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.models.imphmr import to_crop
+    from humanfield.models.imphmr_train import detected_examples, examples_from_batch, generate_detected, load
+    from humanfield.observe.photo import MediapipeDetector, NoPersonError, Photo, observe_photo
+
+    eng = TrainingDataEngine(body_model, EngineConfig(width=256, height=256, outputs=("image", "mask", "keypoints"), batch_size=4, split="val",
+                                                      detector_noise="none"), seed=5)  # fmt: skip
+    batch = eng.batch(0)
+    det = MediapipeDetector()
+    lm = default_landmarks(body_model)
+    ex = detected_examples(body_model, batch, lm, 64, det)
+    plain = examples_from_batch(body_model, batch, lm, 64)
+    found = []
+    for i in range(4):
+        try:
+            found.append(observe_photo(Photo(batch["image"][i].numpy()), det))
+        except NoPersonError:
+            pass
+    assert ex is not None and ex["keypoints"].shape[0] == len(found) == 4  # these four are all found
+    obs = found[0]
+    order = [obs.names.index(n) for n in BLAZEPOSE33_NAMES]
+    kp = torch.as_tensor(np.asarray(obs.keypoints)[order], dtype=torch.float32)[None]
+    assert torch.allclose(ex["keypoints"][0], to_crop(kp, ex["box"][:1])[0], atol=1e-4)
+    assert torch.allclose(ex["confidence"][0], torch.as_tensor(np.asarray(obs.confidence)[order], dtype=torch.float32))
+    w = torch.as_tensor(np.asarray(obs.world)[order], dtype=torch.float32)
+    assert torch.allclose(ex["world"][0], w - 0.5 * (w[23] + w[24]), atol=1e-5) and bool(ex["world_ok"].all())
+    for k in ("orient", "pose", "shape", "kp3d"):
+        assert torch.allclose(ex[k], plain[k][: ex[k].shape[0]]), k
+    # As shards, resumable: a second call reuses the file.
+    paths = generate_detected(body_model, tmp_path, "val", 4, 5, 64, image=256, shard=4)
+    again = generate_detected(body_model, tmp_path, "val", 4, 5, 64, image=256, shard=4)
+    assert paths == again and load(paths)["keypoints"].shape == ex["keypoints"].shape

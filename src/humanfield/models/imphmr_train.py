@@ -152,6 +152,90 @@ def examples_from_batch(model, batch: dict[str, torch.Tensor], landmarks, size: 
     }
 
 
+def detected_examples(model, batch: dict[str, torch.Tensor], landmarks, size: int, detector) -> dict[str, torch.Tensor] | None:
+    """:func:`examples_from_batch` of an engine batch with outputs image, mask, keypoints, with
+    the detector's own outputs in place of the simulated ones: each render goes through
+    ``observe_photo`` (as a photo does) and its landmarks, confidences, metric (world)
+    landmarks and person mask are the inputs; renders in which nobody is found are dropped
+    (None when none is left). The truth is the engine's."""
+    import numpy as np
+
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.models.imphmr import Regressor
+    from humanfield.observe.photo import NoPersonError, Photo, observe_photo
+
+    keep, kps, confs, masks, obs_all = [], [], [], [], []
+    for i in range(batch["image"].shape[0]):
+        try:
+            obs = observe_photo(Photo(batch["image"][i].numpy()), detector)
+        except NoPersonError:
+            continue
+        order = [obs.names.index(n) for n in BLAZEPOSE33_NAMES]
+        keep.append(i)
+        kps.append(torch.as_tensor(np.asarray(obs.keypoints)[order], dtype=torch.float32))
+        confs.append(torch.as_tensor(np.asarray(obs.confidence)[order], dtype=torch.float32))
+        masks.append(torch.as_tensor(obs.mask > 0.5) if obs.mask is not None else batch["mask"][i].bool())
+        obs_all.append(obs)
+    if not keep:
+        return None
+    idx = torch.tensor(keep)
+    sub = {k: v[idx] for k, v in batch.items() if isinstance(v, torch.Tensor) and v.shape[:1] == batch["image"].shape[:1]}
+    sub.update(keypoints=torch.stack(kps), keypoint_confidence=torch.stack(confs), mask=torch.stack(masks))
+    world, ok = Regressor.world(obs_all)
+    sub["keypoints_world"], sub["keypoints_world_ok"] = world, ok
+    return examples_from_batch(model, sub, landmarks, size)
+
+
+def generate_detected(model, out_dir: str | pathlib.Path, split: str, count: int, seed: int, size: int, image: int = 256,
+                      shard: int = 512, progress: Callable[[str, float], None] | None = None) -> list[pathlib.Path]:  # fmt: skip
+    """Write (or reuse) shards of :func:`detected_examples`: ``count`` renders of ``split``'s
+    subjects at ``image`` pixels (fewer examples where the detector finds nobody). They teach
+    the network the detector's own errors, systematic ones included, which the calibrated
+    noise of :func:`generate` draws independently per landmark."""
+    from safetensors.torch import load_file, save_file
+
+    from humanfield.body.regressor import default_landmarks
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.io import atomic_path
+    from humanfield.observe.photo import MediapipeDetector
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    landmarks = default_landmarks(model)
+    bs = math.gcd(32, shard)  # engine batches tile the shards exactly
+    eng = TrainingDataEngine(model, EngineConfig(width=image, height=image, outputs=("image", "mask", "keypoints"), batch_size=bs, split=split,
+                                                 detector_noise="none"), seed=seed)  # fmt: skip
+    det = None
+    paths = []
+    shards = math.ceil(count / shard)
+    for s in range(shards):
+        path = out / f"{split}-det-{seed}-{size}-{image}-j{len(POSE_JOINTS)}-w-{s:04d}.safetensors"
+        paths.append(path)
+        if path.is_file():
+            try:
+                load_file(str(path))
+                continue
+            except Exception:
+                path.unlink()
+        det = det or MediapipeDetector()
+        n = min(shard, count - s * shard)
+        parts, first = [], s * shard // bs
+        for b in range(math.ceil(n / bs)):
+            batch = eng.batch(first + b)
+            left = n - b * bs
+            if left < bs:
+                batch = {k: (v[:left] if isinstance(v, torch.Tensor) and v.shape[:1] == (bs,) else v) for k, v in batch.items()}
+            ex = detected_examples(model, batch, landmarks, size, det)
+            if ex is not None:
+                parts.append(ex)
+        shard_t = {k: torch.cat([p[k] for p in parts]).contiguous() for k in parts[0]}
+        with atomic_path(path) as tmp:
+            save_file(shard_t, str(tmp), metadata={"split": split, "seed": str(seed), "size": str(size), "detector": det.name, "renders": str(n)})
+        if progress:
+            progress(f"{split} detected data", (s + 1) / shards)
+    return paths
+
+
 def generate(model, out_dir: str | pathlib.Path, cfg: ImpHMRTrainConfig, size: int, progress: Callable[[str, float], None] | None = None,
              splits: tuple[str, ...] = ("train", "val"), world: bool = False) -> dict[str, list[pathlib.Path]]:  # fmt: skip
     """Write (or reuse) the training and validation shards of ``splits``; returns their paths
