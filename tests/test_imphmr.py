@@ -642,3 +642,65 @@ def test_detected_examples_carry_the_detectors_own_outputs_and_the_engines_truth
     paths = generate_detected(body_model, tmp_path, "val", 4, 5, 64, image=256, shard=4)
     again = generate_detected(body_model, tmp_path, "val", 4, 5, 64, image=256, shard=4)
     assert paths == again and load(paths)["keypoints"].shape == ex["keypoints"].shape
+
+
+def test_a_phenotype_network_gives_the_regressors_phenotypes_and_their_measured_error(body_model, tmp_path):
+    """models.phenotype_net: a saved network loads to the same function; given to the
+    Regressor, its output on the regressor's own inputs is the bodies' phenotypes and its
+    recorded held-out RMSE is the fit's shape_std; without it, the ImpHMR network's own."""
+    from humanfield.body.keypoints import BLAZEPOSE33_NAMES
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.imphmr import Regressor, split_params
+    from humanfield.models.phenotype_net import PhenotypeNet, load_phenotype_net, save_phenotype_net
+    from humanfield.observe.photo import Observation2D
+    from humanfield.render.raster import rasterize
+
+    torch.manual_seed(0)
+    ph = PhenotypeNet(widths=(8, 8, 8, 8), hidden=8)
+    ph.eval()
+    for m in ph.modules():  # non-trivial batch-norm statistics, which must travel with the file
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    path = tmp_path / "ph.safetensors"
+    save_phenotype_net(path, ph, {"rmse": [0.1, 0.2, 0.05, 0.07, 0.3, 0.2], "input_size": 64})
+    back, meta = load_phenotype_net(path)
+    x = torch.rand(3, 34, 64, 64)
+    with torch.no_grad():
+        assert torch.allclose(back(x), ph(x), atol=1e-6)
+    net = ImpHMR(ImpHMRConfig(channels=(8, 8, 8, 8), latent=16, field_width=16, feature=8, head_width=32))
+    cam = Camera.photo(400, 600, 700.0)
+    with torch.no_grad():
+        out = body_model(body_model.neutral_params())
+    from humanfield.body.regressor import default_landmarks
+
+    lm = default_landmarks(body_model)(out).float() + torch.tensor([0.0, 4.0, 0.0])
+    uv, _ = cam.project(lm)
+    mask = rasterize(out.vertices.float() + torch.tensor([0.0, 4.0, 0.0]), body_model.faces, cam, attributes=False).mask[0]
+    obs = Observation2D(uv[0].numpy(), torch.ones(33).numpy(), list(BLAZEPOSE33_NAMES), mask.numpy().astype("float32"), None,
+                        (0, 0, 400, 600), [(0, 0, 400, 600)], 0, (400, 600), "test")  # fmt: skip
+    reg = Regressor(body_model, net, {}, phenotypes=(back, meta))
+    (body,), _ = reg.predict([obs], [cam])
+    xin, _ = reg.inputs([obs])
+    with torch.no_grad():
+        want = back(xin)[0]
+    assert torch.allclose(body.shape[0], want, atol=1e-6)
+    assert torch.allclose(reg.shape_std, torch.tensor([0.1, 0.2, 0.05, 0.07, 0.3, 0.2]))
+    plain = Regressor(body_model, net, {})
+    (body2,), _ = plain.predict([obs], [cam])
+    with torch.no_grad():
+        own = split_params(net(xin)["params"][0])["shape"][0].clamp(0, 1)
+    assert plain.shape_std is None and torch.allclose(body2.shape[0], own, atol=1e-6)
+    # A network trained on crops of another size is not used.
+    save_phenotype_net(path, ph, {"rmse": [0.1] * 6, "input_size": 128})
+    assert Regressor(body_model, net, {}, phenotypes=load_phenotype_net(path)).phenotypes is None
+    with pytest.raises(ValueError, match="not a phenotype network"):
+        load_phenotype_net(_not_phenotype_file(tmp_path))
+
+
+def _not_phenotype_file(tmp_path):
+    from safetensors.torch import save_file
+
+    p = tmp_path / "other.safetensors"
+    save_file({"w": torch.zeros(2)}, str(p), metadata={"format": "something/1"})
+    return p

@@ -123,9 +123,10 @@ def case_esv(subjects: int = 4, views: int = 12) -> dict:
     - rendered views (the networks only, the seed's definition): the feature field (or PTN
       volume) of the first photo rendered from 360 directions, each regressed.
 
-    Regressors: $HUMANFIELD_ESV_NETS, comma-separated name=checkpoint (default: the shipped
-    ImpHMR). A constant shape has ESV 0, so each row also holds the phenotypes' mean absolute
-    error against the truth."""
+    Regressors: $HUMANFIELD_ESV_NETS, comma-separated name=checkpoint[@phenotypes] (default: the
+    shipped ImpHMR with its own phenotypes, and with the shipped phenotype network's,
+    ``@default``; rendered views always read the field's own). A constant shape has ESV 0, so
+    each row also holds the phenotypes' mean absolute error against the truth."""
     import math
     import os
 
@@ -142,11 +143,14 @@ def case_esv(subjects: int = 4, views: int = 12) -> dict:
     model = load_body_model()
     det = MediapipeDetector()
     lm = default_landmarks(model)
-    spec = os.environ.get("HUMANFIELD_ESV_NETS") or f"imphmr={default_checkpoint()}"
+    from humanfield.models.phenotype_net import CHECKPOINT as PHENOTYPES
+
+    spec = os.environ.get("HUMANFIELD_ESV_NETS") or f"imphmr={default_checkpoint()}" + (f",imphmr+phenotypes={default_checkpoint()}@default" if PHENOTYPES.is_file() else "")
     regs = {}
     for item in spec.split(","):
         name, path = item.split("=", 1)
-        regs[name] = Regressor.load(model, path)
+        path, _, phen = path.partition("@")  # "@default" or "@FILE": the phenotypes from a phenotype network
+        regs[name] = Regressor.load(model, path, phenotypes=phen or None)
     methods = list(regs) + ["fit-only"]
     photo_shapes = {m: [] for m in methods}
     rendered = {m: [] for m in regs}

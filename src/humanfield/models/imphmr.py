@@ -689,7 +689,7 @@ class Regressor:
     implies for the camera's focal length (Z = 2 f / (s * crop side)) under the pixel the
     camera's (tx, ty) point at."""
 
-    def __init__(self, model, net: ImpHMR, meta: dict | None = None, flip: bool = False, ik_steps: int = IK_STEPS) -> None:
+    def __init__(self, model, net: ImpHMR, meta: dict | None = None, flip: bool = False, ik_steps: int = IK_STEPS, phenotypes=None) -> None:
         from humanfield.body.regressor import default_landmarks
 
         if ik_steps < 0:
@@ -708,15 +708,32 @@ class Regressor:
         # then keeps the population prior).
         rmse = json.loads(self.meta.get("shape_rmse", "null") or "null")
         self.shape_std = torch.tensor(rmse, dtype=torch.float32) if rmse else None
+        # A phenotype network (models.phenotype_net) on the same inputs gives the phenotypes
+        # instead, with its own measured error, when one is given.
+        self.phenotypes, self.phenotype_meta = phenotypes if phenotypes is not None else (None, {})
+        if self.phenotypes is not None and int(self.phenotype_meta.get("input_size", net.cfg.input_size)) != net.cfg.input_size:
+            self.phenotypes, self.phenotype_meta = None, {}  # trained on crops of another size
+        if self.phenotypes is not None:
+            from humanfield.models.phenotype_net import rmse_of
+
+            self.shape_std = rmse_of(self.phenotype_meta)
 
     @classmethod
-    def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS) -> "Regressor":
+    def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS, phenotypes: str | None = "default") -> "Regressor":
         """``flip``: also run the mirror image of each crop and average the two predictions
         (twice the network time). ``ik_steps``: :func:`lift_ik`'s Gauss-Newton iterations after
         the network (0: the network's body as it is; ignored for networks without the lifting
-        path)."""
+        path). ``phenotypes``: a phenotype network's file (:mod:`humanfield.models.phenotype_net`),
+        "default" (the shipped one, when there is one) or None (the network's own phenotypes)."""
+        from humanfield.models.phenotype_net import CHECKPOINT, load_phenotype_net
+
         net, meta = load_network(path or default_checkpoint())
-        return cls(model, net, meta, flip, ik_steps)
+        ph = None
+        if phenotypes == "default":
+            ph = load_phenotype_net(CHECKPOINT) if CHECKPOINT.is_file() else None
+        elif phenotypes is not None:
+            ph = load_phenotype_net(phenotypes)
+        return cls(model, net, meta, flip, ik_steps, ph)
 
     def network(self, x: torch.Tensor, world: torch.Tensor | None = None, world_ok: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The seen view's parameters (:func:`split_params`) of inputs ``x`` (no gradient);
@@ -779,6 +796,9 @@ class Regressor:
         world, world_ok = self.world(observations) if self.net.cfg.world_input else (None, None)
         t1 = time.perf_counter()
         p = self.network(x, world, world_ok)
+        if self.phenotypes is not None:
+            with torch.no_grad():
+                p["shape"] = self.phenotypes(x)
         t_net = time.perf_counter()
         p = self.refine(p)
         t2 = time.perf_counter()

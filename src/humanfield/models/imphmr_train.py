@@ -92,6 +92,13 @@ class ImpHMRTrainConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
+    # Renders through the real detector (generate_detected): train examples mixed in
+    # ``detected_repeat`` times, and when given, the held-out set is the validation subjects'
+    # renders through the detector (``detected_val``) instead of the simulated-noise one.
+    detected_examples: int = 0
+    detected_val: int = 1024
+    detected_repeat: int = 1
+    detected_image: int = 256
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -609,6 +616,13 @@ def train(
         cfg_path.write_text(json.dumps(run.to_dict(), indent=2))
     t_data = time.perf_counter()
     paths = generate(model, data_dir, cfg, run.model.input_size, progress=on_data if rank == 0 else None, world=run.model.world_input)
+    if cfg.detected_examples > 0:
+        det_seed = cfg.data_seed + 1000
+        det_train = generate_detected(model, data_dir, "train", cfg.detected_examples, det_seed, run.model.input_size, cfg.detected_image,
+                                      progress=on_data if rank == 0 else None)  # fmt: skip
+        paths["val"] = generate_detected(model, data_dir, "val", cfg.detected_val, det_seed + 1, run.model.input_size, cfg.detected_image,
+                                         progress=on_data if rank == 0 else None)  # fmt: skip
+        paths["train"] = paths["train"] + det_train * cfg.detected_repeat
     data_seconds = time.perf_counter() - t_data
     data, val = load(paths["train"]), load(paths["val"])
     n = data["mask"].shape[0]
