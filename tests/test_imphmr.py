@@ -683,13 +683,14 @@ def test_a_phenotype_network_gives_the_regressors_phenotypes_and_their_measured_
     (body,), _ = reg.predict([obs], [cam])
     xin, _ = reg.inputs([obs])
     with torch.no_grad():
-        want = back(xin)[0]
-    assert torch.allclose(body.shape[0], want, atol=1e-6)
-    assert torch.allclose(reg.shape_std, torch.tensor([0.1, 0.2, 0.05, 0.07, 0.3, 0.2]))
+        est = back(xin)[0]
+        own = split_params(net(xin)["params"][0])["shape"][0].clamp(0, 1)
+    gmw = torch.tensor([True, False, True, True, False, False])  # gender, muscle, weight: the network's; the rest the regressor's
+    assert torch.allclose(body.shape[0], torch.where(gmw, est, own), atol=1e-6)
+    inf = float("inf")
+    assert torch.equal(reg.shape_std, torch.tensor([0.1, inf, 0.05, 0.07, inf, inf]))
     plain = Regressor(body_model, net, {})
     (body2,), _ = plain.predict([obs], [cam])
-    with torch.no_grad():
-        own = split_params(net(xin)["params"][0])["shape"][0].clamp(0, 1)
     assert plain.shape_std is None and torch.allclose(body2.shape[0], own, atol=1e-6)
     # A network trained on crops of another size is not used.
     save_phenotype_net(path, ph, {"rmse": [0.1] * 6, "input_size": 128})

@@ -271,8 +271,8 @@ def test_reconstruct_loads_the_regressor_once_per_checkpoint_file(tmp_path):
 
     class Counting:
         @classmethod
-        def load(cls, model, path):
-            loads.append(path)
+        def load(cls, model, path, phenotypes=None):
+            loads.append((path, phenotypes))
             return object()
 
     ckpt = tmp_path / "net.safetensors"
@@ -286,6 +286,8 @@ def test_reconstruct_loads_the_regressor_once_per_checkpoint_file(tmp_path):
     os.utime(ckpt, ns=(1, 1))
     _regressor(Counting, other, str(ckpt))
     assert len(loads) == 3
+    _regressor(Counting, other, str(ckpt), "default")  # with the phenotype network: another regressor
+    assert len(loads) == 4 and loads[-1] == (str(ckpt), "default")
 
 
 def test_regressor_weights_recover_a_known_landmark():

@@ -104,7 +104,8 @@ def case_photo(kind: str, count: int = 20, prior: str = "hand", shape: str = "ph
     if init == "regress":
         from humanfield.models.imphmr import Regressor
 
-        reg = Regressor.load(model, ckpt)
+        # The fit's start as reconstruct makes it (ReconstructConfig.regressor_phenotypes); "default" or a file: the phenotype network's.
+        reg = Regressor.load(model, ckpt, phenotypes=os.environ.get("HUMANFIELD_REGRESSOR_PHENOTYPES") or None)
     if kind == "real":
         rows = []
         photo = load_photo(TESTDATA / "photos" / "ryota.png")

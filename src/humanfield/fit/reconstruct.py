@@ -45,7 +45,11 @@ class ReconstructConfig:
         init: "fit" (the fitter's facing and seated starts) or "regress" (the learned ImpHMR
             regressor's body as the start, the usual starts as a fallback: see
             :func:`~humanfield.fit.photo.fit_photo`); ``regressor``: its checkpoint (default:
-            the shipped one).
+            the shipped one). ``regressor_phenotypes``: start from (and keep, where it measured
+            better than the population) the phenotype network's muscle, weight and gender
+            (:mod:`humanfield.models.phenotype_net`) instead of the regressor's own. Off: on the
+            40 benchmark renders it gave PA-MPJPE 41.8 against 41.0 mm, PVE after scale 65.0
+            against 63.9 mm, the share outside the mask 4.86 against 4.96 % (docs/benchmarks.md).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
         detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
@@ -67,6 +71,7 @@ class ReconstructConfig:
     shape_space: str = "phenotypes"
     init: str = "fit"
     regressor: str | None = None
+    regressor_phenotypes: bool = False
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
     detail: str = "none"
@@ -190,7 +195,7 @@ def reconstruct(
         if model.name != "anny":
             raise ValueError("the regressor start needs the 'anny' body model (--shape-space phenotypes)")
         progress("regressor start", 0.0)
-        reg = _regressor(Regressor, model, config.regressor)
+        reg = _regressor(Regressor, model, config.regressor, "default" if config.regressor_phenotypes else None)
         (init,), info = reg.predict([obs], [camera])
         if info.get("lifted") is not None:
             lifted, lifted_std = info["lifted"][0], reg.depth_std
@@ -307,23 +312,23 @@ _REGRESSORS: dict = {}
 DETAIL_RESIDUAL = ResidualTrainConfig(surface_samples=20000, space_samples=4000, steps=200, batch=1024, width=64, lr=5e-3, fourier=4)
 
 
-def _regressor(cls, model, path):
+def _regressor(cls, model, path, phenotypes=None):
     """``cls.load(model, path)``, kept for the next call with the same model and checkpoint
     file (unchanged on disk): a warm ``reconstruct`` loop loads the network once."""
     from humanfield.models.imphmr import default_checkpoint
 
-    return _cached(cls, model, path or default_checkpoint())
+    return _cached(cls, model, path or default_checkpoint(), phenotypes=phenotypes)
 
 
-def _cached(cls, model, path):
-    """``cls.load(model, path)`` (or ``cls.load(path)`` for ``model`` None), kept per class for
-    the next call with the same model and unchanged checkpoint file."""
+def _cached(cls, model, path, **options):
+    """``cls.load(model, path, **options)`` (or ``cls.load(path)`` for ``model`` None), kept per
+    class for the next call with the same model, options and unchanged checkpoint file."""
     f = pathlib.Path(path).resolve()
     st = f.stat() if f.is_file() else None
-    key = (id(model), str(f), st and (st.st_mtime_ns, st.st_size))
+    key = (id(model), str(f), st and (st.st_mtime_ns, st.st_size), tuple(sorted(options.items())))
     slot = _REGRESSORS.get(cls)
     if slot is None or slot[0] != key or slot[1] is not model:
-        net = cls.load(path) if model is None else cls.load(model, path)
+        net = cls.load(path) if model is None else cls.load(model, path, **options)
         _REGRESSORS[cls] = slot = (key, model, net)  # one network per class at a time
     return slot[2]
 

@@ -316,6 +316,8 @@ def regress(photos: Sequence, options: RegressOptions | None = None, *, progress
         "seconds": {"load_model": round(t_load, 3), "detect": round(ob.seconds, 3), "regress_batch": round(t_regress, 3)},
         "network_ms_batch": round(timing["network_ms"], 2), "ik_ms_batch": round(timing["ik_ms"], 2), "ik_steps": reg.ik_steps,
         "photos_in_batch": len(loaded),
+        # Which phenotypes the phenotype network gave (models.phenotype_net), the rest the regressor's.
+        "phenotypes_from_phenotype_network": [n for n, u in zip(model.shape_names, reg.phenotype_use.tolist()) if u] if reg.phenotypes is not None else [],
     } for ob in obs]  # fmt: skip
     return RegressResult(loaded, stems, bodies, cams, sources, outputs, obs, reports, timing, t0, skipped, multiple)
 

@@ -713,10 +713,20 @@ class Regressor:
         self.phenotypes, self.phenotype_meta = phenotypes if phenotypes is not None else (None, {})
         if self.phenotypes is not None and int(self.phenotype_meta.get("input_size", net.cfg.input_size)) != net.cfg.input_size:
             self.phenotypes, self.phenotype_meta = None, {}  # trained on crops of another size
+        # Which phenotypes it gives (the others stay the ImpHMR network's): those a fit keeps
+        # at a prior (muscle, weight, gender); age, height and proportions the fit reads from
+        # the photo itself, and the network's weak estimates of them (held-out R^2 about 0.1)
+        # made the 40-render benchmark's 3D error worse as starts.
+        import os
+
+        names = os.environ.get("HUMANFIELD_PHENOTYPES_FROM_NET", "gender,muscle,weight").split(",")
+        self.phenotype_use = torch.tensor([n in names for n in ("gender", "age", "muscle", "weight", "height", "proportions")])
         if self.phenotypes is not None:
             from humanfield.models.phenotype_net import rmse_of
 
-            self.shape_std = rmse_of(self.phenotype_meta)
+            r = rmse_of(self.phenotype_meta)
+            own = self.shape_std if self.shape_std is not None else torch.full((6,), float("inf"))
+            self.shape_std = None if r is None else torch.where(self.phenotype_use, r, own)
 
     @classmethod
     def load(cls, model, path=None, flip: bool = False, ik_steps: int = IK_STEPS, phenotypes: str | None = "default") -> "Regressor":
@@ -798,7 +808,9 @@ class Regressor:
         p = self.network(x, world, world_ok)
         if self.phenotypes is not None:
             with torch.no_grad():
-                p["shape"] = self.phenotypes(x)
+                est = self.phenotypes(x)
+            use = self.phenotype_use.to(est.device)
+            p["shape"] = torch.where(use, est, p["shape"])
         t_net = time.perf_counter()
         p = self.refine(p)
         t2 = time.perf_counter()
