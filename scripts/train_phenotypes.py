@@ -44,6 +44,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ship", action="store_true", help="write the run's network into the package (no training)")
+    ap.add_argument("--init", help="start from this phenotype network (a fine-tune) instead of random weights")
     args = ap.parse_args()
 
     from humanfield.models.imphmr import mirror_inputs
@@ -63,6 +64,10 @@ def main() -> int:
     val_x = inputs(val, 64)
 
     net = PhenotypeNet(channels=val_x.shape[1])
+    if args.init:
+        from humanfield.models.phenotype_net import load_phenotype_net
+
+        net = load_phenotype_net(args.init)[0].train()
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     last = out / "last.safetensors"
     step = load_state(last, net, opt) if last.is_file() else 0

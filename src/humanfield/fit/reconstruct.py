@@ -49,7 +49,9 @@ class ReconstructConfig:
             better than the population) the phenotype network's muscle, weight and gender
             (:mod:`humanfield.models.phenotype_net`) instead of the regressor's own. Off: on the
             40 benchmark renders it gave PA-MPJPE 41.8 against 41.0 mm, PVE after scale 65.0
-            against 63.9 mm, the share outside the mask 4.86 against 4.96 % (docs/benchmarks.md).
+            against 63.9 mm, the share outside the mask 4.86 against 4.96 %; the shipped network,
+            fine-tuned on the detector's renders: 41.6 against 41.3 mm, 64.8 against 64.6 mm,
+            4.8 against 5.0 % (docs/benchmarks.md).
         dressed_resolution: marching-cubes resolution of the dressed mesh.
         volume_shape: the semantic volume's (x, y, z) size.
         detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
