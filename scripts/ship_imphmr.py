@@ -37,8 +37,7 @@ def main() -> None:
     t = time.perf_counter()
     metrics = evaluate_regressor(net, BodyHead(model), val, esv_subjects=args.esv_subjects)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
-    depth_std = lifted_depth_std(net, val) if net.cfg.keypoint_vector else None
-    phen_rmse = shape_rmse(net, val)
+    depth_std, phen_rmse = validation_errors(net, val)
     dest = default_checkpoint()
     # The measured errors travel with the network: the lifter's depth (fit/photo.py's depth
     # term) and the phenotypes' (the fit's prior where the photo cannot decide).
@@ -71,42 +70,29 @@ def main() -> None:
     print(f"wrote {dest} and {dest.with_suffix('.json')}")
 
 
-def lifted_depth_std(net, val) -> list[float]:
-    """(33,) root-mean-square error (m) of the lifting path's depth about the hips per landmark
-    on the validation examples (with their world landmarks when the network reads them)."""
+def validation_errors(net, val) -> tuple[list[float] | None, list[float]]:
+    """One pass over the validation examples (with their world landmarks when the network reads
+    them): the lifting path's root-mean-square depth error (m) about the hips per landmark (33,;
+    None without the path) and the phenotypes' (clamped to 0..1, as the regressor uses them)
+    root-mean-square error (S,)."""
     import torch
 
     from humanfield.models.imphmr import predict_params
     from humanfield.models.imphmr_train import ImpHMRTrainConfig, inputs, world_of
 
     net.eval()
-    sq, n = torch.zeros(33), 0
+    sq_depth, sq_shape, n = 0.0, 0.0, 0
     for s in range(0, val["mask"].shape[0], 128):
         b = {k: v[s : s + 128] for k, v in val.items()}
         w = world_of(b, ImpHMRTrainConfig(), None, False)
-        p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
-        sq += ((p["lifted"][..., 2] - b["kp3d"][..., 2]) ** 2).sum(0)
+        with torch.no_grad():
+            p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
+        if p.get("lifted") is not None:
+            sq_depth = sq_depth + ((p["lifted"][..., 2] - b["kp3d"][..., 2]) ** 2).sum(0)
+        sq_shape = sq_shape + ((p["shape"].clamp(0, 1) - b["shape"]) ** 2).sum(0)
         n += b["mask"].shape[0]
-    return (sq / n).sqrt().tolist()
-
-
-def shape_rmse(net, val) -> list[float]:
-    """(S,) root-mean-square error of the predicted phenotypes (clamped to 0..1, as the
-    regressor uses them) on the validation examples."""
-    import torch
-
-    from humanfield.models.imphmr import predict_params
-    from humanfield.models.imphmr_train import ImpHMRTrainConfig, inputs, world_of
-
-    net.eval()
-    sq, n = 0.0, 0
-    for s in range(0, val["mask"].shape[0], 128):
-        b = {k: v[s : s + 128] for k, v in val.items()}
-        w = world_of(b, ImpHMRTrainConfig(), None, False)
-        p = predict_params(net, inputs(b, net.cfg.input_size, net.cfg.heatmap_sigma), False, w.get("world"), w.get("world_ok"))
-        sq = sq + ((p["shape"].clamp(0, 1) - b["shape"]) ** 2).sum(0)
-        n += b["mask"].shape[0]
-    return (sq / n).sqrt().tolist()
+    depth = (sq_depth / n).sqrt().tolist() if isinstance(sq_depth, torch.Tensor) else None
+    return depth, (sq_shape / n).sqrt().tolist()
 
 
 if __name__ == "__main__":

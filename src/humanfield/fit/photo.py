@@ -149,6 +149,11 @@ class PhotoFitConfig:
             weak pull to 0.5 (``w_shape``).
         w_lifted: weight of the depth term on the regressor's lifted landmarks (``lifted`` of
             :func:`fit_photo`; 0: off).
+        w_anchor, anchor_std: with ``silhouette_moves`` None, a term holding the landmarks'
+            camera depths (in units of ``anchor_std`` metres) at those the silhouette stage
+            starts from, so the outline moves limbs across the image only (0: off; on the 40
+            benchmark renders it gave 4.0 % outside the mask at 68.1 mm PVE after scale,
+            against 3.4 % at 70.3 mm without it and 4.8 % at 66.3 mm for the default).
         hands: how the fingers are fitted to the hands in ``obs.hands``
             (:func:`~humanfield.fit.hands.fit_hands`; hands not seen are relaxed); None leaves
             the fingers at rest.

@@ -678,6 +678,9 @@ def default_checkpoint():
     return pathlib.Path(__file__).resolve().parent / "data" / "imphmr.safetensors"
 
 
+PHENOTYPES_FROM_NETWORK = ("gender", "muscle", "weight")  # what a phenotype network gives the Regressor (see its __init__)
+
+
 class Regressor:
     """A trained network as a function from detector outputs to bodies in a photo's camera.
 
@@ -717,10 +720,7 @@ class Regressor:
         # at a prior (muscle, weight, gender); age, height and proportions the fit reads from
         # the photo itself, and the network's weak estimates of them (held-out R^2 about 0.1)
         # made the 40-render benchmark's 3D error worse as starts.
-        import os
-
-        names = os.environ.get("HUMANFIELD_PHENOTYPES_FROM_NET", "gender,muscle,weight").split(",")
-        self.phenotype_use = torch.tensor([n in names for n in ("gender", "age", "muscle", "weight", "height", "proportions")])
+        self.phenotype_use = torch.tensor([n in PHENOTYPES_FROM_NETWORK for n in ("gender", "age", "muscle", "weight", "height", "proportions")])
         if self.phenotypes is not None:
             from humanfield.models.phenotype_net import rmse_of
 
