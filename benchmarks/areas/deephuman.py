@@ -290,3 +290,52 @@ def case_deephuman_speed(runs: int = 3) -> dict:
         res["normal_refiner_384x256_s"] = median_s(lambda: full.refiner(torch.zeros(1, 4, 384, 256), torch.zeros(1, 3, 384, 256)))
     res["parameters"] = sum(p.numel() for p in full.parameters())
     return res
+
+
+def case_mask_error() -> dict:
+    """How far the detector's person mask falls short of a hand-made one, the visual hull's
+    dilation (issue 36): for ryota.png (its hand mask) and every labelled person of photos_coco
+    with a polygon (the detector run on the box, as ``regress`` does), the hand mask's pixels
+    outside the detector's mask (>= 0.5) and their distance to it, over the person's height
+    (the hand mask's rows). The hull must be dilated by about the 95th percentile."""
+    import numpy as np
+    from PIL import Image
+    from scipy.ndimage import distance_transform_edt
+
+    from areas.photo import _coco_mask
+    from humanfield.observe.photo import MediapipeDetector, load_photo, observe_photo
+
+    det = MediapipeDetector()
+    cases = [("ryota.png", TESTDATA / "photos" / "ryota.png", np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png")) > 127, None)]
+    coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
+    files = {im["id"]: im["file_name"] for im in coco["images"]}
+    for ann in coco["annotations"]:
+        if not isinstance(ann.get("segmentation"), list) or ann.get("iscrowd") or ann["area"] < 4000:
+            continue
+        path = TESTDATA / "photos_coco" / files[ann["image_id"]]
+        im = next(i for i in coco["images"] if i["id"] == ann["image_id"])
+        x, y, w, h = ann["bbox"]
+        cases.append((f"{path.name}#{ann['id']}", path, _coco_mask(ann, im["height"], im["width"]), (x, y, x + w, y + h)))
+    rows = []
+    for name, path, hand, box in cases:
+        obs = observe_photo(load_photo(path), det, bbox=box)
+        if obs.mask is None:
+            rows.append({"photo": name, "detected": False})
+            continue
+        m = np.asarray(obs.mask) >= 0.5
+        if m.shape != hand.shape:
+            m = np.asarray(Image.fromarray(m.astype(np.uint8) * 255).resize(hand.shape[::-1], Image.NEAREST)) > 127
+        rows_any = np.nonzero(hand.any(1))[0]
+        height = float(rows_any.max() - rows_any.min() + 1)
+        dist = distance_transform_edt(~m)[hand & ~m] / height
+        rows.append({"photo": name, "detected": True, "hand_outside_detector": float((hand & ~m).sum() / hand.sum()),
+                     "detector_outside_hand": float((m & ~hand).sum() / m.sum()),
+                     "iou": float((hand & m).sum() / (hand | m).sum()),
+                     "p50_over_height": float(np.percentile(dist, 50)) if dist.size else 0.0,
+                     "p95_over_height": float(np.percentile(dist, 95)) if dist.size else 0.0, "height_px": height})  # fmt: skip
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    ok = [r for r in rows if r["detected"]]
+    return {"case": "deephuman-mask-error", "rows": rows, "photos": len(ok),
+            "mean_p95_over_height": float(np.mean([r["p95_over_height"] for r in ok])),
+            "max_p95_over_height": float(np.max([r["p95_over_height"] for r in ok])),
+            "mean_hand_outside_detector": float(np.mean([r["hand_outside_detector"] for r in ok]))}

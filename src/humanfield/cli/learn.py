@@ -163,6 +163,10 @@ def _train_deephuman(args: argparse.Namespace) -> None:
         train_task = bar.add_task("training", total=run.train.steps, terms="")
 
         def on_log(rec: dict) -> None:
+            if "val_iou_zshift" in rec:  # the held-out curve
+                bar.console.print(f"step {rec['step']}: held-out IoU (z-shift) {rec['val_iou_zshift']:.3f} at {rec['val_threshold']} "
+                                  f"(body {rec['val_body_iou']:.3f}, body voxels kept {rec['val_body_kept']:.1%})")  # fmt: skip
+                return
             bar.update(train_task, completed=rec["step"], terms=" ".join(f"{k} {rec[k]:.4f}" for k in ("occupancy", "front", "side")))
 
         path = train(

@@ -34,6 +34,8 @@ import torch
 from torch import nn
 
 ENCODER = (8, 16, 32, 64, 128)
+SDF_CLAMP = 0.127  # metres: the body's signed distance is stored and given clamped to this (int8 mm)
+OUTPUTS = ("correction", "residual")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +51,19 @@ class DeepHumanConfig:
             along depth (the visual hull at full resolution; the VFT's first level is at half
             resolution, where a leg is two voxels wide).
         normal_features: the normal refinement U-Net's widths per level.
+        output: "correction" (issues 15's H: free logits added to +-6 on the body's occupancy)
+            or "residual" (issue 36: the input body's signed distance d, from the volume's
+            last channel, plus what H adds (growth A >= 0) and removes (0 <= R < bound):
+            s = d + R - A, logits -s / temperature; every voxel deeper than ``removal_bound``
+            inside the body stays occupied whatever the network says; see
+            :func:`residual_logits`).
+        removal_bound: the most H may remove from the body (metres): the body estimate's
+            measured error, not a limb's radius.
+        temperature: metres of signed distance per logit unit.
+        growth_scale: metres of growth per softplus unit of H's first output.
+        hull: clamp to the visual hull: outside the (dilated) mask's columns nothing is added
+            and the removal is the bound (the body's core stays).
+        hull_dilation: the hull's dilation in columns of this grid (the mask's measured error).
     """
 
     image_channels: int = 4
@@ -57,6 +72,18 @@ class DeepHumanConfig:
     vft: bool = True
     mask_volume: bool = False
     normal_features: tuple[int, ...] = (16, 32, 64, 128)
+    output: str = "correction"
+    removal_bound: float = 0.03
+    temperature: float = 0.01
+    growth_scale: float = 0.05
+    hull: bool = True
+    hull_dilation: int = 1
+
+    def __post_init__(self) -> None:
+        if self.output not in OUTPUTS:
+            raise ValueError(f"output must be one of {OUTPUTS}, got {self.output!r}")
+        if self.output == "residual" and self.volume_channels != 5:
+            raise ValueError("a residual vol2vol needs volume_channels=5 (occupancy, 3 codes, the body's signed distance)")
 
     @classmethod
     def from_dict(cls, d: dict) -> "DeepHumanConfig":
@@ -229,6 +256,51 @@ def refine_visible_surface(vertices: torch.Tensor, faces: torch.Tensor, normals:
     return out, {"moved": int(visible.sum()), "normal_deg_before": before, "normal_deg_after": mean_deg(out)}
 
 
+def growth_removal(raw: torch.Tensor, cfg: "DeepHumanConfig") -> tuple[torch.Tensor, torch.Tensor]:
+    """H's two raw output channels (B, 2, Z, Y, X) -> growth A = growth_scale softplus(raw_0 - 3)
+    >= 0 and removal R = removal_bound sigmoid(raw_1 - 3) in [0, bound), each (B, 1, Z, Y, X) in
+    metres. The offsets make a zero output (an untrained H) add 2.4 mm and remove 1.4 mm."""
+    a = cfg.growth_scale * nn.functional.softplus(raw[:, :1] - 3.0)
+    r = cfg.removal_bound * torch.sigmoid(raw[:, 1:2] - 3.0)
+    return a, r
+
+
+def hull_columns(mask: torch.Tensor, dilation: int) -> torch.Tensor:
+    """The visual hull of one view on the grid's columns: (B, Y, X) mask probability -> bool
+    (B, Y, X), the mask (>= 0.5) dilated by ``dilation`` columns (a square neighbourhood). Not
+    differentiable."""
+    m = (mask >= 0.5).float()[:, None]
+    if dilation > 0:
+        m = nn.functional.max_pool2d(m, 2 * dilation + 1, 1, dilation)
+    return m[:, 0] > 0.5
+
+
+def residual_logits(sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, temperature: float, bound: float,
+                    hull: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """Occupancy logits of the dressed person as the body plus clothing: s = d + R - A, logits
+    = -s / temperature, with d the body's signed distance (B, 1, Z, Y, X) (metres, > 0 outside),
+    A >= 0 what is added and R in [0, bound] what is removed (same shape). With ``hull`` (B, Y, X)
+    bool, columns outside it get A = 0 and R = bound: nothing is added there, and only the body's
+    outer ``bound`` goes. Whatever A and R are, a voxel with d < -bound has s < 0: the body's
+    core never vanishes. Differentiable in A and R."""
+    if hull is not None:
+        h = hull[:, None, None]
+        growth = growth * h
+        removal = torch.where(h, removal, torch.full_like(removal, bound))
+    return -(sdf + removal - growth) / temperature
+
+
+def fill_rays(prob: torch.Tensor, inside: torch.Tensor, threshold: float, share: float = 0.6) -> torch.Tensor:
+    """Every ray inside the mask meets the surface: in each column of ``inside`` (B, Y, X) bool
+    whose probabilities (B, Z, Y, X) all stay below ``threshold``, the voxels within ``share`` of
+    the column's largest probability are raised to the threshold (where the network hedged most).
+    Other columns are unchanged. Not differentiable (a rule after the network)."""
+    top = prob.amax(1, keepdim=True)
+    empty = inside[:, None] & (top < threshold)
+    lift = empty & (prob >= share * top) & (top > 0)
+    return torch.where(lift, torch.clamp_min(prob, threshold), prob)
+
+
 def vft_reference(volume: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """The volumetric feature transformation voxel by voxel (for tests): v * (1 + scale) + shift
     with the pixel's (B, C, Y, X) scale and shift applied to every depth of its column."""
@@ -290,7 +362,7 @@ class Vol2Vol(nn.Module):
         ups = []
         for lvl in range(len(f) - 1, -1, -1):
             c_in = f[lvl] if lvl == len(f) - 1 else 2 * f[lvl]
-            c_out = f[lvl - 1] if lvl > 0 else 1
+            c_out = f[lvl - 1] if lvl > 0 else (2 if cfg.output == "residual" else 1)
             ups.append(nn.ConvTranspose3d(c_in, c_out, 4, 2, 1))
         self.up = nn.ModuleList(ups)
         # A correction of the body: the logits start at +-prior on the input's occupancy
@@ -307,7 +379,7 @@ class Vol2Vol(nn.Module):
             raise ValueError(f"volume must be (B, {self.cfg.volume_channels}, Z, Y, X), got {tuple(volume.shape)}")
         if any(s % m for s in volume.shape[2:]):
             raise ValueError(f"volume sides {tuple(volume.shape[2:])} must be multiples of {m}")
-        if self.cfg.vft or self.cfg.mask_volume:
+        if self.cfg.vft or self.cfg.mask_volume or self.cfg.output == "residual":
             if image is None or image.shape[1] != self.cfg.image_channels or tuple(image.shape[2:]) != tuple(volume.shape[3:]):
                 raise ValueError(
                     f"image must be (B, {self.cfg.image_channels}, Y, X) = {tuple(volume.shape[3:])} matching the volume's columns, "
@@ -315,6 +387,27 @@ class Vol2Vol(nn.Module):
                 )
 
     def forward(self, volume: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        """Occupancy logits (B, 1, Z, Y, X) on the input's grid."""
+        raw = self.raw(volume, image)
+        if self.cfg.output == "correction":
+            return raw + self.prior * (2.0 * volume[:, :1] - 1.0)
+        growth, removal = growth_removal(raw, self.cfg)
+        return self.logits_from(volume[:, -1:] * SDF_CLAMP, growth, removal, image[:, 0] if self.cfg.hull else None, 1)
+
+    def logits_from(self, sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, mask: torch.Tensor | None, scale: int) -> torch.Tensor:
+        """A residual H's logits on a grid ``scale`` x finer than its own (1: its own): ``sdf``
+        (B, 1, sZ, sY, sX) the body's signed distance there, ``growth`` and ``removal`` on H's grid
+        (upsampled trilinearly, cell-centred), ``mask`` (B, sY, sX) the mask on those columns
+        (None: no hull clamp)."""
+        if scale > 1:
+            up = nn.functional.interpolate(torch.cat([growth, removal], 1), scale_factor=scale, mode="trilinear", align_corners=False)
+            growth, removal = up[:, :1], up[:, 1:]
+        hull = None if mask is None else hull_columns(mask, self.cfg.hull_dilation * scale)
+        return residual_logits(sdf, growth, removal, self.cfg.temperature, self.cfg.removal_bound, hull)
+
+    def raw(self, volume: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        """The U-Net's raw output (B, 1 or 2, Z, Y, X): the correction logits, or (residual) the
+        growth and removal channels before :func:`growth_removal`."""
         self.check(volume, image)
         img = self.image(image) if self.image is not None else None
         skips, x = [], volume
@@ -332,7 +425,7 @@ class Vol2Vol(nn.Module):
             x = up(x)
             if k < n - 1:
                 x = self.act(x)
-        return x + self.prior * (2.0 * volume[:, :1] - 1.0)
+        return x
 
 
 class NormalRefiner(nn.Module):

@@ -38,7 +38,8 @@ import torch
 
 from humanfield.geometry.camera import Camera
 # The input geometry and the inference side live with the network's use, not its training data:
-from humanfield.models.deephuman_detail import DetailResult, Detailer, Vol2VolDataConfig, columns_image, grid_around  # noqa: F401
+from humanfield.models.deephuman import SDF_CLAMP
+from humanfield.models.deephuman_detail import DetailResult, Detailer, Vol2VolDataConfig, body_sdf, columns_image, grid_around  # noqa: F401
 
 
 # ---------------------------------------------------------------------- pure functions
@@ -50,6 +51,11 @@ def pack(occ: torch.Tensor) -> np.ndarray:
 def unpack(bits: np.ndarray, shape: tuple[int, int, int]) -> torch.Tensor:
     n = int(np.prod(shape))
     return torch.from_numpy(np.unpackbits(bits)[:n].reshape(shape).astype(bool))
+
+
+def sdf_int8(sdf: torch.Tensor) -> np.ndarray:
+    """(X, Y, Z) signed distance (m, within +-SDF_CLAMP) -> int8 millimetres."""
+    return (sdf * 1000).round().clamp(-127, 127).to(torch.int8).numpy()
 
 
 def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: float, shape_noise: float):
@@ -65,7 +71,44 @@ def perturb_body(params, g: torch.Generator, joints: list[int], pose_noise: floa
     return BodyParams(orient, pose, params.transl, shape)
 
 
-def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: torch.Generator):
+def fit_cache_file(cache: str | pathlib.Path, model, engine, index: int, cfg: Vol2VolDataConfig) -> pathlib.Path:
+    """Where :func:`fitted_bodies`' fits of engine batch ``index`` are kept: named by everything
+    they depend on (the body model, the engine's split, seed, batch size, render size, dressed
+    share and pose noise, the landmarks' error), so another configuration never reuses them."""
+    e = engine.config
+    return pathlib.Path(cache) / (f"fits-v1-{model.name}-{e.split}-s{engine.seed}-n{e.batch_size}-{e.width}x{e.height}"
+                                  f"-d{e.dressed:g}-p{e.perturb:g}-w{cfg.world_noise:g}-{index:05d}.npz")  # fmt: skip
+
+
+def _save_fits(path: pathlib.Path, est, rows: list, kept: list[int]) -> None:
+    from humanfield.io import atomic_path
+
+    arrays = {"kept": np.asarray(kept, dtype=np.int64)}
+    if kept:
+        arrays.update({k: getattr(est, k).numpy() for k in ("global_orient", "body_pose", "transl", "shape")})
+        arrays["camera_R"] = np.stack([c.R[0].numpy() for c in rows])
+        arrays["camera_t"] = np.stack([c.t[0].numpy() for c in rows])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def _load_fits(path: pathlib.Path, model):
+    from humanfield.body import BodyParams
+
+    with np.load(path) as z:
+        kept = [int(k) for k in z["kept"]]
+        if not kept:
+            return None, None, kept
+        est = BodyParams(*(torch.from_numpy(z[k]).float() for k in ("global_orient", "body_pose", "transl", "shape")))
+        R, t = torch.from_numpy(z["camera_R"]).float(), torch.from_numpy(z["camera_t"]).float()
+    with torch.no_grad():
+        v = model(est).vertices.float()
+    return est, v @ R.transpose(1, 2) + t[:, None], kept
+
+
+def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: torch.Generator, cache: pathlib.Path | None = None):
     """The photo pipeline's fits of an engine batch's people (``body="fitted"``): BodyParams
     (batch B, each in its fit's camera frame: the camera at the origin looking along +Y,
     levelled) and their camera-space vertices (B, V, 3).
@@ -75,7 +118,12 @@ def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: t
     The camera has the engine's intrinsics. A person the "detector" missed (fewer than 8
     keypoints of confidence >= 0.3; the engine's person misses zero them all) is not fitted:
     a real photo's pipeline stops there (no person). Returns the fits of the others and
-    ``kept``, their indices in the batch."""
+    ``kept``, their indices in the batch. ``cache``: a file (:func:`fit_cache_file`) that holds
+    the fits (their parameters and cameras, a few kB) if it exists, and gets them otherwise: a
+    fit costs 5-13 s of one core, and kept fits let a campaign rebuild its examples at any
+    resolution, on any machine."""
+    if cache is not None and pathlib.Path(cache).is_file():
+        return _load_fits(pathlib.Path(cache), model)
     from humanfield.body import BodyParams
     from humanfield.body.keypoints import BLAZEPOSE33_NAMES
     from humanfield.body.regressor import default_landmarks
@@ -91,7 +139,7 @@ def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: t
     world = world + cfg.world_noise * torch.randn(world.shape, generator=g)
     W, H = cfg.width, cfg.height
     fit_cfg = PhotoFitConfig(hands=None)  # the fingers stay at rest (no hand crops at this size)
-    rows, verts = [], []
+    rows, verts, cams_fit = [], [], []
     kept = [b for b in range(len(batch["dressed"])) if int((batch["keypoint_confidence"][b] >= 0.3).sum()) >= 8]
     for b in kept:
         mask = batch["mask"][b].numpy().astype(np.float32)
@@ -104,14 +152,20 @@ def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: t
         with torch.no_grad():
             verts.append(fit.camera.world_to_camera(model(fit.params).vertices.float())[0])
         rows.append(fit.params)
+        cams_fit.append(fit.camera.to(dtype=torch.float32))
+    est = None
+    if kept:
+        est = BodyParams(*(torch.cat([getattr(p, k).float() for p in rows]) for k in ("global_orient", "body_pose", "transl", "shape")))
+    if cache is not None:
+        _save_fits(pathlib.Path(cache), est, cams_fit, kept)
     if not kept:
         return None, None, kept
-    est = BodyParams(*(torch.cat([getattr(p, k) for p in rows]) for k in ("global_orient", "body_pose", "transl", "shape")))
     return est, torch.stack(verts), kept
 
 
 # ---------------------------------------------------------------------- examples
-def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False, fine: bool = False) -> list[dict]:
+def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False, fine: bool = False,
+                         fit_cache: str | pathlib.Path | None = None) -> list[dict]:  # fmt: skip
     """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays.
     ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), "estimate" (V, 3) and
     "truth_vertices" (V, 3) in the world (``fitted``: scaled to the fit's depth, as the truth's
@@ -134,7 +188,8 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
     true_c = cams.world_to_camera(dressed_v.float())
     people = list(range(B))
     if cfg.body == "fitted":
-        est, est_c, people = fitted_bodies(model, batch, cams, cfg, g)
+        cache = None if fit_cache is None else fit_cache_file(fit_cache, model, engine, index, cfg)
+        est, est_c, people = fitted_bodies(model, batch, cams, cfg, g, cache)
         if not people:
             return []
         # Back to batch rows (the missed people's, their true surface, are never read).
@@ -166,6 +221,7 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
     for b in people:
         origin, voxel = grid_around(est_c[b], cfg.volume_shape, cfg.margin)
         body_occ = parity_occupancy((est_c[b] - origin) / voxel, faces, cfg.volume_shape)
+        sdf = body_sdf(est_c[b], faces, body_occ, origin, voxel, SDF_CLAMP)
         true_occ = parity_occupancy((true_c[b] - origin) / voxel, faces, cfg.volume_shape)
         img = torch.cat([mask[b][None], sem_map[b].permute(2, 0, 1)], 0)
         depth = float(est_c[b, :, 2].mean())
@@ -173,7 +229,7 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
         out.append({
             "body": pack(body_occ), "truth": pack(true_occ), "vertices": est_c[b].half().numpy(),
             "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
-            "voxel": np.float32(voxel), "dressed": bool(dressed[b]),
+            "voxel": np.float32(voxel), "dressed": bool(dressed[b]), "sdf": sdf_int8(sdf),
         })  # fmt: skip
         if fine:
             fimg = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
@@ -196,8 +252,11 @@ def _cameras(batch: dict, cfg: Vol2VolDataConfig) -> Camera:
     return Camera(K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], batch["R"], batch["t"], cfg.width, cfg.height)
 
 
-def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tensor, semantics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A stored example -> (volume (4, Z, Y, X), column image (4, Y, X), truth (Z, Y, X) bool)."""
+def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tensor, semantics: torch.Tensor,
+                   sdf: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """A stored example -> (volume (4, Z, Y, X), column image (4, Y, X), truth (Z, Y, X) bool).
+    ``sdf``: the volume gets a fifth channel, the body's signed distance / SDF_CLAMP (in
+    [-1, 1]; a residual vol2vol's input, see :class:`~humanfield.models.deephuman.DeepHumanConfig`)."""
     from humanfield.data.engine import volume_semantics
     from humanfield.models.deephuman import volume_tensor
 
@@ -206,6 +265,11 @@ def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tens
     origin = torch.from_numpy(np.asarray(example["origin"], dtype=np.float32))
     sem = volume_semantics(occ, v, faces, semantics, origin, float(example["voxel"]), 2)
     vol = volume_tensor(occ, sem)
+    if sdf:
+        if "sdf" not in example:
+            raise ValueError("this example has no body signed distance (made before issue 36); remake the examples")
+        d = torch.from_numpy(np.asarray(example["sdf"])).float() / (1000 * SDF_CLAMP)
+        vol = torch.cat([vol, d.permute(2, 1, 0)[None]], 0)
     truth = unpack(example["truth"], shape).permute(2, 1, 0)
     img = torch.from_numpy(np.asarray(example["image"])).float() / 255.0
     return vol, img, truth
@@ -222,18 +286,20 @@ def refiner_inputs(example: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, seed: int, cfg: Vol2VolDataConfig = Vol2VolDataConfig(),
                   shard: int = 64, progress: Callable[[str, float], None] | None = None, fine: bool = False,
-                  workers: int = 1) -> list[pathlib.Path]:  # fmt: skip
+                  workers: int = 1, fit_cache: str | pathlib.Path | None = None) -> list[pathlib.Path]:  # fmt: skip
     """Write (or reuse) ``count`` examples of ``split``'s subjects in shards (.npz); returns
     their paths. Resumable: finished shards are kept. ``fine``: with the normal refinement's
     fine column image and true normals (:func:`examples_from_engine`). ``workers`` > 1 writes
     the missing shards in that many processes (one torch thread each; the same files as one
-    process writes: a shard's examples depend on its index only)."""
+    process writes: a shard's examples depend on its index only). ``fit_cache``: a folder that
+    keeps the photo pipeline's fits (``body="fitted"``; :func:`fit_cache_file`), reused when
+    there."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     X, Y, Z = cfg.volume_shape
     # The noise levels name the shards too: a run with other errors must not reuse these.
     noise = {"perturbed": f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}", "fitted": f"-w{cfg.world_noise:g}"}.get(cfg.body, "")
-    tag = f"{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}{'' if shard == 64 else f'-n{shard}'}"
+    tag = f"v2-{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}{'' if shard == 64 else f'-n{shard}'}"
     shards = math.ceil(count / shard)
     paths = [out / f"{tag}-{s:04d}.npz" for s in range(shards)]
     todo = [s for s, p in enumerate(paths) if not _complete(p)]
@@ -247,7 +313,7 @@ def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, se
 
         ctx = multiprocessing.get_context("spawn")  # warp and torch threads do not survive fork
         with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
-                                                    initargs=(model.name, split, seed, cfg, fine)) as pool:  # fmt: skip
+                                                    initargs=(model.name, split, seed, cfg, fine, fit_cache)) as pool:  # fmt: skip
             for f in concurrent.futures.as_completed([pool.submit(_worker_shard, job) for job in jobs]):
                 f.result()
                 done += 1
@@ -256,7 +322,7 @@ def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, se
         return paths
     eng = _engine(model, split, seed, cfg, fine)
     for job in jobs:
-        _write_shard(model, eng, cfg, fine, *job)
+        _write_shard(model, eng, cfg, fine, *job, fit_cache=fit_cache)
         done += 1
         if progress:
             progress(f"{split} data", done / shards)
@@ -283,13 +349,13 @@ def _engine(model, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool):
                                                   dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
 
 
-def _write_shard(model, eng, cfg: Vol2VolDataConfig, fine: bool, s: int, path: pathlib.Path, n: int, first: int) -> None:
+def _write_shard(model, eng, cfg: Vol2VolDataConfig, fine: bool, s: int, path: pathlib.Path, n: int, first: int, fit_cache=None) -> None:
     from humanfield.io import atomic_path
 
     rows: list[dict] = []
     k = 0
     while len(rows) < n:
-        rows += examples_from_engine(model, eng, first + k, cfg, fine=fine)
+        rows += examples_from_engine(model, eng, first + k, cfg, fine=fine, fit_cache=fit_cache)
         k += 1
     rows = rows[:n]
     with atomic_path(path) as tmp:
@@ -300,7 +366,7 @@ def _write_shard(model, eng, cfg: Vol2VolDataConfig, fine: bool, s: int, path: p
 _WORKER: dict = {}
 
 
-def _worker_init(model_name: str, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool) -> None:
+def _worker_init(model_name: str, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool, fit_cache=None) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")
@@ -308,12 +374,12 @@ def _worker_init(model_name: str, split: str, seed: int, cfg: Vol2VolDataConfig,
     from humanfield.body import load_body_model
 
     model = load_body_model(model_name)
-    _WORKER.update(model=model, engine=_engine(model, split, seed, cfg, fine), cfg=cfg, fine=fine)
+    _WORKER.update(model=model, engine=_engine(model, split, seed, cfg, fine), cfg=cfg, fine=fine, fit_cache=fit_cache)
 
 
 def _worker_shard(job: tuple) -> None:
     w = _WORKER
-    _write_shard(w["model"], w["engine"], w["cfg"], w["fine"], *job)
+    _write_shard(w["model"], w["engine"], w["cfg"], w["fine"], *job, fit_cache=w["fit_cache"])
 
 
 def load_examples(paths: list[pathlib.Path]) -> list[dict]:

@@ -8,9 +8,11 @@ which import it from here: inference never imports training code.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import torch
+from torch import nn
 
 from humanfield.geometry.camera import Camera
 
@@ -93,6 +95,63 @@ def columns_image(image: torch.Tensor, camera: Camera, origin: torch.Tensor, vox
     gv = (2 * v / max(H - 1, 1) - 1)[:, None].expand(-1, X * scale)
     grid = torch.stack([gu, gv], -1)[None]
     return torch.nn.functional.grid_sample(image[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
+
+
+def _unsigned_distance(vertices_c: torch.Tensor, faces: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """(N, 3) points -> (N,) distance (m) to the mesh's closest triangle (warp's BVH)."""
+    from humanfield.fields import MeshField
+
+    if points.shape[0] == 0:
+        return torch.zeros(0)
+    return MeshField(vertices_c.float(), faces).query_outside(points[None].float(), with_semantics=False).sdf[0].abs()
+
+
+def _grid_points(origin: torch.Tensor, voxel: float, index: torch.Tensor) -> torch.Tensor:
+    return origin.float() + voxel * index.float()
+
+
+def body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ: torch.Tensor, origin: torch.Tensor, voxel: float, clamp: float = 0.127) -> torch.Tensor:
+    """The body's signed distance at the grid's voxel centres: (X, Y, Z) float32 metres, > 0
+    outside, clamped to +-``clamp``; the sign is ``occ``'s (the parity occupancy the volume
+    holds), the magnitude the exact distance to the mesh, computed only within ``clamp`` of
+    the occupancy's boundary (beyond it the value is the clamp). Not differentiable."""
+    n = int(math.ceil(clamp / voxel)) + 1
+    o = occ.float()[None, None]
+    # Boundary voxels (a 6-neighbour of the other kind), grown by n along each axis in turn.
+    edge = (nn.functional.max_pool3d(o, 3, 1, 1) > 0.5) & (-nn.functional.max_pool3d(-o, 3, 1, 1) < 0.5)
+    band = edge.float()
+    for k in ((2 * n + 1, 1, 1), (1, 2 * n + 1, 1), (1, 1, 2 * n + 1)):
+        band = nn.functional.max_pool3d(band, k, 1, tuple(x // 2 for x in k))
+    band = band[0, 0] > 0.5
+    idx = band.nonzero()
+    d = torch.full(occ.shape, clamp, dtype=torch.float32)
+    d[band] = _unsigned_distance(vertices_c, faces, _grid_points(origin, voxel, idx)).clamp_max(clamp)
+    return torch.where(occ.bool(), -d, d)
+
+
+def fine_grid(origin: torch.Tensor, voxel: float, shape: tuple[int, int, int], scale: int = 2) -> tuple[torch.Tensor, float, tuple[int, int, int]]:
+    """The grid ``scale`` x finer over the same box: its origin (voxel [0, 0, 0]'s centre), voxel
+    size and shape. Cell-centred, so a coarse voxel's ``scale``^3 sub-voxels are its fine ones
+    and trilinear upsampling (``align_corners=False``) maps one onto the other."""
+    return origin - 0.5 * voxel * (1.0 - 1.0 / scale), voxel / scale, tuple(scale * s for s in shape)
+
+
+def fine_body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ_fine: torch.Tensor, coarse_sdf: torch.Tensor, origin_f: torch.Tensor,
+                  voxel_f: float, scale: int = 2, band: float = 2.5) -> torch.Tensor:  # fmt: skip
+    """The body's signed distance on the fine grid (:func:`fine_grid`): exact (and signed by
+    ``occ_fine``, the fine parity occupancy) within ``band`` coarse voxels of the surface and
+    wherever the upsampled coarse distance disagrees with that sign; elsewhere the coarse
+    :func:`body_sdf` upsampled trilinearly (smooth there: a distance field is 1-Lipschitz).
+    (sX, sY, sZ) float32 metres. Not differentiable."""
+    up = nn.functional.interpolate(coarse_sdf[None, None], scale_factor=scale, mode="trilinear", align_corners=False)[0, 0]
+    inside = occ_fine.bool()
+    near = (up.abs() < band * voxel_f * scale) | ((up < 0) != inside)
+    idx = near.nonzero()
+    clamp = float(coarse_sdf.abs().max()) if coarse_sdf.numel() else 0.127
+    d = _unsigned_distance(vertices_c, faces, _grid_points(origin_f, voxel_f, idx)).clamp_max(clamp)
+    out = up.clone()
+    out[near] = torch.where(inside[near], -d, d)
+    return out
 
 
 # ---------------------------------------------------------------------- inference
@@ -192,11 +251,21 @@ class Detailer:
         """Whether the checkpoint's normal refinement was trained (``train_refiner``)."""
         return "refiner_val" in self.meta
 
+    @property
+    def residual(self) -> bool:
+        """Whether the checkpoint's H is a residual of the body (issue 36), with its fine output."""
+        return self.net.cfg.output == "residual"
+
     @torch.no_grad()
     def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
-                refine: bool = False) -> DetailResult:  # fmt: skip
+                refine: bool = False, scale: int | None = None) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
-        ``refine``: also the normal refinement's map (the checkpoint must have a trained one)."""
+        ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
+        ``scale``: a residual H's output grid is ``scale`` x its own (default 2: 128 x 192 x 128
+        from the 64 x 96 x 64 network; the body's exact signed distance there, H's growth and
+        removal upsampled, the hull from the mask at those columns); a correction H has only
+        its own grid. Every column inside the (eroded) mask is made to meet the surface
+        (:func:`~humanfield.models.deephuman.fill_rays`)."""
         if refine and not self.has_refiner:
             raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
                              "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
@@ -223,10 +292,36 @@ class Detailer:
         col = (col.clamp(0, 1) * 255).round() / 255
         t1 = time.perf_counter()
         vol = volume_tensor(occ, sem)[None]
-        logits = self.net.vol2vol(vol, col[None])[0, 0]  # (Z, Y, X)
-        t2 = time.perf_counter()
-        prob = torch.sigmoid(logits).permute(2, 1, 0).contiguous().numpy()
-        seconds = {"inputs": t1 - t0, "network": t2 - t1}
+        threshold = float(self.meta.get("threshold", 0.5))
+        scale = (2 if scale is None else int(scale)) if self.residual else 1
+        out_origin, out_voxel, out_body = origin, voxel, occ
+        if not self.residual:
+            logits = self.net.vol2vol(vol, col[None])[0, 0]  # (Z, Y, X)
+            t2 = time.perf_counter()
+            mask_cols = col[0]
+        else:
+            from humanfield.models.deephuman import SDF_CLAMP, growth_removal
+
+            sdf = body_sdf(pc, faces, occ, origin, voxel, SDF_CLAMP)
+            sdf = (sdf * 1000).round().clamp(-127, 127) / 1000  # as the examples store it (int8 mm)
+            vol = torch.cat([vol, (sdf / SDF_CLAMP).permute(2, 1, 0)[None, None]], 1)
+            t1 = time.perf_counter()
+            growth, removal = growth_removal(self.net.vol2vol.raw(vol, col[None]), self.net.cfg)
+            t2 = time.perf_counter()
+            mask_cols = col[0]
+            if scale > 1:
+                out_origin, out_voxel, fshape = fine_grid(origin, voxel, shape, scale)
+                out_body = parity_occupancy((pc - out_origin) / out_voxel, faces, fshape)
+                sdf = fine_body_sdf(pc, faces, out_body, sdf, out_origin, out_voxel, scale)
+                mask_cols = columns_image(img[:1], cam, origin, voxel, shape, depth, scale=scale)[0]
+            hull_mask = mask_cols[None] if self.net.cfg.hull else None
+            logits = self.net.vol2vol.logits_from(sdf.permute(2, 1, 0)[None, None], growth, removal, hull_mask, scale)[0, 0]
+        from humanfield.models.deephuman import fill_rays
+
+        inside = -torch.nn.functional.max_pool2d(-(mask_cols >= 0.5).float()[None, None], 3, 1, 1)[0] > 0.5  # eroded by a column
+        p = fill_rays(torch.sigmoid(logits)[None], inside, threshold)[0]
+        prob = p.permute(2, 1, 0).contiguous().numpy()
+        seconds = {"inputs": t1 - t0, "network": t2 - t1, "output": time.perf_counter() - t2}
         normals = None
         if refine:
             from humanfield.models.deephuman import coarse_and_refined
@@ -235,4 +330,4 @@ class Detailer:
             _, ref = coarse_and_refined(self.net, vol, col[None], fine[None])
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2
-        return DetailResult(prob, occ.numpy(), origin.numpy(), voxel, cam, seconds, float(self.meta.get("threshold", 0.5)), normals)
+        return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals)

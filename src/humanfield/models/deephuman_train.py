@@ -42,7 +42,10 @@ class Vol2VolTrainConfig:
     optimiser state is not kept). ``mix_examples`` > 0: that many training examples of the
     run's ``mix`` data (e.g. the perturbed bodies a first run was trained on) drawn for a
     ``mix_share`` of each batch's examples, so a fine-tune on a few costly examples keeps what
-    the many cheap ones taught."""
+    the many cheap ones taught. ``fit_cache``: the folder of the photo pipeline's kept fits
+    (``body="fitted"``; e.g. a campaign's committed ones, made by scripts/deephuman_fits.py).
+    ``mirror``: the share of training examples seen mirrored left to right (:func:`mirror_inputs`).
+    ``val_every`` > 0: the held-out IoU every that many steps, in the log (the campaign's curve)."""
 
     train_examples: int = 2048
     val_examples: int = 64
@@ -62,6 +65,9 @@ class Vol2VolTrainConfig:
     mix_examples: int = 0
     mix_seed: int = 0
     mix_share: float = 0.5
+    fit_cache: str | None = None
+    mirror: float = 0.0
+    val_every: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,20 +101,38 @@ def loss_terms(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, truth: torc
 
 
 class _Inputs:
-    """Examples -> network tensors, the semantic volumes computed once and kept (uint8)."""
+    """Examples -> network tensors, the semantic volumes computed once and kept (uint8; the
+    body's signed distance, with ``sdf``, as int8 / 127)."""
 
-    def __init__(self, examples: list[dict], shape, faces, semantics) -> None:
+    def __init__(self, examples: list[dict], shape, faces, semantics, sdf: bool = False) -> None:
         self.rows = []
         for e in examples:
-            vol, img, truth = network_inputs(e, shape, faces, semantics)
-            self.rows.append(((vol * 255).round().to(torch.uint8), (img * 255).round().to(torch.uint8), truth))
+            vol, img, truth = network_inputs(e, shape, faces, semantics, sdf=sdf)
+            d = (vol[4:] * 127).round().to(torch.int8)
+            self.rows.append(((vol[:4] * 255).round().to(torch.uint8), d, (img * 255).round().to(torch.uint8), truth))
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def batch(self, idx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        vs, ims, ts = zip(*(self.rows[int(i)] for i in idx))
-        return torch.stack(vs).float() / 255.0, torch.stack(ims).float() / 255.0, torch.stack(ts)
+        vs, ds, ims, ts = zip(*(self.rows[int(i)] for i in idx))
+        vol = torch.cat([torch.stack(vs).float() / 255.0, torch.stack(ds).float() / 127.0], 1)
+        return vol, torch.stack(ims).float() / 255.0, torch.stack(ts)
+
+
+def mirror_inputs(vol: torch.Tensor, img: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An example mirrored left to right: the volume (B, C, Z, Y, X), column image (B, 4, Y, X)
+    and truth (B, Z, Y, X) flipped along X, and the semantic codes' lateral component (volume
+    channel 1, image channel 1; 0.5 on the body's midline) reflected, 1 - x where the body is
+    (the codes are zero elsewhere). The mirrored person is another plausible person seen the
+    same way (a perspective camera's columns are near enough symmetric about the box)."""
+    vol, img, truth = vol.flip(-1), img.flip(-1), truth.flip(-1)
+    vol = vol.clone()
+    vol[:, 1] = torch.where(vol[:, 0] > 0.5, 1.0 - vol[:, 1], vol[:, 1])
+    img = img.clone()
+    on = img[:, 1:4].sum(1) > 0
+    img[:, 1] = torch.where(on, 1.0 - img[:, 1], img[:, 1])
+    return vol, img, truth
 
 
 def learning_rate(cfg: Vol2VolTrainConfig, step: int) -> float:
@@ -133,18 +157,20 @@ def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None, thre
 
     net.eval()
     ious: dict[float, list[float]] = {t: [] for t in thresholds}
-    floor = []
+    floor, kept = [], []
     for i in range(len(inputs)):
         vol, img, truth = inputs.batch([i])
         p = torch.sigmoid(net.vol2vol(vol, img)[0, 0]).permute(2, 1, 0)
         t = truth[0].permute(2, 1, 0)
         for th in thresholds:
             ious[th].append(float(iou_zshift(p >= th, t, max_shift)[0]))
-        floor.append(float(iou_zshift((vol[0, 0] > 0.5).permute(2, 1, 0), t, max_shift)[0]))
+        body = (vol[0, 0] > 0.5).permute(2, 1, 0)
+        floor.append(float(iou_zshift(body, t, max_shift)[0]))
+        kept.append(float(((p >= 0.5) & body).sum() / body.sum().clamp_min(1)))
     mean = {th: sum(v) / len(v) for th, v in ious.items()}
     best = max(mean, key=mean.get)
     return {"iou_zshift": mean[best], "threshold": best, "iou_zshift_0.5": mean.get(0.5), "iou_by_threshold": {str(k): v for k, v in mean.items()},
-            "body_iou_zshift": sum(floor) / len(floor), "examples": len(floor)}  # fmt: skip
+            "body_iou_zshift": sum(floor) / len(floor), "body_kept": sum(kept) / len(kept), "examples": len(floor)}  # fmt: skip
 
 
 def train(
@@ -182,15 +208,17 @@ def train(
     # The costly fitted bodies come in shards of 16 (finer resume, even work for the workers).
     shard = 16 if run.data.body == "fitted" else 64
     say = on_data if rank == 0 else None
-    tr = make_examples(model, data_dir, cfg.train_examples, "train", cfg.data_seed, run.data, shard=shard, progress=say, workers=data_workers)
-    va = make_examples(model, data_dir, cfg.val_examples, "test", cfg.val_seed, run.data, shard=shard, progress=say, workers=data_workers)
+    tr = make_examples(model, data_dir, cfg.train_examples, "train", cfg.data_seed, run.data, shard=shard, progress=say, workers=data_workers, fit_cache=cfg.fit_cache)
+    va = make_examples(model, data_dir, cfg.val_examples, "test", cfg.val_seed, run.data, shard=shard, progress=say, workers=data_workers,
+                       fit_cache=cfg.fit_cache)  # fmt: skip
     shape = run.data.volume_shape
-    data = _Inputs(load_examples(tr), shape, model.faces, model.semantics)
-    val = _Inputs(load_examples(va), shape, model.faces, model.semantics)
+    sdf = run.model.output == "residual"
+    data = _Inputs(load_examples(tr), shape, model.faces, model.semantics, sdf)
+    val = _Inputs(load_examples(va), shape, model.faces, model.semantics, sdf)
     mixed = None
     if cfg.mix_examples:
         mp = make_examples(model, data_dir, cfg.mix_examples, "train", cfg.mix_seed, run.mix, progress=say, workers=data_workers)
-        mixed = _Inputs(load_examples(mp), shape, model.faces, model.semantics)
+        mixed = _Inputs(load_examples(mp), shape, model.faces, model.semantics, sdf)
     data_seconds = time.perf_counter() - t0
     torch.manual_seed(cfg.seed)
     net = DeepHuman(run.model)
@@ -223,6 +251,11 @@ def train(
                 if pick.any():
                     mv, mi, mt = mixed.batch(midx)
                     vol, img, truth = (torch.where(pick.view(-1, *[1] * (a.dim() - 1)), b, a) for a, b in ((vol, mv), (img, mi), (truth, mt)))
+            if cfg.mirror > 0:
+                flip = (torch.rand(cfg.batch, generator=g) < cfg.mirror)[rank * share : (rank + 1) * share]
+                if flip.any():
+                    mv, mi, mt = mirror_inputs(vol, img, truth)
+                    vol, img, truth = (torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a) for a, b in ((vol, mv), (img, mi), (truth, mt)))
             terms = loss_terms(net, vol, img, truth, cfg)
             opt.zero_grad()
             terms["total"].backward()
@@ -236,14 +269,23 @@ def train(
                 log.flush()
                 if on_log:
                     on_log(row)
+            if rank == 0 and cfg.val_every and step % cfg.val_every == 0:
+                fig = evaluate(net, val)
+                row = {"step": step, "seconds": round(time.perf_counter() - t_train, 1), "val_iou_zshift": round(fig["iou_zshift"], 4),
+                       "val_threshold": fig["threshold"], "val_iou_0.5": round(fig["iou_zshift_0.5"], 4), "val_body_iou": round(fig["body_iou_zshift"], 4),
+                       "val_body_kept": round(fig["body_kept"], 4)}  # fmt: skip
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                if on_log:
+                    on_log(row)
             if rank == 0 and step % cfg.save_every == 0:
-                save_state(last, net, opt, step, run)
+                save_state(last, net, opt, step, run, moments=torch.bfloat16)
     finally:
         if log:
             log.close()
     path = out / "model.safetensors"
     if rank == 0:
-        save_state(last, net, opt, step, run)
+        save_state(last, net, opt, step, run, moments=torch.bfloat16)
         figures = evaluate(net, val)
         meta = {"steps": step, "train_seconds": round(time.perf_counter() - t_train, 1), "data_seconds": round(data_seconds, 1),
                 "train_examples": cfg.train_examples, "val_examples": cfg.val_examples, "data_seed": cfg.data_seed, "val_seed": cfg.val_seed,
@@ -340,7 +382,7 @@ def train_refiner(
         paths = make_examples(model, data_dir, count, split, seed, data_cfg, progress=on_data, fine=True)
         rows = []
         for e in load_examples(paths):
-            vol, img, _ = network_inputs(e, shape, model.faces, model.semantics)
+            vol, img, _ = network_inputs(e, shape, model.faces, model.semantics, sdf=net.cfg.output == "residual")
             rows.append((vol, img, *refiner_inputs(e)))
         return rows
 

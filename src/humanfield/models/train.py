@@ -155,8 +155,10 @@ def total_loss(terms: dict[str, torch.Tensor], cfg: TrainConfig, lambda_o1: floa
 
 
 # ---------------------------------------------------------------------------- checkpoints
-def save_state(path: pathlib.Path, net: ImGHUM, opt: torch.optim.Optimizer, step: int, run: RunConfig) -> None:
-    """Network + Adam state + step in one safetensors file (no pickles)."""
+def save_state(path: pathlib.Path, net: ImGHUM, opt: torch.optim.Optimizer, step: int, run: RunConfig, moments: torch.dtype | None = None) -> None:
+    """Network + Adam state + step in one safetensors file (no pickles). ``moments``: store
+    Adam's moment tensors in this dtype (e.g. bfloat16, which keeps float32's range: a
+    campaign's committed checkpoint at about half the size); loading casts them back."""
     from safetensors.torch import save_file
 
     from humanfield.io import atomic_path
@@ -165,7 +167,10 @@ def save_state(path: pathlib.Path, net: ImGHUM, opt: torch.optim.Optimizer, step
     sd = opt.state_dict()
     for i, st in sd["state"].items():
         for k, v in st.items():
-            tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().contiguous().cpu()
+            t = torch.as_tensor(v).detach().contiguous().cpu()
+            if moments is not None and k != "step" and t.is_floating_point():
+                t = t.to(moments)
+            tensors[f"optim.{i}.{k}"] = t
     meta = net.metadata()
     meta.update({"step": str(step), "run": json.dumps(run.to_dict()), "param_groups": json.dumps(sd["param_groups"])})
     with atomic_path(path) as tmp:
@@ -185,7 +190,7 @@ def load_state(path: pathlib.Path, net: ImGHUM, opt: torch.optim.Optimizer) -> i
     for k, v in tensors.items():
         if k.startswith("optim."):
             _, i, name = k.split(".", 2)
-            state.setdefault(int(i), {})[name] = v if name == "step" else v.to(dev)
+            state.setdefault(int(i), {})[name] = v if name == "step" else v.to(dev, torch.float32 if v.dtype in (torch.bfloat16, torch.float16) else v.dtype)
     opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
     return int(meta["step"])
 

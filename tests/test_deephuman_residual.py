@@ -1,0 +1,268 @@
+"""Issue 36's vol2vol: the dressed person as the body plus clothing (it cannot erase a limb), the
+visual-hull clamp, the 128 x 192 x 128 output, a tiny overfit; each against an independent
+reference (analytic volumes, hand-built masks, exact distances)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from humanfield.models.deephuman import (
+    SDF_CLAMP,
+    DeepHuman,
+    DeepHumanConfig,
+    Vol2Vol,
+    fill_rays,
+    growth_removal,
+    hull_columns,
+    residual_logits,
+    weighted_bce,
+)
+
+TINY = dict(features=(4, 8, 8, 16, 16), volume_channels=5, output="residual", mask_volume=True)
+
+
+def _ball_volume(Z=32, Y=32, X=32, centre=(16.0, 16.0, 16.0), radius=9.0, voxel=0.01, axes=(1.0, 1.0, 1.0)):
+    """A (1, 5, Z, Y, X) residual input of an analytic ellipsoid-ish ball (signed distance of a
+    sphere in voxel units scaled by ``axes``), its signed distance (metres) and occupancy."""
+    zz, yy, xx = torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in (Z, Y, X)], indexing="ij")
+    r = torch.sqrt(((zz - centre[0]) / axes[0]) ** 2 + ((yy - centre[1]) / axes[1]) ** 2 + ((xx - centre[2]) / axes[2]) ** 2)
+    sdf = ((r - radius) * voxel).clamp(-SDF_CLAMP, SDF_CLAMP)
+    occ = (sdf < 0).float()
+    vol = torch.stack([occ, 0.5 * occ, 0.5 * occ, 0.5 * occ, sdf / SDF_CLAMP])[None]
+    return vol, sdf, occ
+
+
+def test_an_adversarial_residual_net_cannot_erase_the_bodys_core():
+    """Whatever H outputs (untrained; random large weights; its last layer set to remove all it
+    can and add nothing), every voxel deeper than the removal bound inside the body stays
+    occupied, and nothing outside the (dilated) mask's columns is added. An untrained H is the
+    body within a few millimetres."""
+    cfg = DeepHumanConfig(**TINY, removal_bound=0.03)
+    vol, sdf, occ = _ball_volume()
+    img = torch.zeros(1, 4, 32, 32)
+    img[0, 0, 4:28, 4:28] = 1.0  # the mask covers the ball's columns
+    core = sdf < -cfg.removal_bound
+    assert int(core.sum()) > 500
+    torch.manual_seed(0)
+    nets = {"untrained": Vol2Vol(cfg)}
+    wild = Vol2Vol(cfg)
+    with torch.no_grad():
+        for p in wild.parameters():
+            p.normal_(0.0, 3.0)
+    nets["random large weights"] = wild
+    eraser = Vol2Vol(cfg)
+    with torch.no_grad():
+        eraser.up[-1].bias.copy_(torch.tensor([-1e4, 1e4]))  # no growth, the most removal
+    nets["eraser"] = eraser
+    for name, net in nets.items():
+        with torch.no_grad():
+            p = torch.sigmoid(net(vol, img))[0, 0]
+        assert bool((p[core] > 0.5).all()), name
+    # The eraser does remove the body's outer shell (the bound is not a no-op) ...
+    with torch.no_grad():
+        p = torch.sigmoid(eraser(vol, img))[0, 0]
+    shell = (sdf < 0) & (sdf > -cfg.removal_bound + 0.002)
+    assert float((p[shell] < 0.5).float().mean()) > 0.99
+    # ... and an untrained H gives back the body (surface moved by 2.4 - 1.4 = 1 mm).
+    with torch.no_grad():
+        p = torch.sigmoid(nets["untrained"](vol, img))[0, 0]
+    far = sdf.abs() > 0.003
+    assert bool(((p > 0.5) == (occ > 0.5))[far].all())
+
+
+def test_growth_removal_and_the_residual_logits_against_their_formulas():
+    cfg = DeepHumanConfig(**TINY)
+    raw = torch.randn(2, 2, 4, 4, 4) * 4
+    a, r = growth_removal(raw, cfg)
+    assert torch.allclose(a, cfg.growth_scale * torch.log1p(torch.exp(raw[:, :1] - 3)), atol=1e-6)
+    assert torch.allclose(r, cfg.removal_bound / (1 + torch.exp(-(raw[:, 1:] - 3))), atol=1e-7)
+    sdf = torch.randn(2, 1, 4, 4, 4) * 0.05
+    logits = residual_logits(sdf, a, r, 0.01, cfg.removal_bound)
+    assert torch.allclose(logits, -(sdf + r - a) / 0.01, atol=1e-5)
+
+
+def test_the_visual_hull_clamp_on_a_hand_built_volume_and_mask():
+    """A hand-built case: a slab of body, a mask over some columns, and a network output that
+    adds 5 cm everywhere. Inside the dilated mask's columns the growth stays; outside, nothing
+    is added and only the body's outer bound goes."""
+    Z, Y, X = 8, 6, 10
+    sdf = torch.full((1, 1, Z, Y, X), 0.05)
+    sdf[:, :, 2:6] = -0.05  # a slab 4 voxels deep: its middle lies 5 cm inside
+    sdf[:, :, 3:5] = -0.06
+    sdf[:, :, 2] = -0.01
+    sdf[:, :, 5] = -0.01
+    mask = torch.zeros(1, Y, X)
+    mask[0, 2:4, 3:5] = 1.0
+    hull = hull_columns(mask, 1)
+    expect = torch.zeros(Y, X, dtype=torch.bool)
+    expect[1:5, 2:6] = True  # the mask grown by one column (a 3 x 3 neighbourhood)
+    assert torch.equal(hull[0], expect)
+    growth = torch.full_like(sdf, 0.1)
+    removal = torch.zeros_like(sdf)
+    occ = residual_logits(sdf, growth, removal, 0.01, 0.03, hull) > 0
+    for y in range(Y):
+        for x in range(X):
+            col = occ[0, 0, :, y, x]
+            if expect[y, x]:
+                assert bool(col.all())  # grown: every depth occupied
+            else:  # outside: the core (5-6 cm inside) only; the 1 cm shell and the air removed
+                assert col.tolist() == [False, False, False, True, True, False, False, False]
+
+
+def test_every_ray_inside_the_mask_meets_the_surface():
+    p = torch.zeros(1, 6, 3, 3)
+    p[0, :, 0, 0] = torch.tensor([0.0, 0.1, 0.3, 0.25, 0.05, 0.0])  # hedged: below the level 0.4
+    p[0, :, 0, 1] = torch.tensor([0.0, 0.9, 0.9, 0.0, 0.0, 0.0])  # already meets it
+    p[0, :, 1, 1] = torch.tensor([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])  # hedged, but outside the mask
+    inside = torch.zeros(1, 3, 3, dtype=torch.bool)
+    inside[0, 0, :2] = True
+    out = fill_rays(p, inside, 0.4)
+    assert out[0, :, 0, 0].tolist() == pytest.approx([0.0, 0.1, 0.4, 0.4, 0.05, 0.0])  # within 0.6 of its max
+    assert torch.equal(out[0, :, 0, 1], p[0, :, 0, 1]) and torch.equal(out[0, :, 1, 1], p[0, :, 1, 1])
+    assert torch.equal(out[0, :, 0, 2], p[0, :, 0, 2])  # inside, empty everywhere: nothing to raise
+
+
+def test_the_fine_grid_is_cell_centred_on_the_coarse_one():
+    """A linear field sampled on the coarse grid and upsampled trilinearly equals the same
+    field at the fine grid's voxel centres (away from the border, where interpolation clamps)."""
+    from humanfield.models.deephuman_detail import fine_grid
+
+    origin, voxel, shape = torch.tensor([0.1, -0.4, 2.0]), 0.02, (8, 12, 8)
+    of, vf, sf = fine_grid(origin, voxel, shape, 2)
+    assert sf == (16, 24, 16) and vf == pytest.approx(0.01)
+    w = torch.tensor([0.3, -0.7, 1.1])
+
+    def field(o, v, s):
+        idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in s], indexing="ij"), -1)
+        return (o + v * idx) @ w
+
+    up = torch.nn.functional.interpolate(field(origin, voxel, shape)[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]
+    assert torch.allclose(up[1:-1, 1:-1, 1:-1], field(of, vf, sf)[1:-1, 1:-1, 1:-1], atol=1e-5)
+
+
+def test_body_signed_distances_on_both_grids_against_the_exact_ones(posed_output):
+    """The banded signed distance (exact near the surface, the clamp or the upsampled coarse
+    field beyond) against MeshField's exact one at every voxel."""
+    from humanfield.fields import MeshField
+    from humanfield.models.deephuman_detail import body_sdf, fine_body_sdf, fine_grid, grid_around
+    from humanfield.render.raster import parity_occupancy
+
+    v = posed_output.vertices[0].float() + torch.tensor([0.0, 0.0, 3.0])
+    f = posed_output.faces
+    shape = (32, 64, 32)
+    origin, voxel = grid_around(v, shape, 0.08)
+    occ = parity_occupancy((v - origin) / voxel, f, shape)
+    d = body_sdf(v, f, occ, origin, voxel, SDF_CLAMP)
+
+    def exact(o, vx, s):
+        idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in s], indexing="ij"), -1).reshape(-1, 3).float()
+        return MeshField(v, f).query((o + vx * idx)[None], with_semantics=False).sdf[0].reshape(s)
+
+    ref = exact(origin, voxel, shape).clamp(-SDF_CLAMP, SDF_CLAMP)
+    agree = (ref < 0) == occ  # the winding sign and the parity agree (all but grazing voxels)
+    assert float(agree.float().mean()) > 0.999
+    assert float((d - ref).abs()[agree].max()) < 1e-5
+    of, vf, sf = fine_grid(origin, voxel, shape, 2)
+    occ_f = parity_occupancy((v - of) / vf, f, sf)
+    df = fine_body_sdf(v, f, occ_f, d, of, vf, 2)
+    ref_f = exact(of, vf, sf).clamp(-SDF_CLAMP, SDF_CLAMP)
+    near = (ref_f.abs() < 2 * voxel) & ((ref_f < 0) == occ_f)
+    assert float((df - ref_f).abs()[near].max()) < 1e-5
+    assert bool(((df < 0) == occ_f).all())  # signed as the fine occupancy everywhere
+    assert float((df - ref_f).abs().mean()) < 0.05 * vf
+
+
+def test_a_128x192x128_volume_round_trips_to_its_mesh():
+    """An analytic ball's probability at 128 x 192 x 128 (the residual logits of its signed
+    distance) -> DetailResult.mesh in the world frame: its vertices lie on the sphere."""
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_detail import DetailResult
+
+    X, Y, Z = 128, 192, 128
+    voxel = 0.01
+    origin = torch.tensor([-0.635, -0.955, 2.365])  # the grid's centre at (0, 0, 3)
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in (X, Y, Z)], indexing="ij"), -1)
+    pts = origin + voxel * idx
+    centre, radius = torch.tensor([0.05, -0.1, 3.02]), 0.4
+    sdf = (pts - centre).norm(dim=-1) - radius
+    prob = torch.sigmoid(residual_logits(sdf, torch.zeros_like(sdf), torch.zeros_like(sdf), 0.01, 0.03)).numpy()
+    cam = Camera.photo(256, 256, 300.0)
+    res = DetailResult(prob, (sdf < 0).numpy(), origin.numpy(), voxel, cam, {}, 0.5)
+    assert res.occupancy.shape == (128, 192, 128)
+    mesh = res.mesh()
+    world_centre = (centre - cam.t[0]) @ cam.R[0]
+    r = (mesh.vertices.float() - world_centre).norm(dim=1)
+    assert float((r - radius).abs().max()) < 0.1 * voxel
+    assert mesh.vertices.shape[0] > 20000
+
+
+def test_a_tiny_residual_vol2vol_overfits_two_examples():
+    """One body (a ball), two truths (grown 3 voxels on the left or on the right half, as the
+    image's mask marks) and a body part that the truth lacks within the bound (removed): a tiny
+    residual H learns both in 150 Adam steps (IoU 0.97-1.0 against the body's 0.46)."""
+    torch.manual_seed(0)
+    vol1, sdf, occ = _ball_volume(radius=8.0, voxel=0.01)
+    zz, yy, xx = torch.meshgrid(*[torch.arange(32, dtype=torch.float32) for _ in range(3)], indexing="ij")
+    r = torch.sqrt((zz - 16) ** 2 + (yy - 16) ** 2 + (xx - 16) ** 2)
+    grown = r <= 11.0
+    left = xx < 16
+    truth = torch.stack([torch.where(left, grown, r <= 7.0), torch.where(~left, grown, r <= 7.0)])  # the other half: 1 voxel less
+    vol = vol1.expand(2, -1, -1, -1, -1).clone()
+    img = torch.zeros(2, 4, 32, 32)
+    cols = (yy[0] - 16) ** 2 + (xx[0] - 16) ** 2 <= 11.5**2
+    img[0, 0] = (cols & (left[0] | ((yy[0] - 16) ** 2 + (xx[0] - 16) ** 2 <= 7.5**2))).float()
+    img[1, 0] = (cols & (~left[0] | ((yy[0] - 16) ** 2 + (xx[0] - 16) ** 2 <= 7.5**2))).float()
+    net = Vol2Vol(DeepHumanConfig(**TINY, hull_dilation=0))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)  # (1e-2 diverges: 100 logits per metre of growth)
+    for _ in range(150):
+        loss = weighted_bce(net(vol, img)[:, 0], truth, 0.5)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pred = net(vol, img)[:, 0] > 0
+    iou = [float((pred[i] & truth[i]).sum() / (pred[i] | truth[i]).sum()) for i in range(2)]
+    body_iou = [float(((occ > 0.5) & truth[i]).sum() / ((occ > 0.5) | truth[i]).sum()) for i in range(2)]
+    assert min(iou) > 0.9 and min(iou) > max(body_iou) + 0.1, (iou, body_iou)
+
+
+def test_a_residual_detailer_gives_the_body_at_128x192x128_and_keeps_it_whatever_the_net(body_model, posed_output):
+    """An untrained residual checkpoint: the Detailer's output at twice the network's grid lies
+    on the body; an eraser network keeps every body voxel deeper than the bound."""
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.render.raster import render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    mask = render_mesh(v, posed_output.faces, cam).hit[0].numpy().astype(np.float32)
+    net = DeepHuman(DeepHumanConfig(**TINY))
+    det = Detailer(net, Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.5})
+    res = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask)
+    assert res.probability.shape == (128, 192, 128)
+    body = res.body.astype(bool)
+    assert float((res.occupancy & body).sum() / body.sum()) > 0.99
+    mesh = res.mesh()
+    d = MeshField(v, posed_output.faces).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
+    assert float(d.mean()) < 0.6 * res.voxel
+    with torch.no_grad():
+        net.vol2vol.up[-1].bias.copy_(torch.tensor([-1e4, 1e4]))
+    res = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask)
+    cam32 = cam.to(dtype=torch.float32)
+    pc = cam32.world_to_camera(v[None].float())[0]
+    X, Y, Z = res.probability.shape
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in (X, Y, Z)], indexing="ij"), -1).reshape(-1, 3).float()
+    sd = MeshField(pc, posed_output.faces).query((torch.from_numpy(res.origin).float() + res.voxel * idx)[None], with_semantics=False).sdf[0]
+    core = (sd < -0.031).reshape(X, Y, Z).numpy() & body
+    assert core.sum() > 1000 and bool(res.occupancy[core].all())
+    assert float((res.occupancy & body).sum() / body.sum()) < 0.8  # the eraser did erase the shell
+
+
+def test_a_residual_config_needs_the_signed_distance_channel():
+    with pytest.raises(ValueError, match="volume_channels=5"):
+        DeepHumanConfig(output="residual")
+    with pytest.raises(ValueError, match="output must be"):
+        DeepHumanConfig(output="other")
