@@ -46,6 +46,8 @@ CASES = {
     "deephuman-noise": ("deephuman", lambda n=3: deephuman.case_deephuman_noise(int(n))),
     "deephuman-speed": ("deephuman", lambda n=3: deephuman.case_deephuman_speed(int(n))),
     "deephuman-mask-error": ("deephuman", lambda: deephuman.case_mask_error()),
+    "deephuman-fine": ("deephuman", lambda n=32: deephuman.case_deephuman_fine(int(n))),
+    "deephuman-dressed": ("deephuman", lambda: deephuman.case_deephuman_dressed()),
     "imghum": ("imghum", lambda n=100, r=256, poses="mocap", ckpt="": imghum.case_imghum(int(n), int(r), poses, ckpt or None)),
 }  # fmt: skip
 

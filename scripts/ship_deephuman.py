@@ -37,6 +37,12 @@ def _trained_on(run: dict) -> str:
     data, train, mix = run["data"], run.get("train", {}), run.get("mix")
     text = ("synthetic dressed Anny people (issue 7's engine) in CMU mocap poses of the training subjects; inputs: the person mask and "
             f"the semantic volume and map of {BODIES[data['body']]} (no RGB)")  # fmt: skip
+    model = run.get("model", {})
+    if model.get("output") == "residual":
+        text += (f"; H predicts the clothing on the body (its signed distance plus growth, removal bounded to {model.get('removal_bound', 0.03):g} m), "
+                 f"clamped to the mask's visual hull dilated by {model.get('hull_dilation', 1)} columns")  # fmt: skip
+    if train.get("mirror"):
+        text += f"; {train['mirror']:.0%} of the examples mirrored"
     if train.get("init"):
         text += f"; fine-tuned from {train['init']}"
     if mix and train.get("mix_examples"):

@@ -114,12 +114,15 @@ def test_the_visual_hull_clamp_on_a_hand_built_volume_and_mask():
 def test_every_ray_inside_the_mask_meets_the_surface():
     p = torch.zeros(1, 6, 3, 3)
     p[0, :, 0, 0] = torch.tensor([0.0, 0.1, 0.3, 0.25, 0.05, 0.0])  # hedged: below the level 0.4
+    p[0, :, 1, 0] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.01, 0.3])  # hedged, its peak alone: a wall of 2
     p[0, :, 0, 1] = torch.tensor([0.0, 0.9, 0.9, 0.0, 0.0, 0.0])  # already meets it
     p[0, :, 1, 1] = torch.tensor([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])  # hedged, but outside the mask
     inside = torch.zeros(1, 3, 3, dtype=torch.bool)
     inside[0, 0, :2] = True
+    inside[0, 1, 0] = True
     out = fill_rays(p, inside, 0.4)
-    assert out[0, :, 0, 0].tolist() == pytest.approx([0.0, 0.1, 0.4, 0.4, 0.05, 0.0])  # within 0.6 of its max
+    assert out[0, :, 0, 0].tolist() == pytest.approx([0.0, 0.4, 0.4, 0.4, 0.05, 0.0])  # within 0.6 of its max, and 1 voxel either side
+    assert out[0, :, 1, 0].tolist() == pytest.approx([0.0, 0.0, 0.0, 0.0, 0.4, 0.4])
     assert torch.equal(out[0, :, 0, 1], p[0, :, 0, 1]) and torch.equal(out[0, :, 1, 1], p[0, :, 1, 1])
     assert torch.equal(out[0, :, 0, 2], p[0, :, 0, 2])  # inside, empty everywhere: nothing to raise
 
@@ -266,3 +269,47 @@ def test_a_residual_config_needs_the_signed_distance_channel():
         DeepHumanConfig(output="residual")
     with pytest.raises(ValueError, match="output must be"):
         DeepHumanConfig(output="other")
+
+
+def test_reconstruct_detail_full_with_a_residual_checkpoint_writes_every_file(tmp_path, body_model, capsys):
+    """``reconstruct --detail full`` on the real example photo with an untrained residual
+    checkpoint (so: the fitted body, H's output being a millimetre's growth): every file is
+    written, occupancy.npz at 128 x 192 x 128, detailed.ply on the body; bad input exits 2 with
+    one line and writes nothing."""
+    import json
+    import pathlib
+
+    from humanfield.cli.main import main
+    from humanfield.fields import MeshField
+    from humanfield.io import load_mesh
+    from humanfield.models.deephuman_data import Vol2VolDataConfig
+    from humanfield.models.deephuman_train import Vol2VolRun, save_network
+
+    ryota = pathlib.Path(__file__).resolve().parents[1] / "examples" / "ryota.png"
+    run = Vol2VolRun(model=DeepHumanConfig(**TINY), data=Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"))
+    ckpt = tmp_path / "residual.safetensors"
+    save_network(ckpt, DeepHuman(run.model), {"run": json.dumps(run.to_dict()), "refiner_val": "{}", "threshold": 0.5})
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(ryota), "--out", str(out), "--no-hands", "--detail", "full", "--detail-checkpoint", str(ckpt)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"body.ply", "dressed.ply", "detailed.ply", "occupancy.npz", "residual.safetensors", "report.json", "views.png"} <= names
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["detail"]["grid"] == [128, 192, 128] and rep["detail"]["method"] == "full"
+    with np.load(out / "occupancy.npz") as z:
+        assert z["occupancy"].shape == (128, 192, 128)
+        voxel = float(z["voxel_size"])
+    body = load_mesh(out / "body.ply")
+    mesh = load_mesh(out / "detailed.ply")
+    d = MeshField(body.vertices[None].float(), body.faces).query(mesh.vertices[None].float(), with_semantics=False).sdf[0].abs()
+    assert float(d.mean()) < 1.0 * voxel * 2  # on the body (the visible side moved by at most 1.5 voxels)
+    assert rep["detail"]["occupied"] >= 0.99 * rep["detail"]["body_occupied"]
+    capsys.readouterr()
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    for argv, why in ((["reconstruct", str(bad), "--out", str(tmp_path / "o1"), "--detail", "full", "--detail-checkpoint", str(ckpt)], "bad.png"),
+                      (["reconstruct", str(ryota), "--out", str(tmp_path / "o2"), "--detail", "full", "--detail-checkpoint", str(tmp_path / "no.safetensors")],
+                       "no.safetensors")):  # fmt: skip
+        assert main(argv) == 2
+        assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 import sys
 import time
 
@@ -289,7 +290,42 @@ def case_deephuman_speed(runs: int = 3) -> dict:
     with torch.no_grad():
         res["normal_refiner_384x256_s"] = median_s(lambda: full.refiner(torch.zeros(1, 4, 384, 256), torch.zeros(1, 3, 384, 256)))
     res["parameters"] = sum(p.numel() for p in full.parameters())
+    res.update(_detailer_speed(runs, median_s))
     return res
+
+
+def _detailer_speed(runs: int, median_s) -> dict:
+    """The whole detail step as ``reconstruct`` runs it, warm, on a held-out person rendered by
+    the project (make_photo seed 503, its true mask): the checkpoint's ``Detailer.predict``
+    (inputs, vol2vol, a residual checkpoint's 128 x 192 x 128 output, the refinement's normal
+    map when trained) and ``mesh()`` (marching cubes, the visible side's move). Checkpoint:
+    $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import os
+
+    from humanfield.body import load_body_model
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.models.deephuman_detail import Detailer
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    det = Detailer.load(ckpt)
+    model = load_body_model("anny")
+    sp = make_photo(model, 503, poses="mocap", split="test", yaw_range=0.0, outfit=("shirt", "trousers"))
+    with torch.no_grad():
+        out = model(sp.params)
+    mask = sp.mask.astype("float32")
+    refine = det.has_refiner
+    last = {}
+
+    def step():
+        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine)
+        t = time.perf_counter()
+        r.mesh()
+        last.update(r.seconds, mesh=time.perf_counter() - t, grid=list(r.probability.shape))
+
+    total = median_s(step)
+    return {"detailer_checkpoint": ckpt, "detailer_refine": refine, "detailer_grid": last["grid"], "detailer_total_s": total,
+            "detailer_last_run_s": {k: round(v, 3) for k, v in last.items() if k != "grid"}}  # fmt: skip
 
 
 def case_mask_error() -> dict:
@@ -339,3 +375,188 @@ def case_mask_error() -> dict:
             "mean_p95_over_height": float(np.mean([r["p95_over_height"] for r in ok])),
             "max_p95_over_height": float(np.max([r["p95_over_height"] for r in ok])),
             "mean_hand_outside_detector": float(np.mean([r["hand_outside_detector"] for r in ok]))}
+
+
+LIMB_PARTS = ("lowerleg_l", "lowerleg_r", "foot_l", "foot_r", "head")
+
+
+def _limb_voxels(model, est_c: torch.Tensor, body: torch.Tensor, origin: torch.Tensor, voxel: float) -> torch.Tensor:
+    """(X, Y, Z) bool: the body's voxels whose nearest body point lies on the lower legs, feet or
+    head (Anny's part labels, nearest corner of the closest triangle)."""
+    from humanfield.body.parts import PART_NAMES
+    from humanfield.fields import MeshField
+
+    idx = body.nonzero()
+    part = MeshField(est_c.float(), model.faces, None, model.part).query((origin + voxel * idx.float())[None], with_semantics=True).part[0]
+    sel = torch.zeros(len(PART_NAMES), dtype=torch.bool)
+    sel[[PART_NAMES.index(n) for n in LIMB_PARTS]] = True
+    out = torch.zeros_like(body)
+    out[tuple(idx[sel[part]].T)] = True
+    return out
+
+
+def case_deephuman_fine(count: int = 32) -> dict:
+    """Issue 36's held-out table: DeepHuman at 128 x 192 x 128 on held-out engine people (the
+    "test" mocap subjects, seed 7, all dressed, outfits and views all round) given the photo
+    pipeline's own fit of each render (``body="fitted"``: the fits are kept in
+    benchmarks/results/deephuman_fits/, so reruns and other checkpoints see the same bodies),
+    against the body (the floor) and the outline residual (``dressed_from_mask`` on the same
+    fit and mask: today's ``--detail none``). Per variant: IoU with z-shift at 128 x 192 x 128
+    (the truth and the body voxelised there exactly; the outline's field sampled on the
+    64 x 96 x 64 grid and upsampled trilinearly; vol2vol: a residual checkpoint's own fine
+    output, an older one's probability upsampled), the mean surface distance both ways after
+    the best scale about the camera centre (cm), and the share of the body's lower-leg, foot
+    and head voxels kept. Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import dataclasses
+    import os
+
+    import numpy as np
+    from skimage.measure import marching_cubes
+
+    from humanfield.body import BodyParams, load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.fields import MeshField
+    from humanfield.fields.residual import ResidualField
+    from humanfield.fit.dressed import dressed_from_mask
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import iou_zshift
+    from humanfield.models.deephuman_data import Detailer, examples_from_engine
+    from humanfield.models.deephuman_detail import fine_grid
+    from humanfield.render.raster import parity_occupancy
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    det = Detailer.load(ckpt)
+    cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
+                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    fits = pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
+    faces = model.faces
+    rows = []
+    k = 0
+    t_all = time.perf_counter()
+    while len(rows) < count:
+        for ex in examples_from_engine(model, eng, k, cfg, extras=True, fit_cache=fits):
+            if len(rows) >= count:
+                break
+            cam = ex["camera"]
+            t0 = time.perf_counter()
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner)
+            seconds = time.perf_counter() - t0
+            shape = cfg.volume_shape
+            origin, voxel = torch.from_numpy(np.asarray(ex["origin"])).float(), float(ex["voxel"])
+            o2, v2, shape2 = fine_grid(origin, voxel, shape, 2)
+            est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
+            true_c = cam.world_to_camera(ex["truth_vertices"][None].float())[0]
+            truth2 = parity_occupancy((true_c - o2) / v2, faces, shape2)
+            body2 = parity_occupancy((est_c - o2) / v2, faces, shape2)
+            if res.probability.shape == tuple(shape2):
+                pred2 = torch.from_numpy(res.occupancy)
+            else:
+                up = torch.nn.functional.interpolate(torch.from_numpy(res.probability)[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]
+                pred2 = up >= res.threshold
+            # The outline residual on the same fit and mask, its field on the coarse grid.
+            with torch.no_grad():
+                ep = ex["estimate_params"]
+                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
+            mlp, _, _ = dressed_from_mask(ex["estimate"], faces, model.semantics, rest, model.part, cam, ex["mask"])
+            field = ResidualField(MeshField(ex["estimate"][None].float(), faces, model.semantics.float(), model.part), mlp)
+            idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+            pw = (origin + voxel * idx - cam.t[0]) @ cam.R[0]
+            with torch.no_grad():
+                sdf = torch.cat([field.query(pw[i : i + 65536][None], with_semantics=False).sdf[0] for i in range(0, pw.shape[0], 65536)])
+            out_sdf = torch.nn.functional.interpolate(sdf.reshape(shape)[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]
+            outline2 = out_sdf < 0
+
+            def mesh_of(vol, level):
+                p = np.pad(vol.numpy().astype(np.float32), 1, constant_values=float(vol.max()) if level == 0.0 else 0.0)
+                v, f, _, _ = marching_cubes(p, level=level, spacing=(v2,) * 3, gradient_direction="descent" if level == 0.0 else "ascent")
+                return torch.from_numpy(v.copy()).float() + o2 - v2, torch.from_numpy(f.astype(np.int64))
+
+            fm = res.mesh()
+            variants = [("body", body2, (est_c, faces)), ("outline", outline2, mesh_of(out_sdf, 0.0)),
+                        ("vol2vol", pred2, (cam.world_to_camera(fm.vertices[None].float())[0], fm.faces))]  # fmt: skip
+            limbs = _limb_voxels(model, est_c, body2, o2, v2)
+            row = {"seed_batch": k, "dressed": bool(ex["dressed"]), "detail_seconds": seconds}
+            for name, occ, (pv, pf) in variants:
+                row[f"{name}_iou_zshift_128"] = float(iou_zshift(occ, truth2)[0])
+                a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces)
+                row[f"{name}_scaled_pred_to_true_cm"], row[f"{name}_scaled_true_to_pred_cm"] = 100 * a, 100 * b
+                row[f"{name}_limbs_kept"] = float((occ & limbs).sum() / max(int(limbs.sum()), 1))
+                row[f"{name}_body_kept"] = float((occ & body2).sum() / max(int(body2.sum()), 1))
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+        k += 1
+    res = {"case": f"deephuman-fine-{count}", "checkpoint": ckpt, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+           "residual": det.residual, "seconds": time.perf_counter() - t_all, "data": dataclasses.asdict(cfg)}  # fmt: skip
+    for key in rows[0]:
+        if key not in ("seed_batch", "dressed"):
+            res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+    res["vol2vol_beats_outline"] = int(sum(r["vol2vol_iou_zshift_128"] > r["outline_iou_zshift_128"] for r in rows))
+    res["per_example"] = rows
+    return res
+
+
+DRESSED_CASES = (("profile, shirt and trousers", ("shirt", "trousers"), 90.0), ("shirt and trousers, 20 degrees off", ("shirt", "trousers"), 20.0),
+                 ("skirt, 30 degrees off", ("shirt", "skirt", "long_hair"), 30.0))  # fmt: skip
+
+
+def case_deephuman_dressed(seed: int = 503) -> dict:
+    """Issue 36's dressed people: one held-out person (the pose set's test subjects, a population
+    shape, seed 503 as the photo benchmark's pair) rendered by the project in our own garments
+    (seen in profile in shirt and trousers; shirt and trousers 20 degrees off the front; a
+    skirt and long hair 30 degrees off), through ``reconstruct`` (the real detector, the true
+    focal length) with ``--detail none`` and with the checkpoint's detail (``full`` when it has
+    a trained refinement). Per output (``body.ply``, ``dressed.ply``, ``detailed.ply``): the
+    mean distance to the true dressed surface both ways (cm), as it is and after the best scale
+    about the camera centre (single-view depth and size are one unknown). Checkpoint:
+    $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    import math
+    import os
+
+    from humanfield.body import load_body_model
+    from humanfield.data.synthetic import make_photo
+    from humanfield.fields import MeshField
+    from humanfield.fit.reconstruct import ReconstructConfig, default_detail_checkpoint, reconstruct
+    from humanfield.geometry import sample_surface
+    from humanfield.models.deephuman_data import Detailer
+    from humanfield.observe.photo import MediapipeDetector, Photo
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    detail = "full" if Detailer.load(ckpt).has_refiner else "vol2vol"
+    model = load_body_model("anny")
+    det = MediapipeDetector()
+    rows = []
+
+    def raw_distances(pv, pf, tv, tf):
+        g = torch.Generator().manual_seed(0)
+        ps = sample_surface(pv.double(), pf, 20000, generator=g)[0].float()
+        ts = sample_surface(tv.double(), tf, 20000, generator=g)[0].float()
+        a = float(MeshField(tv.float(), tf).query(ps[None], with_semantics=False).sdf.abs().mean())
+        b = float(MeshField(pv.float(), pf).query(ts[None], with_semantics=False).sdf.abs().mean())
+        return a, b
+
+    for name, outfit, turn in DRESSED_CASES:
+        sp = make_photo(model, seed, poses="mocap", split="test", yaw_range=0.0, turn=math.radians(turn), outfit=outfit)
+        true_c = sp.camera.world_to_camera(sp.dressed_vertices[None].float())[0]
+        row = {"case": name, "outfit": "+".join(outfit), "turn_deg": turn}
+        for variant in ("none", detail):
+            t = time.perf_counter()
+            rec = reconstruct(Photo(sp.rgb), model, det, ReconstructConfig(detail=variant, detail_checkpoint=ckpt, focal=float(sp.camera.fx[0])))
+            row[f"{variant}_seconds"] = time.perf_counter() - t
+            cam = rec.camera.to(dtype=torch.float32)
+            meshes = {"body": (rec.output.vertices[0], rec.output.faces), "dressed": (rec.dressed_mesh.vertices, rec.dressed_mesh.faces)}
+            if rec.detail_mesh is not None:
+                meshes["detailed"] = (rec.detail_mesh.vertices, rec.detail_mesh.faces)
+            for mname, (v, f) in meshes.items():
+                if variant != "none" and mname == "body":
+                    continue
+                pc = cam.world_to_camera(v[None].float())[0]
+                key = f"{mname}" if variant == "none" else f"{variant}_{mname}"
+                a, b = raw_distances(pc, f, true_c, model.faces)
+                sa, sb, sc = _scaled_surface_distance(pc, f, true_c, model.faces)
+                row.update({f"{key}_to_true_cm": 100 * a, f"{key}_true_to_cm": 100 * b, f"{key}_scaled_to_true_cm": 100 * sa,
+                            f"{key}_scaled_true_to_cm": 100 * sb, f"{key}_scale": sc})  # fmt: skip
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    return {"case": "deephuman-dressed", "checkpoint": ckpt, "detail": detail, "seed": seed, "rows": rows}

@@ -290,14 +290,17 @@ def residual_logits(sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tens
     return -(sdf + removal - growth) / temperature
 
 
-def fill_rays(prob: torch.Tensor, inside: torch.Tensor, threshold: float, share: float = 0.6) -> torch.Tensor:
+def fill_rays(prob: torch.Tensor, inside: torch.Tensor, threshold: float, share: float = 0.6, half_width: int = 1) -> torch.Tensor:
     """Every ray inside the mask meets the surface: in each column of ``inside`` (B, Y, X) bool
     whose probabilities (B, Z, Y, X) all stay below ``threshold``, the voxels within ``share`` of
-    the column's largest probability are raised to the threshold (where the network hedged most).
-    Other columns are unchanged. Not differentiable (a rule after the network)."""
-    top = prob.amax(1, keepdim=True)
-    empty = inside[:, None] & (top < threshold)
-    lift = empty & (prob >= share * top) & (top > 0)
+    the column's largest probability, and the ``half_width`` voxels either side of that largest
+    one (at least a thin wall, not a sheet), are raised to the threshold: where the network
+    hedged most (a residual H: nearest the body). Other columns are unchanged. Not
+    differentiable (a rule after the network)."""
+    top, arg = prob.max(1, keepdim=True)
+    empty = inside[:, None] & (top < threshold) & (top > 0)
+    z = torch.arange(prob.shape[1], device=prob.device).view(1, -1, 1, 1)
+    lift = empty & ((prob >= share * top) | ((z - arg).abs() <= half_width))
     return torch.where(lift, torch.clamp_min(prob, threshold), prob)
 
 

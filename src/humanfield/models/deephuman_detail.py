@@ -264,8 +264,8 @@ class Detailer:
         ``scale``: a residual H's output grid is ``scale`` x its own (default 2: 128 x 192 x 128
         from the 64 x 96 x 64 network; the body's exact signed distance there, H's growth and
         removal upsampled, the hull from the mask at those columns); a correction H has only
-        its own grid. Every column inside the (eroded) mask is made to meet the surface
-        (:func:`~humanfield.models.deephuman.fill_rays`)."""
+        its own grid. With a residual H every column inside the (eroded) mask is made to meet
+        the surface (:func:`~humanfield.models.deephuman.fill_rays`)."""
         if refine and not self.has_refiner:
             raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
                              "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
@@ -316,10 +316,12 @@ class Detailer:
                 mask_cols = columns_image(img[:1], cam, origin, voxel, shape, depth, scale=scale)[0]
             hull_mask = mask_cols[None] if self.net.cfg.hull else None
             logits = self.net.vol2vol.logits_from(sdf.permute(2, 1, 0)[None, None], growth, removal, hull_mask, scale)[0, 0]
-        from humanfield.models.deephuman import fill_rays
+        p = torch.sigmoid(logits)
+        if self.residual:  # issue 36's rule; issue 15's checkpoints keep their output
+            from humanfield.models.deephuman import fill_rays
 
-        inside = -torch.nn.functional.max_pool2d(-(mask_cols >= 0.5).float()[None, None], 3, 1, 1)[0] > 0.5  # eroded by a column
-        p = fill_rays(torch.sigmoid(logits)[None], inside, threshold)[0]
+            inside = -torch.nn.functional.max_pool2d(-(mask_cols >= 0.5).float()[None, None], 3, 1, 1)[0] > 0.5  # eroded by a column
+            p = fill_rays(p[None], inside, threshold)[0]
         prob = p.permute(2, 1, 0).contiguous().numpy()
         seconds = {"inputs": t1 - t0, "network": t2 - t1, "output": time.perf_counter() - t2}
         normals = None

@@ -304,7 +304,8 @@ class RefinerTrainConfig:
     log and save. ``init``: a checkpoint with a trained R to start from (its R only: H is the
     ``--from`` one); ``body``: the examples' body estimate ("perturbed", "truth", "fitted";
     None: the kind H was trained on), e.g. the cheap perturbed examples for an R fine-tuned
-    on an H that a fitted-body run refined."""
+    on an H that a fitted-body run refined. ``fit_cache``: the kept photo fits (as for H; with
+    the seeds of H's examples, R reuses H's fits)."""
 
     train_examples: int = 768
     val_examples: int = 32
@@ -318,6 +319,7 @@ class RefinerTrainConfig:
     save_every: int = 500
     init: str | None = None
     body: str | None = None
+    fit_cache: str | None = None
 
 
 def angle_errors_deg(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -379,7 +381,8 @@ def train_refiner(
         net.refiner.load_state_dict(start.refiner.state_dict())
 
     def rows_of(count: int, split: str, seed: int) -> list:
-        paths = make_examples(model, data_dir, count, split, seed, data_cfg, progress=on_data, fine=True)
+        paths = make_examples(model, data_dir, count, split, seed, data_cfg, progress=on_data, fine=True, fit_cache=cfg.fit_cache,
+                              shard=16 if data_cfg.body == "fitted" else 64)  # fmt: skip
         rows = []
         for e in load_examples(paths):
             vol, img, _ = network_inputs(e, shape, model.faces, model.semantics, sdf=net.cfg.output == "residual")
