@@ -313,3 +313,41 @@ def test_reconstruct_detail_full_with_a_residual_checkpoint_writes_every_file(tm
         assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and why in err[0], err
+
+
+def test_mirroring_an_example_flips_it_and_reflects_the_lateral_code():
+    from humanfield.models.deephuman_train import mirror_inputs
+
+    torch.manual_seed(0)
+    vol = torch.zeros(1, 5, 4, 3, 6)
+    vol[0, 0, 1, 1, 1] = 1.0  # one body voxel at x = 1, its lateral code 0.2
+    vol[0, 1, 1, 1, 1] = 0.2
+    vol[0, 4] = torch.randn(4, 3, 6)
+    img = torch.zeros(1, 4, 3, 6)
+    img[0, 0, 2, 0] = 1.0
+    img[0, 1:4, 1, 1] = torch.tensor([0.2, 0.5, 0.7])
+    truth = torch.zeros(1, 4, 3, 6, dtype=torch.bool)
+    truth[0, 2, 1, 0] = True
+    v, i, t = mirror_inputs(vol, img, truth)
+    assert float(v[0, 0, 1, 1, 4]) == 1.0 and float(v[0, 1, 1, 1, 4]) == pytest.approx(0.8)  # x -> X - 1 - x, code -> 1 - code
+    assert float(v[0, 1].sum()) == pytest.approx(0.8)  # codes stay zero off the body
+    assert torch.equal(v[0, 4], vol[0, 4].flip(-1))
+    assert float(i[0, 0, 2, 5]) == 1.0 and i[0, 1:4, 1, 4].tolist() == pytest.approx([0.8, 0.5, 0.7])
+    assert bool(t[0, 2, 1, 5]) and int(t.sum()) == 1
+    back = mirror_inputs(v, i, t)
+    assert torch.allclose(back[0], vol) and torch.allclose(back[1], img) and torch.equal(back[2], truth)
+
+
+def test_mask_jitter_grows_or_shrinks_the_mask_by_one_column():
+    from humanfield.models.deephuman_train import jitter_mask
+
+    img = torch.zeros(2, 4, 7, 7)
+    img[:, 0, 2:5, 2:5] = 1.0
+    img[:, 1] = 0.3
+    out = jitter_mask(img, torch.tensor([True, False]))
+    grown = torch.zeros(7, 7)
+    grown[1:6, 1:6] = 1.0
+    shrunk = torch.zeros(7, 7)
+    shrunk[3, 3] = 1.0
+    assert torch.equal(out[0, 0], grown) and torch.equal(out[1, 0], shrunk)
+    assert torch.equal(out[:, 1:], img[:, 1:])

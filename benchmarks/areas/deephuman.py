@@ -560,3 +560,70 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     return {"case": "deephuman-dressed", "checkpoint": ckpt, "detail": detail, "seed": seed, "rows": rows}
+
+
+def case_deephuman_real_masks(detail: str = "") -> dict:
+    """Issue 36's real-photo check: ``reconstruct`` with ``--detail none`` (the outline residual)
+    and with the checkpoint's detail (``full`` when it has a trained refinement, else vol2vol)
+    on every real photo with a hand-made mask: ryota.png (its hand mask) and the labelled people
+    of photos_coco (their polygons; the box handed to the detector, as ``regress`` does). Per
+    photo: the silhouette IoU against the hand mask and against the detector's mask of
+    ``dressed.ply`` (both variants) and of ``detailed.ply``. Checkpoint: $HUMANFIELD_DEEPHUMAN,
+    else the shipped one."""
+    import os
+
+    import numpy as np
+    from PIL import Image
+
+    from areas.photo import _coco_mask
+    from humanfield.body import load_body_model
+    from humanfield.fit.reconstruct import ReconstructConfig, _upsample_mask, default_detail_checkpoint, mask_iou, reconstruct, render_camera
+    from humanfield.models.deephuman_detail import Detailer
+    from humanfield.observe.photo import MediapipeDetector, load_photo
+    from humanfield.render.raster import render_mesh
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    detail = detail or ("full" if Detailer.load(ckpt).has_refiner else "vol2vol")
+    model = load_body_model("anny")
+    det = MediapipeDetector()
+    cases = [("ryota.png", TESTDATA / "photos" / "ryota.png", np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png")) > 127, None)]
+    coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
+    images = {im["id"]: im for im in coco["images"]}
+    for ann in coco["annotations"]:
+        if not isinstance(ann.get("segmentation"), list) or ann.get("iscrowd") or ann["area"] < 4000:
+            continue
+        im = images[ann["image_id"]]
+        x, y, w, h = ann["bbox"]
+        cases.append((f"{im['file_name']}#{ann['id']}", TESTDATA / "photos_coco" / im["file_name"], _coco_mask(ann, im["height"], im["width"]), (x, y, x + w, y + h)))
+    rows = []
+    for name, path, hand, box in cases:
+        hand = hand[..., 0] if hand.ndim == 3 else hand
+        row = {"photo": name}
+        for variant in ("none", detail):
+            try:
+                rec = reconstruct(load_photo(path), model, det, ReconstructConfig(detail=variant, detail_checkpoint=ckpt, bbox=box))
+            except Exception as exc:  # no person found: the row says so
+                row[f"{variant}_error"] = str(exc)
+                continue
+            W, H = rec.camera.width, rec.camera.height
+            dm = np.asarray(rec.observation.mask) >= 0.5
+            meshes = {"dressed": rec.dressed_hit}
+            if rec.detail_mesh is not None:
+                hit = render_mesh(rec.detail_mesh.vertices.float(), rec.detail_mesh.faces, render_camera(rec.camera)).hit[0].numpy()
+                meshes["detailed"] = _upsample_mask(hit, W, H)
+            for mname, hit in meshes.items():
+                if hit is None:
+                    continue
+                hit = _upsample_mask(np.asarray(hit, bool), hand.shape[1], hand.shape[0])
+                key = mname if variant == "none" else f"{variant}_{mname}"
+                row[f"{key}_iou_vs_hand"] = mask_iou(hit, hand)
+                row[f"{key}_iou_vs_detector"] = mask_iou(hit, _upsample_mask(dm, hand.shape[1], hand.shape[0]))
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    res = {"case": "deephuman-real-masks", "checkpoint": ckpt, "detail": detail, "rows": rows}
+    keys = sorted({k for r in rows for k in r if k.endswith(("_hand", "_detector"))})
+    for k in keys:
+        vals = [r[k] for r in rows if k in r]
+        res[f"mean_{k}"] = float(np.mean(vals))
+        res[f"count_{k}"] = len(vals)
+    return res

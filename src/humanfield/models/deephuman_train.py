@@ -17,6 +17,7 @@ import time
 from typing import Callable
 
 import torch
+from torch import nn
 
 from humanfield.models.deephuman import (  # the network and its loader stand apart from training
     DeepHuman,
@@ -45,7 +46,10 @@ class Vol2VolTrainConfig:
     the many cheap ones taught. ``fit_cache``: the folder of the photo pipeline's kept fits
     (``body="fitted"``; e.g. a campaign's committed ones, made by scripts/deephuman_fits.py).
     ``mirror``: the share of training examples seen mirrored left to right (:func:`mirror_inputs`).
-    ``val_every`` > 0: the held-out IoU every that many steps, in the log (the campaign's curve)."""
+    ``mask_jitter``: the share of training examples whose column mask is grown or shrunk by one
+    column (:func:`jitter_mask`; the detector's mask is off by about 2 % of the person's height,
+    ``benchmarks/run.py --only deephuman-mask-error``). ``val_every`` > 0: the held-out IoU
+    every that many steps, in the log (the campaign's curve)."""
 
     train_examples: int = 2048
     val_examples: int = 64
@@ -67,6 +71,7 @@ class Vol2VolTrainConfig:
     mix_share: float = 0.5
     fit_cache: str | None = None
     mirror: float = 0.0
+    mask_jitter: float = 0.0
     val_every: int = 0
 
 
@@ -133,6 +138,17 @@ def mirror_inputs(vol: torch.Tensor, img: torch.Tensor, truth: torch.Tensor) -> 
     on = img[:, 1:4].sum(1) > 0
     img[:, 1] = torch.where(on, 1.0 - img[:, 1], img[:, 1])
     return vol, img, truth
+
+
+def jitter_mask(img: torch.Tensor, grow: torch.Tensor) -> torch.Tensor:
+    """Column images (B, C, Y, X) with the mask channel (0) grown (``grow`` True) or shrunk by
+    one column (a 3 x 3 max or min filter): a detector's mask error at training time."""
+    m = img[:, :1]
+    up = nn.functional.max_pool2d(m, 3, 1, 1)
+    down = -nn.functional.max_pool2d(-m, 3, 1, 1)
+    out = img.clone()
+    out[:, :1] = torch.where(grow.view(-1, 1, 1, 1), up, down)
+    return out
 
 
 def learning_rate(cfg: Vol2VolTrainConfig, step: int) -> float:
@@ -256,6 +272,11 @@ def train(
                 if flip.any():
                     mv, mi, mt = mirror_inputs(vol, img, truth)
                     vol, img, truth = (torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a) for a, b in ((vol, mv), (img, mi), (truth, mt)))
+            if cfg.mask_jitter > 0:
+                jit = (torch.rand(cfg.batch, generator=g) < cfg.mask_jitter)[rank * share : (rank + 1) * share]
+                grow = (torch.rand(cfg.batch, generator=g) < 0.5)[rank * share : (rank + 1) * share]
+                if jit.any():
+                    img = torch.where(jit.view(-1, 1, 1, 1), jitter_mask(img, grow), img)
             terms = loss_terms(net, vol, img, truth, cfg)
             opt.zero_grad()
             terms["total"].backward()
