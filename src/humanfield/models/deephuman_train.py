@@ -167,8 +167,9 @@ def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None, thre
     """Mean IoU with z-shift (:func:`~humanfield.metrics.iou_zshift`) over ``inputs`` of vol2vol's
     occupancy (probability >= each of ``thresholds``) and of the body estimate's (the floor),
     against the truth. "threshold" is the best of them and "iou_zshift" its IoU; "iou_zshift_0.5"
-    the plain 0.5 level. (The weighted loss and the data's pose noise leave thin parts below
-    0.5: the level is chosen on these held-out subjects, not on the benchmark's.)"""
+    the plain 0.5 level; "body_kept" the share of the body's voxels occupied at the chosen
+    level. (The weighted loss and the data's pose noise leave thin parts below 0.5: the level
+    is chosen on these held-out subjects, not on the benchmark's.)"""
     from humanfield.metrics import iou_zshift
 
     net.eval()
@@ -182,11 +183,11 @@ def evaluate(net: DeepHuman, inputs: _Inputs, max_shift: int | None = None, thre
             ious[th].append(float(iou_zshift(p >= th, t, max_shift)[0]))
         body = (vol[0, 0] > 0.5).permute(2, 1, 0)
         floor.append(float(iou_zshift(body, t, max_shift)[0]))
-        kept.append(float(((p >= 0.5) & body).sum() / body.sum().clamp_min(1)))
+        kept.append({th: float(((p >= th) & body).sum() / body.sum().clamp_min(1)) for th in thresholds})
     mean = {th: sum(v) / len(v) for th, v in ious.items()}
     best = max(mean, key=mean.get)
     return {"iou_zshift": mean[best], "threshold": best, "iou_zshift_0.5": mean.get(0.5), "iou_by_threshold": {str(k): v for k, v in mean.items()},
-            "body_iou_zshift": sum(floor) / len(floor), "body_kept": sum(kept) / len(kept), "examples": len(floor)}  # fmt: skip
+            "body_iou_zshift": sum(floor) / len(floor), "body_kept": sum(k[best] for k in kept) / len(kept), "examples": len(floor)}  # fmt: skip
 
 
 def train(
