@@ -29,6 +29,7 @@ def main() -> None:
     from PIL import Image
 
     from humanfield.body import load_body_model
+    from humanfield.fields import MeshField
     from humanfield.fit.reconstruct import ReconstructConfig, reconstruct, write_outputs
     from humanfield.observe.photo import MediapipeDetector, load_photo
     from humanfield.paths import cache_dir
@@ -43,7 +44,7 @@ def main() -> None:
         rec = reconstruct(load_photo(path), model, det, ReconstructConfig(detail=args.detail, detail_checkpoint=args.checkpoint))
         write_outputs(rec, cache_dir() / "deephuman_figure" / path.stem)
         mesh = rec.detail_mesh
-        cams = view_cameras(rec.output.vertices[0], [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
+        cams = view_cameras(MeshField.from_body(rec.output), [0.0, 90.0, 180.0], width=256, height=384, margin=0.08)
         r = render_mesh(mesh.vertices.float(), mesh.faces, cams)
         views = [shaded_picture(r, i, colour=(190, 175, 150)) for i in range(3)]
         photo = Image.fromarray(rec.photo.rgb[..., :3])
