@@ -528,11 +528,13 @@ def load_network(path: str | pathlib.Path) -> tuple[DeepHuman, dict]:
     return net.eval(), meta
 
 
-def coarse_and_refined(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, fine: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def coarse_and_refined(net: DeepHuman, vol: torch.Tensor, img: torch.Tensor, fine: torch.Tensor,
+                       logits: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """H's coarse normal map (frozen, no gradient) upsampled to the fine grid, and R's refined
-    map (differentiable in R): each (B, 3, 2Y, 2X)."""
+    map (differentiable in R): each (B, 3, 2Y, 2X). ``logits``: H's (B, Z, Y, X) output on
+    ``vol`` when the caller has it already (not run twice)."""
     with torch.no_grad():
-        p = torch.sigmoid(net.vol2vol(vol, img)[:, 0])
+        p = torch.sigmoid(net.vol2vol(vol, img)[:, 0] if logits is None else logits)
         _, _, coarse = front_depth_normals(p)
         up = torch.nn.functional.interpolate(coarse, size=fine.shape[2:], mode="nearest")
     return up, net.refiner(fine, up)

@@ -297,6 +297,7 @@ class Detailer:
         out_origin, out_voxel, out_body = origin, voxel, occ
         if not self.residual:
             logits = self.net.vol2vol(vol, col[None])[0, 0]  # (Z, Y, X)
+            coarse_logits = logits[None]
             t2 = time.perf_counter()
             mask_cols = col[0]
         else:
@@ -309,6 +310,8 @@ class Detailer:
             growth, removal = growth_removal(self.net.vol2vol.raw(vol, col[None]), self.net.cfg)
             t2 = time.perf_counter()
             mask_cols = col[0]
+            hull = col[:1] if self.net.cfg.hull else None
+            coarse_logits = self.net.vol2vol.logits_from(vol[:, -1:] * SDF_CLAMP, growth, removal, hull, 1)[:, 0]  # as its forward gives
             if scale > 1:
                 out_origin, out_voxel, fshape = fine_grid(origin, voxel, shape, scale)
                 out_body = parity_occupancy((pc - out_origin) / out_voxel, faces, fshape)
@@ -329,7 +332,7 @@ class Detailer:
             from humanfield.models.deephuman import coarse_and_refined
 
             fine = (columns_image(img, cam, origin, voxel, shape, depth, scale=2).clamp(0, 1) * 255).round() / 255
-            _, ref = coarse_and_refined(self.net, vol, col[None], fine[None])
+            _, ref = coarse_and_refined(self.net, vol, col[None], fine[None], coarse_logits)
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2
         return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals)
