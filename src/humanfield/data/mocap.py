@@ -442,18 +442,14 @@ def anny_skeleton_map(model) -> SkeletonMap:
 
 
 def detect_skeleton(clip: BvhClip, model) -> SkeletonMap:
-    """The map for a clip's joint set: CMU/cgspeed names, or Anny's own bone names."""
-    names = set(clip.names)
-    cmu_needed = {m.source for m in CMU_MAP} | {CMU_ROOT}
-    if cmu_needed <= names:
-        return CMU_SKELETON
-    if {"root", *model.joint_names} <= names:
+    """The map for a clip's skeleton: Anny's own bone names drive themselves; any other humanoid
+    (CMU, Mixamo, Rokoko, Unreal, Rigify, SMPL, Biped, or names that say nothing) is recognised
+    by :func:`humanfield.data.rigs.identify`. Raises :class:`BvhError` for a non-humanoid."""
+    if {"root", *model.joint_names} <= set(clip.names):
         return anny_skeleton_map(model)
-    missing = sorted(cmu_needed - names)
-    raise BvhError(
-        f"unknown skeleton: expected the CMU/cgspeed joint names (missing {', '.join(missing[:5])}"
-        f"{'...' if len(missing) > 5 else ''}) or Anny's bone names"
-    )
+    from humanfield.data import rigs
+
+    return rigs.skeleton_map(rigs.identify(clip))
 
 
 def _anny_parents(model) -> list[int]:
@@ -704,6 +700,27 @@ def anny_to_bvh(model, params: BodyParams, fps: float = 30.0, joints: list[str] 
     offsets[0] = 0.0
     return BvhClip(names=names, parents=np.array(parent), offsets=offsets, channels=channels, end_sites={},
                    motion=motion, frame_time=1.0 / fps)  # fmt: skip
+
+
+def euler_to_matrix(order: str, degrees: np.ndarray) -> np.ndarray:
+    """(..., 3) angles in degrees -> (..., 3, 3) rotations R = R_a R_b R_c for ``order`` = "abc"
+    (any of the six Tait-Bryan orders, e.g. "ZXY"): BVH's convention, channels composed in the
+    order listed. Float64, numpy."""
+    degrees = np.asarray(degrees, dtype=np.float64)
+    R = np.broadcast_to(np.eye(3), degrees.shape[:-1] + (3, 3)).copy()
+    for k, axis in enumerate(order):
+        R = R @ _axis_rotation(axis, degrees[..., k])
+    return R
+
+
+def matrix_to_euler(R: np.ndarray, order: str) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3) angles in degrees with R = R_a R_b R_c (``order`` =
+    "abc"); the inverse of :func:`euler_to_matrix` (middle angle in [-90, 90])."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    flat = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler(order.upper(), degrees=True)  # intrinsic: R_a R_b R_c
+    return flat.reshape(R.shape[:-2] + (3,))
 
 
 def _rotmat_to_zyx_degrees(R: np.ndarray) -> np.ndarray:
