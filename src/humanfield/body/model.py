@@ -456,6 +456,69 @@ class AnnyBody(BodyModel):
         return v[:, inverse]
 
     # ---------------------------------------------------------------- forward
+    def lowest_bounds(self, params: BodyParams) -> torch.Tensor:
+        """(B,) per frame a lower bound (m) of the body's lowest skin height, cheap for long
+        clips (no mesh): float64, no gradient; one person (every frame's shape equal).
+
+        A skinned vertex is a blend of its bones' rigid copies, so it lies no lower than the
+        lowest point of each bone's rigidly moved hull of the rest vertices it influences; the
+        bound is the least of those (tight where the skin is rigid, as on the feet). Only the
+        bones' vertical axes are needed: Anny's "local-ref" chain gives a bone's world
+        rotation away from its reference orientation as G_c = G_p D_c (D_c the pose's
+        rotation; G_0 = U_0^T D_0) and its head height as z_c = z_p + (G_p q_c)_z, q_c the
+        reference head offset (anny.utils.kinematics); bones at rest cost nothing."""
+        self.check_params(params)
+        p = params.to(device=self.device, dtype=torch.float64)
+        if not bool((p.shape == p.shape[:1]).all()):
+            raise ValueError("lowest_bounds: every frame must have the same shape (one person, many poses)")
+        from scipy.spatial import ConvexHull, QhullError
+
+        model = self._model(torch.float64)
+        key = ("lowest_bounds", p.shape[0].numpy().tobytes())
+        cache = self.__dict__.setdefault("_bound_cache", {})
+        with torch.no_grad():
+            if key not in cache:
+                sk = self.skinning(p[:1])
+                P = sk.rest_bones
+                R, h = P[:, :3, :3].numpy(), P[:, :3, 3].numpy()
+                U = getattr(model, "reference_bone_orientations", None)
+                U = R if U is None else U.to(torch.float64).cpu().numpy()
+                parent = list(self.bone_parents)
+                q_off = [None if q < 0 else (U[q] @ R[q].T @ (h[c] - h[q]) if parent[q] >= 0 else h[c] - h[q]) for c, q in enumerate(parent)]
+                hulls = []
+                for b in range(len(parent)):
+                    pts = sk.rest_vertices[((sk.indices == b) & (sk.weights > 0)).any(1)].numpy()
+                    if len(pts) > 4:
+                        try:
+                            pts = pts[ConvexHull(pts).vertices]
+                        except QhullError:
+                            pass
+                    hulls.append((U[b] @ R[b].T @ (pts - h[b]).T) if len(pts) else None)  # (3, H) in G's frame
+                cache.clear()
+                cache[key] = (U, parent, q_off, hulls)
+            U, parent, q_off, hulls = cache[key]
+            rv = torch.cat([p.global_orient[:, None], p.body_pose], 1)  # (B, J+1, 3)
+            moved = (rv.abs().amax(0) > 0).nonzero()[:, 0].tolist()
+            from scipy.spatial.transform import Rotation
+
+            rvm = rv[:, moved].numpy()
+            D = dict(zip(moved, Rotation.from_rotvec(rvm.reshape(-1, 3)).as_matrix().reshape(rvm.shape[:2] + (3, 3)).transpose(1, 0, 2, 3))) if moved else {}
+            tr = p.transl.numpy()
+            B = rv.shape[0]
+            g = [None] * len(parent)  # per bone: (B, 3) the third row of G_c
+            z = [None] * len(parent)  # per bone: (B,) its head height
+            bound = np.full(B, np.inf)
+            for c, q in enumerate(parent):
+                if q < 0:
+                    g[c] = (U[c][:, 2] @ D[c]) if c in D else np.broadcast_to(U[c][:, 2], (B, 3))
+                    z[c] = tr @ U[c][:, 2]
+                else:
+                    g[c] = (g[q][:, None, :] @ D[c])[:, 0] if c in D else g[q]
+                    z[c] = z[q] + g[q] @ q_off[c]
+                if hulls[c] is not None:
+                    bound = np.minimum(bound, (g[c] @ hulls[c]).min(1) + z[c])
+        return torch.from_numpy(bound)
+
     def skinning(self, params: BodyParams) -> "Skinning":
         """The rig behind :meth:`forward`, for exporting a skinned body (float64, no gradient):
         the shaped rest (bind) body and bone poses, the posed bone poses, and the sparse

@@ -497,10 +497,10 @@ class Motion:
 
 def _rotmat_power(R: np.ndarray, f: float) -> np.ndarray:
     """R^f for (..., 3, 3) rotations (through the rotation vector)."""
-    import roma
+    from scipy.spatial.transform import Rotation
 
-    rv = roma.rotmat_to_rotvec(torch.from_numpy(R))
-    return roma.rotvec_to_rotmat(rv * f).numpy()
+    rv = rotmat_to_rotvec(R) * f
+    return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(R.shape)
 
 
 def retarget(
@@ -551,7 +551,7 @@ def retarget(
 
     M = skeleton.axes
     world_r, world_p = forward_kinematics(clip)
-    A = np.einsum("ab,tjbc,dc->tjad", M, world_r, M)  # source world rotations in Anny axes
+    A = M @ world_r @ M.T  # source world rotations in Anny axes
     src_rest = rest_positions(clip) @ M.T
 
     # Rest alignment per chain, carried down from the nearest mapped ancestor.
@@ -588,7 +588,7 @@ def retarget(
 
     # Top-down: world rotation G per bone; local (world-aligned, anny "local-ref") D = G_p^T G.
     G = {0: A[:, clip.index(skeleton.root)]}
-    D = np.broadcast_to(np.eye(3), (T, len(names), 3, 3)).copy()
+    D: dict[int, np.ndarray] = {}  # driven bones only (the others stay at rest: identity)
     for j in range(1, len(names)):
         Gp = G[parent[j]]
         if j in owner:
@@ -599,11 +599,11 @@ def retarget(
                 step = _rotmat_power(L, 1.0 / len(m.bones))
                 g = Gp
                 for b in m.bones:
-                    D[:, idx[b]] = step
+                    D[idx[b]] = step
                     g = g @ step
                     G[idx[b]] = g
             else:
-                D[:, j] = L
+                D[j] = L
                 G[j] = Gp @ L
                 for b in m.bones[1:]:
                     G[idx[b]] = G[j]
@@ -622,8 +622,11 @@ def retarget(
 
     import roma
 
-    rv = roma.rotmat_to_rotvec(torch.from_numpy(np.ascontiguousarray(D[:, 1:])))
-    go = roma.rotmat_to_rotvec(torch.from_numpy(np.ascontiguousarray(G[0])))
+    rv = torch.zeros(T, len(names) - 1, 3, dtype=torch.float64)
+    if D:
+        keys = sorted(D)
+        rv[:, [k - 1 for k in keys]] = torch.from_numpy(rotmat_to_rotvec(np.stack([D[k] for k in keys], 1)))
+    go = torch.from_numpy(rotmat_to_rotvec(G[0]))
     params = BodyParams(
         global_orient=go.float(),
         body_pose=rv.float(),
@@ -650,12 +653,34 @@ def start_at(frames: BodyParams, person: BodyParams) -> BodyParams:
     return BodyParams(rotmat_to_rotvec(R).float(), frames.body_pose, t.float(), frames.shape, frames.model)
 
 
-def lowest_point(model, params: BodyParams, chunk: int = 256) -> float:
-    """The lowest skin height (m) over all bodies of ``params`` (batched, no gradient)."""
+def lowest_point(model, params: BodyParams, chunk: int = 256, tolerance: float = 0.0) -> float:
+    """The lowest skin height (m) over all bodies of ``params`` (no gradient): exact (with
+    ``tolerance`` 0), without skinning every frame of a long clip.
+
+    Frames are skinned in the order of a cheap lower bound of their lowest point
+    (``model.lowest_bounds``: each bone's rigidly moved vertex hull) until the next bound is
+    within ``tolerance`` of the lowest point found.
+    """
+    T = params.batch_size
+    if T <= 4 * chunk or not bool((params.shape == params.shape[:1]).all()):
+        return _lowest_skinned(model, params, torch.arange(T), chunk)
+    bound = torch.cat([model.lowest_bounds(params[i : i + 16384]) for i in range(0, T, 16384)])
+    order = torch.argsort(bound)
+    low = math.inf
+    for i in range(0, T, chunk):
+        if float(bound[order[i]]) >= low - tolerance:
+            break
+        low = min(low, _lowest_skinned(model, params, order[i : i + chunk], chunk))
+    return low
+
+
+def _lowest_skinned(model, params: BodyParams, frames: torch.Tensor, chunk: int) -> float:
     low = math.inf
     with torch.no_grad():
-        for i in range(0, params.batch_size, chunk):
-            low = min(low, float(model(params[i : i + chunk]).vertices[..., 2].min()))
+        for i in range(0, len(frames), chunk):
+            sel = frames[i : i + chunk]
+            sub = BodyParams(params.global_orient[sel], params.body_pose[sel], params.transl[sel], params.shape[sel], params.model)
+            low = min(low, float(model(sub).vertices[..., 2].min()))
     return low
 
 
@@ -700,6 +725,33 @@ def anny_to_bvh(model, params: BodyParams, fps: float = 30.0, joints: list[str] 
     offsets[0] = 0.0
     return BvhClip(names=names, parents=np.array(parent), offsets=offsets, channels=channels, end_sites={},
                    motion=motion, frame_time=1.0 / fps)  # fmt: skip
+
+
+def rotmat_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors (angle in [0, pi]), numpy float64.
+
+    Through the quaternion, taking for each matrix the best-conditioned of the four ways to
+    read it (Shepperd's method) with no Python loop: a million matrices in a fraction of a
+    second, for long clips."""
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    cand = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    k = np.argmax(cand, -1)
+    s = 0.5 / np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], -1)[..., 0], 1e-300))
+    d21, d02, d10 = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
+    a01, a02, a12 = R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1]
+    big = 0.25 / s  # the chosen component
+    q = np.empty(R.shape[:-2] + (4,))  # (w, x, y, z)
+    q[..., 0] = np.choose(k, [big, d21 * s, d02 * s, d10 * s])
+    q[..., 1] = np.choose(k, [d21 * s, big, a01 * s, a02 * s])
+    q[..., 2] = np.choose(k, [d02 * s, a01 * s, big, a12 * s])
+    q[..., 3] = np.choose(k, [d10 * s, a02 * s, a12 * s, big])
+    q *= np.where(q[..., :1] < 0, -1.0, 1.0)
+    v = q[..., 1:]
+    n = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(n, q[..., 0])
+    scale = np.where(n > 1e-12, angle / np.maximum(n, 1e-300), 2.0)  # small angles: 2 v
+    return v * scale[..., None]
 
 
 def euler_to_matrix(order: str, degrees: np.ndarray) -> np.ndarray:
