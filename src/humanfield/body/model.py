@@ -456,6 +456,16 @@ class AnnyBody(BodyModel):
         return v[:, inverse]
 
     # ---------------------------------------------------------------- forward
+    def rest_frames(self, shape: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """A person's (S,) rest (bind) bone poses (J+1, 4, 4) and the reference orientations
+        (J+1, 3, 3) that a zero pose gives the bones (Anny's "local-ref" convention): at zero
+        pose a bone's world rotation is U_c, not its rest R_c. float64 numpy."""
+        sk = self.skinning(BodyParams(torch.zeros(1, 3), torch.zeros(1, self.num_joints, 3), torch.zeros(1, 3),
+                                      torch.as_tensor(shape, dtype=torch.float32).reshape(1, -1), self.name))  # fmt: skip
+        P = sk.rest_bones.numpy()
+        U = getattr(self._model(torch.float64), "reference_bone_orientations", None)
+        return P, (P[:, :3, :3].copy() if U is None else U.to(torch.float64).cpu().numpy())
+
     def lowest_bounds(self, params: BodyParams) -> torch.Tensor:
         """(B,) per frame a lower bound (m) of the body's lowest skin height, cheap for long
         clips (no mesh): float64, no gradient; one person (every frame's shape equal).

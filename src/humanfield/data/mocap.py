@@ -57,6 +57,8 @@ class BvhClip:
         end_sites: joint index -> (3,) End Site offset.
         motion: (T, C) channel values per frame (degrees, file units), C = sum of channels.
         frame_time: seconds per frame.
+        rest_source: where the rest pose came from (BVH: the offsets; glTF/FBX: a bind pose,
+            the nodes' own transforms or the first frame), for reports.
     """
 
     names: list[str]
@@ -66,6 +68,7 @@ class BvhClip:
     end_sites: dict[int, np.ndarray]
     motion: np.ndarray
     frame_time: float
+    rest_source: str = "the file's offsets"
 
     @property
     def num_frames(self) -> int:
@@ -413,6 +416,7 @@ class SkeletonMap:
     bones: tuple[BoneMap, ...]
     leg: tuple[str, str]
     axes: np.ndarray = dataclasses.field(default_factory=lambda: Y_UP_TO_ANNY.copy())
+    own: bool = False  # Anny's own skeleton (every bone drives itself)
 
     def driven(self, model) -> list[str]:
         """Anny joints (``model.joint_names``) whose rotation a clip sets (the ``split`` chains'
@@ -438,7 +442,7 @@ def anny_skeleton_map(model) -> SkeletonMap:
     for j in range(1, len(names)):
         c = first_child.get(j)
         bones.append(BoneMap((names[j],), names[j], names[c] if c else None, names[c] if c else None))
-    return SkeletonMap(root="root", bones=tuple(bones), leg=("upperleg01.L", "foot.L"))
+    return SkeletonMap(root="root", bones=tuple(bones), leg=("upperleg01.L", "foot.L"), own=True)
 
 
 def detect_skeleton(clip: BvhClip, model) -> SkeletonMap:
@@ -450,6 +454,25 @@ def detect_skeleton(clip: BvhClip, model) -> SkeletonMap:
     from humanfield.data import rigs
 
     return rigs.skeleton_map(rigs.identify(clip))
+
+
+def _own_rest_alignment(model, shape, clip: BvhClip, M: np.ndarray, src_rest: np.ndarray, heads: np.ndarray, Q: dict) -> dict:
+    """An Anny-skeleton clip whose rest is Anny's bind pose (our own glTF: its skin's bind
+    matrices) rather than Anny's zero pose (a BVH from :func:`anny_to_bvh`): the two differ by a
+    known rotation per bone (bind R_c to reference U_c), which aligns the bones exactly, twist
+    included, where directions alone would leave it free. Returns Q unchanged otherwise."""
+    rest, U = model.rest_frames(shape)
+    names = ["root"] + list(model.joint_names)
+    src = src_rest[[clip.index(n) for n in names]]
+    src = src - src[0]
+    scale = np.linalg.norm(src) or 1.0
+    bind = rest[:, :3, 3] - rest[0, :3, 3]
+    zero = heads - heads[0]
+    d_bind = np.abs(src / scale * np.linalg.norm(bind) - bind).max()
+    d_zero = np.abs(src / scale * np.linalg.norm(zero) - zero).max()
+    if not d_bind < min(0.5 * d_zero, 1e-3):
+        return Q
+    return {j: rest[j, :3, :3] @ U[j].T for j in range(len(names))}
 
 
 def _anny_parents(model) -> list[int]:
@@ -585,6 +608,8 @@ def retarget(
                 Q[idx[b]] = q
         elif j not in Q:
             Q[j] = q_parent
+    if skeleton.own:
+        Q = _own_rest_alignment(model, shape[0], clip, M, src_rest, heads, Q)
 
     # Top-down: world rotation G per bone; local (world-aligned, anny "local-ref") D = G_p^T G.
     G = {0: A[:, clip.index(skeleton.root)]}
@@ -723,7 +748,11 @@ def anny_to_bvh(model, params: BodyParams, fps: float = 30.0, joints: list[str] 
     channels = [list(POSITION_CHANNELS) + ["Zrotation", "Yrotation", "Xrotation"]]
     channels += [["Zrotation", "Yrotation", "Xrotation"] for _ in names[1:]]
     offsets[0] = 0.0
-    return BvhClip(names=names, parents=np.array(parent), offsets=offsets, channels=channels, end_sites={},
+    # End Sites on the leaf bones (half their offset further on), so that tools such as
+    # Blender give the last bones a length.
+    has_child = {p for p in parent if p >= 0}
+    ends = {j: offsets[j] * 0.5 for j in range(1, len(names)) if j not in has_child and np.linalg.norm(offsets[j]) > 1e-9}
+    return BvhClip(names=names, parents=np.array(parent), offsets=offsets, channels=channels, end_sites=ends,
                    motion=motion, frame_time=1.0 / fps)  # fmt: skip
 
 

@@ -58,7 +58,7 @@ def _orthonormal(M: np.ndarray) -> np.ndarray:
 
 
 def clip_from_world(names: list[str], parents: list[int], rest_R: np.ndarray, rest_p: np.ndarray,
-                    world_R: np.ndarray, world_p: np.ndarray, frame_time: float) -> BvhClip:  # fmt: skip
+                    world_R: np.ndarray, world_p: np.ndarray, frame_time: float, rest_source: str = "") -> BvhClip:  # fmt: skip
     """A BVH clip with the given joints' world motion.
 
     names, parents: J joints, parents first (-1 the root). rest_R, rest_p: (J, 3, 3), (J, 3)
@@ -87,7 +87,8 @@ def clip_from_world(names: list[str], parents: list[int], rest_R: np.ndarray, re
         cols.append(matrix_to_euler(local, "ZYX"))
         channels.append((["Xposition", "Yposition", "Zposition"] if pos is not None else []) + ["Zrotation", "Yrotation", "Xrotation"])
     return BvhClip(names=list(names), parents=np.asarray(parents, dtype=np.int64), offsets=offsets, channels=channels,
-                   end_sites={}, motion=np.concatenate(cols, 1), frame_time=float(frame_time))  # fmt: skip
+                   end_sites={}, motion=np.concatenate(cols, 1), frame_time=float(frame_time),
+                   rest_source=rest_source or "the given rest pose")  # fmt: skip
 
 
 def _world(parents: list[int], local: np.ndarray, top: np.ndarray | None = None) -> np.ndarray:
@@ -268,13 +269,13 @@ def read_gltf_motion(path: str | pathlib.Path, animation: int = 0) -> BvhClip:
     world = np.empty_like(local)
     for j, p in enumerate(parents):
         world[:, j] = (above(joints[j]) @ local[:, j]) if p < 0 else world[:, p] @ local[:, j]
-    rest = None
+    rest, source = None, "the nodes' own transforms (the file has no bind pose)"
     if skin is not None and skin.inverseBindMatrices is not None:
         ibm = _accessor(g, buffers, skin.inverseBindMatrices, path).reshape(-1, 4, 4).transpose(0, 2, 1)
         bind = np.linalg.inv(ibm)[[skin.joints.index(n) for n in joints]]
         # The bind pose is in the skinned mesh's space; take it when it matches the nodes' scale.
         if _same_scale(bind[:, :3, 3], world[0, :, :3, 3], parents):
-            rest = bind
+            rest, source = bind, "the skin's bind pose"
     if rest is None:
         dloc = np.stack([default(n) for n in joints])
         rest = np.empty_like(dloc)
@@ -282,7 +283,7 @@ def read_gltf_motion(path: str | pathlib.Path, animation: int = 0) -> BvhClip:
             rest[j] = (above(joints[j])[0] @ dloc[j]) if p < 0 else rest[p] @ dloc[j]
     names = [g.nodes[n].name or f"node_{n}" for n in joints]
     return clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(world[..., :3, :3]),
-                           world[..., :3, 3], 1.0 / fps)  # fmt: skip
+                           world[..., :3, 3], 1.0 / fps, source)  # fmt: skip
 
 
 def _same_scale(a: np.ndarray, b: np.ndarray, parents: list[int]) -> bool:
@@ -346,12 +347,12 @@ def read_fbx_motion(path: str | pathlib.Path) -> BvhClip:
         p = n.parent
         world[n.element_id] = local if p is None or p.element_id not in world else world[p.element_id] @ local
     W = np.stack([world[n.element_id] for n in order], 1)  # (T, J, 4, 4)
-    rest = _fbx_bind(scene, order)
+    rest, source = _fbx_bind(scene, order), "the bind pose"
     if rest is None or not _same_scale(rest[:, :3, 3], W[0, :, :3, 3], parents):
-        rest = W[0]
+        rest, source = W[0], "the first frame (the file has no bind pose)"
     names = [n.name for n in order]
     return clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(W[..., :3, :3]),
-                           W[..., :3, 3], 1.0 / fps)  # fmt: skip
+                           W[..., :3, 3], 1.0 / fps, source)  # fmt: skip
 
 
 def _fbx_bind(scene, order) -> np.ndarray | None:
@@ -379,10 +380,3 @@ def _fbx_bind(scene, order) -> np.ndarray | None:
     if not all(n.element_id in bind for n in order):
         return None
     return np.stack([bind[n.element_id] for n in order])
-
-
-def rest_pose_source(clip_path: str | pathlib.Path) -> str:
-    """Where a file's rest pose comes from, for the report."""
-    ext = pathlib.Path(clip_path).suffix.lower()
-    return {".bvh": "the file's offsets", ".glb": "the skin's bind pose or the nodes' transforms",
-            ".gltf": "the skin's bind pose or the nodes' transforms", ".fbx": "the bind pose, else the first frame"}.get(ext, "")  # fmt: skip

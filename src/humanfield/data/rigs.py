@@ -609,6 +609,7 @@ class RigReport:
         arm_angles: (left, right) upper arms' angle below the horizontal at rest, degrees.
         rest: "T-pose", "A-pose" or a description of the arm angle.
         up, forward: the file's up and facing axes ("+Y", "+Z", ...).
+        rest_source: where the rest pose came from (the clip's ``rest_source``).
     """
 
     convention: str
@@ -622,11 +623,12 @@ class RigReport:
     rest: str
     up: str
     forward: str
+    rest_source: str = ""
 
     def lines(self) -> list[str]:
         out = [f"skeleton: {self.convention} names" + (" (joints found by name)" if self.method == "names" else " (joints found by the tree's structure)"),
                f"units: {self.units} (a skeleton {self.height_m:.2f} m tall), up {self.up}, facing {self.forward}",
-               f"rest pose: {self.rest} (arms {self.arm_angles[0]:.0f} and {self.arm_angles[1]:.0f} deg below horizontal)"]  # fmt: skip
+               f"rest pose: {self.rest} (arms {self.arm_angles[0]:.0f} and {self.arm_angles[1]:.0f} deg below horizontal), from {self.rest_source}"]  # fmt: skip
         out += [f"  {src:<28s} -> {', '.join(bones)}" for src, bones in self.mapping]
         if self.absorbed:
             out.append(f"  absorbed (drive nothing): {', '.join(self.absorbed)}")
@@ -665,4 +667,25 @@ def describe(clip: BvhClip, h: Humanoid, skeleton: SkeletonMap | None = None) ->
     absorbed = [n for n in clip.names if n not in used]
     return RigReport(convention=h.convention, method=h.method, mapping=mapping, absorbed=absorbed, units=units,
                      metres_per_unit=mpu, height_m=height * mpu, arm_angles=(angles[0], angles[1]), rest=rest,
-                     up=_axis_name(up_file), forward=_axis_name(-h.axes[1]))  # fmt: skip
+                     up=_axis_name(up_file), forward=_axis_name(-h.axes[1]), rest_source=clip.rest_source)  # fmt: skip
+
+
+def plan(clip: BvhClip, model) -> tuple[SkeletonMap, RigReport]:
+    """The skeleton map for a clip (as :func:`~humanfield.data.mocap.detect_skeleton`) and the
+    report of what was found."""
+    from humanfield.data.mocap import anny_skeleton_map
+
+    if {"root", *model.joint_names} <= set(clip.names):
+        sk = anny_skeleton_map(model)
+        tree = _Tree(clip)
+        found = {"chest": tree.index("spine01"), "L": {"foot": tree.index("foot.L"), "upperarm": tree.index("upperarm01.L"),
+                 "upleg": tree.index("upperleg01.L")}, "R": {"foot": tree.index("foot.R"), "upperarm": tree.index("upperarm01.R"),
+                 "upleg": tree.index("upperleg01.R")}}  # fmt: skip
+        limbs = {s: Limbs(upleg=f"upperleg01.{s}", leg=f"lowerleg01.{s}", foot=f"foot.{s}", upperarm=f"upperarm01.{s}",
+                          forearm=f"lowerarm01.{s}", hand=f"wrist.{s}") for s in SIDES}  # fmt: skip
+        h = Humanoid(hips="root", spine=ANNY_SPINE, neck=ANNY_NECK, head="head", head_end=None, limbs=limbs,
+                     axes=_axes(tree, found), method="names", convention="anny")  # fmt: skip
+        return sk, describe(clip, h, sk)
+    h = identify(clip)
+    sk = skeleton_map(h)
+    return sk, describe(clip, h, sk)

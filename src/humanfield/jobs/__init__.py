@@ -38,10 +38,11 @@ _WHERE = {
     **dict.fromkeys(("fit_scan", "fit_points", "repose", "FitResult", "ReposeResult"), "humanfield.jobs.scan"),
     **dict.fromkeys(("mesh", "render", "sample", "synthetic_scan", "MeshResult", "RenderResult", "SampleResult", "SyntheticScanResult"),
                     "humanfield.jobs.body"),
-    **dict.fromkeys(("animate", "mocap_import", "mocap_preview", "AnimateResult", "MocapResult", "PreviewResult"), "humanfield.jobs.motion"),
+    **dict.fromkeys(("animate", "mocap_import", "mocap_export", "mocap_preview", "AnimateResult", "MocapResult", "ExportResult",
+                     "PreviewResult"), "humanfield.jobs.motion"),
     **dict.fromkeys(("ReconstructOptions", "RegressOptions", "FitOptions", "FitPointsOptions", "ReposeOptions", "AnimateOptions",
                      "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions",
-                     "MocapPreviewOptions", "EvalOptions"), "humanfield.jobs.options"),
+                     "MocapExportOptions", "MocapPreviewOptions", "EvalOptions"), "humanfield.jobs.options"),
     **dict.fromkeys(("evaluate", "EvalResult"), "humanfield.jobs.learn"),
 }  # fmt: skip
 
@@ -61,9 +62,9 @@ def __dir__() -> list[str]:
 __all__ = [
     "HumanfieldError", "InputError", "JOBS", "Request", "run",
     "reconstruct", "regress", "fit_scan", "fit_points", "repose", "animate", "mesh", "render",
-    "sample", "synthetic_scan", "mocap_import", "mocap_preview", "evaluate",
+    "sample", "synthetic_scan", "mocap_import", "mocap_export", "mocap_preview", "evaluate",
     "ReconstructOptions", "RegressOptions", "FitOptions", "FitPointsOptions", "ReposeOptions", "AnimateOptions",
-    "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions", "MocapPreviewOptions", "EvalOptions",
-    "PhotoResult", "RegressResult", "FitResult", "ReposeResult", "AnimateResult", "MeshResult", "RenderResult",
-    "SampleResult", "SyntheticScanResult", "MocapResult", "PreviewResult", "EvalResult",
+    "MeshOptions", "RenderOptions", "SampleOptions", "SyntheticScanOptions", "MocapImportOptions", "MocapExportOptions", "MocapPreviewOptions",
+    "EvalOptions", "PhotoResult", "RegressResult", "FitResult", "ReposeResult", "AnimateResult", "MeshResult", "RenderResult",
+    "SampleResult", "SyntheticScanResult", "MocapResult", "ExportResult", "PreviewResult", "EvalResult",
 ]  # fmt: skip

@@ -159,14 +159,17 @@ class ReposeOptions:
 
 @dataclasses.dataclass
 class AnimateOptions:
-    """``animate``: a fitted person moved by a BVH clip, as an animated, rigged glTF.
+    """``animate``: a fitted person moved by a motion clip, as an animated, rigged glTF (or
+    the retargeted motion as a BVH on Anny's skeleton).
 
     Attributes:
-        motion: the BVH clip (CMU/cgspeed or Anny skeleton), retargeted onto the person.
+        motion: the clip (.bvh of any humanoid rig, .glb/.gltf, .fbx), retargeted onto the person.
         fps: keep about this many frames per second (None: all of the clip's).
         influences: skinning weights per vertex, 4, 8 or 12 (12: Anny's own deformation).
         dressed: include the dressed surface when the person has one.
         in_place: keep the person where the fit put them (the clip's root path starts there).
+        format: "glb" (the rigged, animated person) or "bvh" (the motion on Anny's skeleton, in
+            metres, Y up); None: from the output file's extension.
     """
 
     motion: str
@@ -174,6 +177,7 @@ class AnimateOptions:
     influences: int = 4
     dressed: bool = True
     in_place: bool = False
+    format: str | None = None
 
 
 @dataclasses.dataclass
@@ -284,11 +288,28 @@ class SyntheticScanOptions:
 
 @dataclasses.dataclass
 class MocapImportOptions:
-    """``mocap import``: a BVH clip retargeted to Anny body parameters per frame.
+    """``mocap import``: a motion clip (BVH of any humanoid rig, glTF/GLB, FBX) retargeted to
+    Anny body parameters per frame.
 
     Attributes:
         fps: keep about this many frames per second (None: all).
         shape: phenotypes as JSON text or a dict, e.g. ``{"height": 0.8}`` (None: the mean body).
+        report: also say which joint went where, the units and the rest pose found.
+    """
+
+    fps: float | None = None
+    shape: Any = None
+    report: bool = False
+
+
+@dataclasses.dataclass
+class MocapExportOptions:
+    """``mocap export``: a motion (``mocap import``'s .npz, or any clip, retargeted) written as
+    a BVH on Anny's skeleton (metres, Y up; Blender and the other tools import it).
+
+    Attributes:
+        fps: keep about this many frames per second (None: all).
+        shape: for a clip input, the phenotypes of the body it drives (None: the mean body).
     """
 
     fps: float | None = None

@@ -125,7 +125,17 @@ def _synthetic_scan(r: Request, progress: Progress, echo: Echo):
 def _mocap_import(r: Request, progress: Progress, echo: Echo):
     from humanfield.jobs.motion import mocap_import
 
-    return _said(mocap_import(r.inputs[0], r.options, out_name=r.out), r, echo)
+    res = _said(mocap_import(r.inputs[0], r.options, out_name=r.out), r, echo)
+    if r.options.report:
+        for line in res.report.lines():
+            echo(line)
+    return res
+
+
+def _mocap_export(r: Request, progress: Progress, echo: Echo):
+    from humanfield.jobs.motion import mocap_export
+
+    return _said(mocap_export(r.inputs[0], r.options, out_name=r.out), r, echo)
 
 
 def _mocap_preview(r: Request, progress: Progress, echo: Echo):
@@ -157,6 +167,7 @@ JOBS: dict[str, JobSpec] = {s.name: s for s in (
     JobSpec("sample", opts.SampleOptions, _sample, False),
     JobSpec("synthetic-scan", opts.SyntheticScanOptions, _synthetic_scan, False),
     JobSpec("mocap-import", opts.MocapImportOptions, _mocap_import, False),
+    JobSpec("mocap-export", opts.MocapExportOptions, _mocap_export, False),
     JobSpec("mocap-preview", opts.MocapPreviewOptions, _mocap_preview, False),
     JobSpec("eval", opts.EvalOptions, _evaluate, True),
 )}  # fmt: skip
