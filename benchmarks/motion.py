@@ -1,8 +1,9 @@
 """Real-motion benchmarks (issue 12): BVH forward kinematics against bvhio, retargeting limb
 directions over every shipped clip, the learned pose prior on held-out subjects, and the
-training-data engine's throughput.
+training-data engine's throughput. Issue 37: every shipped clip in every rig convention (rigs)
+and the import of a 10-minute 120 fps clip (import-speed).
 
-    .venv/bin/python benchmarks/motion.py [--only fk retarget prior engine] [--batches 20]
+    .venv/bin/python benchmarks/motion.py [--only fk retarget prior engine rigs import-speed] [--batches 20]
 
 Prints one line per figure and writes benchmarks/results/motion.json (kept for the cases not
 rerun).
@@ -109,9 +110,70 @@ def case_engine(model, batches: int) -> dict:
             "target": ">= 100 examples/s mask + keypoints at 128^2; >= 5 examples/s with the volumes"}  # fmt: skip
 
 
+def case_rigs(model, step: int = 4) -> dict:
+    """Every shipped clip (every ``step``-th frame) written in every convention and variant
+    (tests/test_rigs.py's list), imported, against the original's import: the mean and worst
+    angle between Anny's limb directions; and the Blender-written files against their sources."""
+    from test_rigs import FIXTURES, _pose_error, angles, limb_dirs, variants
+
+    from humanfield.data import mocap, motion_files
+
+    per: dict[str, list[float]] = {}
+    worst: dict[str, float] = {}
+    t0 = time.perf_counter()
+    paths = sorted(CLIPS.glob("*/*.bvh"))
+    for path in paths:
+        clip = mocap.parse_bvh(path).subsample(step)
+        ref = limb_dirs(model, mocap.retarget(clip, model, ground=False).params)
+        for key, (v, _) in variants(clip).items():
+            e = angles(limb_dirs(model, mocap.retarget(v, model, ground=False).params), ref)
+            per.setdefault(key, []).append(float(e.mean()))
+            worst[key] = max(worst.get(key, 0.0), float(e.max()))
+    files = {}
+    for fixture, source in (("walk_blender.fbx", "walk.bvh"), ("walk_blender.glb", "walk.bvh"), ("mixamo_apose_blender.fbx", "mixamo_apose_source.bvh")):
+        got = mocap.retarget(motion_files.read_motion(FIXTURES / fixture), model, ground=False).params
+        ref = mocap.retarget(mocap.parse_bvh(FIXTURES / source), model, ground=False).params
+        e = _pose_error(model, got, ref)
+        files[fixture] = {"mean_deg": float(e.mean()), "max_deg": float(e.max())}
+    return {"case": "rigs", "clips": len(paths), "seconds": time.perf_counter() - t0,
+            "variants": {k: {"mean_deg": float(np.mean(v)), "max_deg": worst[k]} for k, v in per.items()}, "blender_files": files}  # fmt: skip
+
+
+def case_import_speed(model, minutes: float = 10.0, fps: int = 120) -> dict:
+    """A clip of ``minutes`` at ``fps`` (a real CMU walk, 35_01, repeated) written as BVH and
+    imported: parse, retarget, ground (the lowest skin point over every frame), save."""
+    import dataclasses
+    import tempfile
+
+    from humanfield.data import mocap
+
+    base = mocap.parse_bvh(CLIPS / "35" / "35_01.bvh")
+    T = int(minutes * 60 * fps)
+    clip = dataclasses.replace(base, motion=np.tile(base.motion, (T // base.num_frames + 1, 1))[:T], frame_time=1.0 / fps)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "long.bvh"
+        path.write_text(mocap.format_bvh(clip, precision=4))
+        mocap.retarget(base, model)  # warm: the model's kernels and caches, as in a running session
+        t = {"start": time.perf_counter()}
+        parsed = mocap.parse_bvh(path)
+        t["parse"] = time.perf_counter()
+        motion = mocap.retarget(parsed, model, ground=False)
+        t["retarget"] = time.perf_counter()
+        low = mocap.lowest_point(model, motion.params)
+        motion.params.transl[:, 2] -= low
+        t["ground"] = time.perf_counter()
+        mocap.save_motion(motion, pathlib.Path(tmp) / "long.npz")
+        t["save"] = time.perf_counter()
+        mb = path.stat().st_size / 1e6
+    keys = list(t)
+    stages = {k: t[k] - t[keys[i - 1]] for i, k in enumerate(keys) if i}
+    return {"case": "import-speed", "frames": T, "fps": fps, "bvh_mb": mb, "seconds": t["save"] - t["start"],
+            "stages_s": stages, "torch_threads": torch.get_num_threads()}  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", choices=["fk", "retarget", "prior", "engine"])
+    ap.add_argument("--only", nargs="+", choices=["fk", "retarget", "prior", "engine", "rigs", "import-speed"])
     ap.add_argument("--batches", type=int, default=20)
     args = ap.parse_args()
     from humanfield.body import load_body_model
@@ -122,9 +184,12 @@ def main() -> None:
     rows = []
     for name in todo:
         r = {"fk": case_fk, "retarget": lambda: case_retarget(model), "prior": lambda: case_prior(model),
-             "engine": lambda: case_engine(model, args.batches)}[name]()  # fmt: skip
+             "engine": lambda: case_engine(model, args.batches), "rigs": lambda: case_rigs(model),
+             "import-speed": lambda: case_import_speed(model)}[name]()  # fmt: skip
         rows.append(r)
-        print(json.dumps({k: v for k, v in r.items() if k != "per_clip_mean_deg"}), flush=True)
+        print(json.dumps({k: v for k, v in r.items() if k not in ("per_clip_mean_deg", "variants")}), flush=True)
+        for key, v in r.get("variants", {}).items():
+            print(f"  {key:24s} mean {v['mean_deg']:.3f} deg, worst {v['max_deg']:.3f} deg", flush=True)
     fresh = {r["case"] for r in rows}
     meta = {"python": platform.python_version(), "torch": torch.__version__, "cpus": __import__("os").cpu_count(), "machine": platform.machine()}
     OUT.write_text(json.dumps({"meta": meta, "rows": [r for r in old if r["case"] not in fresh] + rows}, indent=1))

@@ -178,6 +178,11 @@ def _make(d: pathlib.Path) -> dict[str, pathlib.Path]:
     put("words.bvh").write_text(BVH_HEAD + "MOTION\nFrames: 1\nFrame Time: 0.1\n" + "a " * 9 + "\n")
     cmu = CLIP.read_text()
     put("no_frames.bvh").write_text(cmu[: cmu.index("MOTION")] + "MOTION\nFrames: 0\nFrame Time: 0.1\n")  # a real skeleton
+    chain = "".join(f"JOINT j{k}\n{{\nOFFSET 0 1 0\nCHANNELS 3 Zrotation Yrotation Xrotation\n" for k in range(4)) + "}\n" * 4
+    put("chain.bvh").write_text("HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation\n"
+                                + chain + "}\nMOTION\nFrames: 1\nFrame Time: 0.1\n" + "0 " * 18 + "\n")  # fmt: skip
+    put("still.gltf").write_text(json.dumps({"asset": {"version": "2.0"}, "nodes": [{"name": "hips"}, {"name": "head"}]}))
+    put("clip.mp4").write_bytes(b"\0\0\0\x18ftypmp42")
     put("nan_offset.bvh").write_text(BVH_HEAD.replace("OFFSET 0 10 0", "OFFSET 0 nan 0", 1) + "MOTION\nFrames: 1\nFrame Time: 0.1\n" + "0 " * 9 + "\n")
     return p
 
@@ -244,6 +249,9 @@ REFUSED = [
     ("motion: words for numbers", "mocap import {words.bvh} --out {out}"),
     ("motion: zero frames", "mocap import {no_frames.bvh} --out {out}"),
     ("motion: NaN offset", "mocap import {nan_offset.bvh} --out {out}"),
+    ("motion: not a humanoid (a chain)", "mocap import {chain.bvh} --out {out}"),
+    ("motion: a glTF with no animation", "mocap import {still.gltf} --out {out}"),
+    ("motion: a video", "mocap import {clip.mp4} --out {out}"),
     ("motion: negative fps", f"mocap import {CLIP} --out {{out}} --fps -1"),
     ("repose: not a fit directory", "repose {d} --shape {{}} --out {out}"),
     ("animate: not a fit directory", f"animate {{d}} --motion {CLIP} --out {{out}}"),

@@ -282,8 +282,9 @@ def read_gltf_motion(path: str | pathlib.Path, animation: int = 0) -> BvhClip:
         for j, p in enumerate(parents):
             rest[j] = (above(joints[j])[0] @ dloc[j]) if p < 0 else rest[p] @ dloc[j]
     names = [g.nodes[n].name or f"node_{n}" for n in joints]
-    return clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(world[..., :3, :3]),
+    clip = clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(world[..., :3, :3]),
                            world[..., :3, 3], 1.0 / fps, source)  # fmt: skip
+    return _faced(clip)
 
 
 def _same_scale(a: np.ndarray, b: np.ndarray, parents: list[int]) -> bool:
@@ -306,11 +307,24 @@ def read_fbx_motion(path: str | pathlib.Path) -> BvhClip:
         scene = ufbx.load_file(str(path))
     except Exception as exc:
         raise BvhError(f"{path}: not a readable FBX file ({type(exc).__name__}: {str(exc)[:80]})") from None
-    nodes = list(scene.nodes)
+    # Everything is read into numpy inside _fbx_arrays, whose ufbx objects are all gone when it
+    # returns, before the scene is: freeing a scene under live node wrappers crashes ufbx 0.0.5.
+    try:
+        names, parents, rest, W, fps, source = _fbx_arrays(scene, path)
+    finally:
+        del scene
+    clip = clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(W[..., :3, :3]),
+                           W[..., :3, 3], 1.0 / fps, source)  # fmt: skip
+    return _faced(clip)
+
+
+def _fbx_arrays(scene, path: pathlib.Path):
+    """(names, parents, rest (J, 4, 4), world (T, J, 4, 4), fps, rest source) of an FBX scene."""
+    nodes = _items(scene.nodes)
     bones = [n for n in nodes if n.bone is not None]
     if not bones:
         raise BvhError(f"{path}: the file has no skeleton (no bone nodes)")
-    stacks = list(scene.anim_stacks)
+    stacks = _items(scene.anim_stacks)
     if not stacks:
         raise BvhError(f"{path}: the file has no animation (a motion clip needs one)")
     stack = stacks[0]
@@ -350,33 +364,43 @@ def read_fbx_motion(path: str | pathlib.Path) -> BvhClip:
     rest, source = _fbx_bind(scene, order), "the bind pose"
     if rest is None or not _same_scale(rest[:, :3, 3], W[0, :, :3, 3], parents):
         rest, source = W[0], "the first frame (the file has no bind pose)"
-    names = [n.name for n in order]
-    return clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(W[..., :3, :3]),
-                           W[..., :3, 3], 1.0 / fps, source)  # fmt: skip
+    names = [str(n.name) for n in order]
+    return names, parents, rest, W, fps, source
+
+
+def _faced(clip: BvhClip) -> BvhClip:
+    """A rest taken from a frame of the motion, turned to face along the file's axes."""
+    if "first frame" not in clip.rest_source and "nodes' own" not in clip.rest_source:
+        return clip
+    from humanfield.data import rigs
+
+    try:
+        return rigs.face_rest_forward(clip)
+    except BvhError:  # not a humanoid: the importer says so
+        return clip
+
+
+def _items(lst) -> list:
+    """A ufbx list as a Python list, by index (iterating some of ufbx 0.0.5's lists crashes)."""
+    return [lst[i] for i in range(len(lst))]
 
 
 def _fbx_bind(scene, order) -> np.ndarray | None:
-    """(J, 4, 4) bone-to-world bind matrices from the skin clusters or a bind pose; None when
-    the file has neither for every bone."""
+    """(J, 4, 4) bone-to-world bind matrices from the skin clusters; None unless every bone
+    has one. (The file's Pose objects are not read: ufbx 0.0.5's bindings crash on them.)"""
 
-    def m4(M) -> np.ndarray:
+    def m4(M) -> np.ndarray:  # ufbx matrices: four columns (x, y, z)
         out = np.eye(4)
-        for r in range(3):
-            for c in range(4):
-                out[r, c] = getattr(M, f"m{r}{c}")
+        for c in range(4):
+            v = getattr(M, f"c{c}")
+            out[:3, c] = (v.x, v.y, v.z)
         return out
 
     bind: dict[int, np.ndarray] = {}
-    try:
-        for cl in scene.skin_clusters:
-            if cl.bone_node is not None:
-                bind[cl.bone_node.element_id] = m4(cl.bind_to_world)
-        for pose in scene.poses:
-            if getattr(pose, "is_bind_pose", False):
-                for bp in pose.bone_poses:
-                    bind.setdefault(bp.bone_node.element_id, m4(bp.bone_to_world))
-    except AttributeError:
-        return None
+    clusters = _items(scene.skin_clusters)
+    for cl in clusters:
+        if cl.bone_node is not None:
+            bind[cl.bone_node.element_id] = m4(cl.bind_to_world)
     if not all(n.element_id in bind for n in order):
         return None
     return np.stack([bind[n.element_id] for n in order])

@@ -434,9 +434,10 @@ def _snap(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _axes(tree: _Tree, found: dict) -> np.ndarray:
+def _axes(tree: _Tree, found: dict, snap_sides: bool = True) -> np.ndarray:
     """File -> Anny rotation: up from the feet to the chest, left from the right to the left
-    upper arm, both snapped to coordinate axes (files use axis-aligned conventions)."""
+    upper arm, both snapped to coordinate axes (files use axis-aligned conventions; with
+    ``snap_sides`` False the left is kept as measured, horizontal)."""
     feet = (tree.pos[found["L"]["foot"]] + tree.pos[found["R"]["foot"]]) / 2
     up = _snap(tree.pos[found["chest"]] - feet)
     side = tree.pos[found["L"]["upperarm"]] - tree.pos[found["R"]["upperarm"]]
@@ -446,9 +447,25 @@ def _axes(tree: _Tree, found: dict) -> np.ndarray:
         side = side - (side @ up) * up
     if np.linalg.norm(side) < 1e-9:
         raise BvhError("not a humanoid skeleton: its left and right sides coincide")
-    left = _snap(side)
+    left = _snap(side) if snap_sides else side / np.linalg.norm(side)
     fwd = np.cross(left, up)
     return np.stack([left, -fwd, up])
+
+
+def face_rest_forward(clip: BvhClip) -> BvhClip:
+    """A clip whose rest is a frame of its motion (a file without a rest pose) faces anywhere
+    at rest; turn the rest about the up axis to the file's nearest axis-aligned facing (the
+    motion compensated, world positions unchanged), so that the rest alignment does not
+    twist the limbs to make up for the heading. Unchanged when the rest already faces so."""
+    from humanfield.data.rig_variants import rerest
+
+    tree = _Tree(clip)
+    found = _by_names(tree) or _by_structure(tree)
+    snapped, measured = _axes(tree, found), _axes(tree, found, snap_sides=False)
+    R = snapped.T @ measured  # file -> file: the measured facing onto the snapped one
+    if np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 1e-3:
+        return clip
+    return rerest(clip, {j: R for j in range(len(clip.names))})
 
 
 # ------------------------------------------------------------------------ conventions
