@@ -23,7 +23,7 @@ import pathlib
 
 import numpy as np
 
-from humanfield.data.mocap import BvhClip, BvhError, matrix_to_euler, parse_bvh
+from humanfield.data.bvh import BvhClip, BvhError, matrix_to_euler, parse_bvh
 
 FORMATS = (".bvh", ".glb", ".gltf", ".fbx")
 

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from humanfield.data.mocap import BvhClip, _min_rotation, euler_to_matrix, local_transforms, matrix_to_euler, rest_positions
+from humanfield.data.bvh import BvhClip, _min_rotation, euler_to_matrix, local_transforms, matrix_to_euler, rest_positions
 
 
 def rename(clip: BvhClip, names: dict[str, str]) -> BvhClip:

@@ -29,7 +29,7 @@ import re
 
 import numpy as np
 
-from humanfield.data.mocap import END_SITE, BoneMap, BvhClip, BvhError, SkeletonMap, rest_positions
+from humanfield.data.bvh import END_SITE, BoneMap, BvhClip, BvhError, SkeletonMap, rest_positions
 
 SIDES = ("L", "R")
 
@@ -690,7 +690,7 @@ def describe(clip: BvhClip, h: Humanoid, skeleton: SkeletonMap | None = None) ->
 def plan(clip: BvhClip, model) -> tuple[SkeletonMap, RigReport]:
     """The skeleton map for a clip (as :func:`~humanfield.data.mocap.detect_skeleton`) and the
     report of what was found."""
-    from humanfield.data.mocap import anny_skeleton_map
+    from humanfield.data.bvh import anny_skeleton_map
 
     if {"root", *model.joint_names} <= set(clip.names):
         sk = anny_skeleton_map(model)
