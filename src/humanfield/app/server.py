@@ -389,15 +389,16 @@ class Session:
     def _clip_pose(self, params):
         """The clip's pose at 'Clip frame', started where the person stands (None without a clip)."""
         from humanfield.data import mocap
+        from humanfield.data.motion_files import read_motion
 
         path, label = self._motion_choice()
         if path is None:
-            self.say("Choose a shipped clip or upload a BVH to pose the person from it.")
+            self.say("Choose a shipped clip or upload a BVH or FBX clip to pose the person from it.")
             return None
         key = (str(path), float(self.fps.value), tuple(round(x, 4) for x in params.shape[0].tolist()))
         if getattr(self, "_clip_cache", (None,))[0] != key:
             try:
-                clip = mocap.parse_bvh(path)
+                clip = read_motion(path)
                 clip = clip.subsample(max(1, int(round(clip.fps / float(self.fps.value)))))
                 frames = mocap.retarget(clip, self.app.model, shape=params.shape[0].double()).params
             except ValueError as exc:  # a BVH that is not a usable clip

@@ -39,7 +39,7 @@ def accepted_suffixes() -> dict[str, tuple[str, ...]]:
     from humanfield.io import IMAGE_SUFFIXES, MESH_SUFFIXES
     from humanfield.observe.scan import POINT_SUFFIXES
 
-    return {PHOTO: tuple(IMAGE_SUFFIXES), SCAN: tuple(MESH_SUFFIXES), POINTS: tuple(POINT_SUFFIXES), MOTION: (".bvh",)}
+    return {PHOTO: tuple(IMAGE_SUFFIXES), SCAN: tuple(MESH_SUFFIXES), POINTS: tuple(POINT_SUFFIXES), MOTION: (".bvh", ".fbx")}
 
 
 def safe_display_name(name: str) -> str:
@@ -69,10 +69,12 @@ def classify(name: str, data: bytes, limits: Limits, want: str | None = None) ->
     kinds = accepted_suffixes()
     if not any(suffix in s for s in kinds.values()):
         every = sorted({s for v in kinds.values() for s in v})
-        raise UploadError(f"{shown}: the app takes photos, scans, point clouds and BVH clips ({' '.join(every)}), not {suffix or 'files without a suffix'}")
+        raise UploadError(f"{shown}: the app takes photos, scans, point clouds and motion clips ({' '.join(every)}), not {suffix or 'files without a suffix'}")
     if suffix in kinds[MOTION]:
-        if not data.lstrip()[:9].upper().startswith(b"HIERARCHY"):
+        if suffix == ".bvh" and not data.lstrip()[:9].upper().startswith(b"HIERARCHY"):
             raise UploadError(f"{shown} is not a BVH file (it does not start with HIERARCHY)")
+        if suffix == ".fbx" and not (data[:18] == b"Kaydara FBX Binary" or b"FBXHeaderExtension" in data[:4096]):
+            raise UploadError(f"{shown} is not an FBX file (neither binary nor ASCII FBX)")
         return MOTION, suffix
     if suffix in kinds[PHOTO]:
         check_photo_header(shown, data, limits)
