@@ -287,20 +287,58 @@ def _axis_rotation(axis: str, degrees: np.ndarray) -> np.ndarray:
     return R
 
 
-def local_transforms(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame and joint, the local rotation (T, J, 3, 3) and translation (T, J, 3)."""
+def _local_joint_major(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations (J, T, 3, 3) and translations (J, T, 3), joint-major and contiguous (a
+    joint's frames side by side: batched 3x3 products run several times faster than on
+    frame-major strided slices)."""
     T, J = clip.num_frames, len(clip.names)
-    rot = np.broadcast_to(np.eye(3), (T, J, 3, 3)).copy()
-    trans = np.broadcast_to(clip.offsets, (T, J, 3)).copy()
+    rot = np.empty((J, T, 3, 3))
+    trans = np.empty((J, T, 3))
     for j, sl in enumerate(clip.channel_slices()):
         vals = clip.motion[:, sl]
+        trans[j] = clip.offsets[j]
+        rc = [c for c, name in enumerate(clip.channels[j]) if name.endswith("rotation")]
         for c, name in enumerate(clip.channels[j]):
-            axis = name[0]
-            if name.endswith("rotation"):
-                rot[:, j] = rot[:, j] @ _axis_rotation(axis, vals[:, c])
-            else:
-                trans[:, j, "XYZ".index(axis)] += vals[:, c]
+            if name.endswith("position"):
+                trans[j, :, "XYZ".index(name[0])] += vals[:, c]
+        order = "".join(clip.channels[j][c][0] for c in rc)
+        if not rc:
+            rot[j] = np.eye(3)
+        elif order == "ZYX":  # the common order (CMU, Anny's own), in closed form
+            z, y, x = (np.radians(vals[:, c]) for c in rc)
+            cz, sz, cy, sy, cx, sx = np.cos(z), np.sin(z), np.cos(y), np.sin(y), np.cos(x), np.sin(x)
+            R = rot[j]
+            R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+            R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+            R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = -sy, cy * sx, cy * cx
+        else:
+            R = _axis_rotation(order[0], vals[:, rc[0]])
+            for c in rc[1:]:
+                R = R @ _axis_rotation(clip.channels[j][c][0], vals[:, c])
+            rot[j] = R
     return rot, trans
+
+
+def _world_joint_major(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
+    """World rotations (J, T, 3, 3) and positions (J, T, 3), joint-major (see above)."""
+    rot, trans = _local_joint_major(clip)
+    world_r = np.empty_like(rot)
+    world_p = np.empty_like(trans)
+    for j, p in enumerate(clip.parents):
+        if p < 0:
+            world_r[j] = rot[j]
+            world_p[j] = trans[j]
+        else:
+            np.matmul(world_r[p], rot[j], out=world_r[j])
+            Wp, t = world_r[p], trans[j]
+            world_p[j] = world_p[p] + Wp[..., 0] * t[:, 0:1] + Wp[..., 1] * t[:, 1:2] + Wp[..., 2] * t[:, 2:3]
+    return world_r, world_p
+
+
+def local_transforms(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and joint, the local rotation (T, J, 3, 3) and translation (T, J, 3)."""
+    rot, trans = _local_joint_major(clip)
+    return rot.swapaxes(0, 1), trans.swapaxes(0, 1)
 
 
 def forward_kinematics(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
@@ -309,17 +347,8 @@ def forward_kinematics(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
     Float64, not differentiable (numpy). A joint's position is its parent's position plus the
     parent's world rotation applied to its local translation.
     """
-    rot, trans = local_transforms(clip)
-    world_r = np.empty_like(rot)
-    world_p = np.empty_like(trans)
-    for j, p in enumerate(clip.parents):
-        if p < 0:
-            world_r[:, j] = rot[:, j]
-            world_p[:, j] = trans[:, j]
-        else:
-            world_r[:, j] = world_r[:, p] @ rot[:, j]
-            world_p[:, j] = world_p[:, p] + np.einsum("tab,tb->ta", world_r[:, p], trans[:, j])
-    return world_r, world_p
+    world_r, world_p = _world_joint_major(clip)
+    return world_r.swapaxes(0, 1), world_p.swapaxes(0, 1)
 
 
 def rest_positions(clip: BvhClip) -> np.ndarray:

@@ -196,8 +196,16 @@ def retarget(
     heads = rest.joints[0].numpy()  # (J+1, 3) rest bone heads of this person
 
     M = skeleton.axes
-    world_r, world_p = forward_kinematics(clip)
-    A = M @ world_r @ M.T  # source world rotations in Anny axes
+    from humanfield.data.bvh import _world_joint_major
+
+    world_r, world_p = _world_joint_major(clip)  # (J, T, ...)
+    A_cache: dict[int, np.ndarray] = {}
+
+    def A(j: int) -> np.ndarray:  # source joint j's world rotations in Anny axes, (T, 3, 3)
+        if j not in A_cache:
+            A_cache[j] = M @ world_r[j] @ M.T
+        return A_cache[j]
+
     src_rest = rest_positions(clip) @ M.T
 
     # Rest alignment per chain, carried down from the nearest mapped ancestor.
@@ -235,13 +243,13 @@ def retarget(
         Q = _own_rest_alignment(model, shape[0], clip, M, src_rest, heads, Q)
 
     # Top-down: world rotation G per bone; local (world-aligned, anny "local-ref") D = G_p^T G.
-    G = {0: A[:, clip.index(skeleton.root)]}
+    G = {0: A(clip.index(skeleton.root))}
     D: dict[int, np.ndarray] = {}  # driven bones only (the others stay at rest: identity)
     for j in range(1, len(names)):
         Gp = G[parent[j]]
         if j in owner:
             m = skeleton.bones[owner[j]]
-            target = A[:, clip.index(m.source)] @ Q[j]
+            target = A(clip.index(m.source)) @ Q[j]
             L = np.swapaxes(Gp, -1, -2) @ target
             if m.split and len(m.bones) > 1:
                 step = _rotmat_power(L, 1.0 / len(m.bones))
@@ -264,7 +272,7 @@ def retarget(
         hip_a, ankle_a = (idx[b.bones[0]] for b in _leg_bones(skeleton, clip))
         anny_leg = np.linalg.norm(heads[ankle_a] - heads[hip_a])
         scale = float(anny_leg / max(src_leg, 1e-9))
-    root_p = world_p[:, clip.index(skeleton.root)] @ M.T * scale
+    root_p = world_p[clip.index(skeleton.root)] @ M.T * scale
     # Anny's root transform maps its rest head h0 to transl: put the head at the source root.
     transl = root_p
 
@@ -273,7 +281,11 @@ def retarget(
     rv = torch.zeros(T, len(names) - 1, 3, dtype=torch.float64)
     if D:
         keys = sorted(D)
-        rv[:, [k - 1 for k in keys]] = torch.from_numpy(rotmat_to_rotvec(np.stack([D[k] for k in keys], 1)))
+        out = np.empty((T, len(names) - 1, 3))
+        out[:] = 0.0
+        for k in keys:  # bone by bone: contiguous (T, 3, 3) blocks, no stacked copy
+            out[:, k - 1] = rotmat_to_rotvec(D[k])
+        rv = torch.from_numpy(out)
     go = torch.from_numpy(rotmat_to_rotvec(G[0]))
     params = BodyParams(
         global_orient=go.float(),
