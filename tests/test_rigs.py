@@ -276,3 +276,28 @@ def test_round_trips_animate_glb_and_bvh_out(body_model, tmp_path):
         assert mocap.load_motion(tmp_path / "back.npz", body_model).params.batch_size == ref.batch_size
     assert main(["mocap", "export", str(tmp_path / "back.npz"), "--out", str(tmp_path / "again.bvh")]) == 0
     assert mocap.parse_bvh(tmp_path / "again.bvh").num_frames == ref.batch_size
+
+
+def test_grounding_a_long_clip_is_exact_without_skinning_every_frame(body_model):
+    """lowest_point's bound-ordered search (the path of clips over 4 chunks) against skinning
+    every frame; the per-frame bounds never exceed the frame's true lowest point."""
+    import humanfield.data.mocap as mm
+
+    clip = mocap.parse_bvh(CLIPS / "01" / "01_01.bvh").subsample(2)  # climbing: hands and knees low too
+    params = mocap.retarget(clip, body_model, ground=False).params
+    p64 = params.to(dtype=torch.float64)
+    with torch.no_grad():
+        lows = torch.cat([body_model(p64[i : i + 64]).vertices[..., 2].amin(1) for i in range(0, p64.batch_size, 64)])
+    bounds = body_model.lowest_bounds(params)
+    assert bool((bounds <= lows + 1e-9).all()) and float((lows - bounds).mean()) < 0.01  # valid and tight (< 1 cm)
+    skinned = []
+    orig = mm._lowest_skinned
+    try:
+        mm._lowest_skinned = lambda model, p, frames, chunk: skinned.append(len(frames)) or orig(model, p, frames, chunk)
+        got = mocap.lowest_point(body_model, params, chunk=8)
+    finally:
+        mm._lowest_skinned = orig
+    with torch.no_grad():
+        brute = min(float(body_model(params[i : i + 64]).vertices[..., 2].min()) for i in range(0, params.batch_size, 64))
+    assert got == pytest.approx(brute, abs=1e-6)
+    assert sum(skinned) < params.batch_size / 2  # most frames never skinned

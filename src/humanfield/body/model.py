@@ -10,6 +10,7 @@ import abc
 import contextlib
 import dataclasses
 import functools
+import math
 import threading
 
 import numpy as np
@@ -466,9 +467,12 @@ class AnnyBody(BodyModel):
         U = getattr(self._model(torch.float64), "reference_bone_orientations", None)
         return P, (P[:, :3, :3].copy() if U is None else U.to(torch.float64).cpu().numpy())
 
-    def lowest_bounds(self, params: BodyParams) -> torch.Tensor:
+    def lowest_bounds(self, params: BodyParams, cutoff: float = math.inf) -> torch.Tensor:
         """(B,) per frame a lower bound (m) of the body's lowest skin height, cheap for long
         clips (no mesh): float64, no gradient; one person (every frame's shape equal).
+        ``cutoff``: bounds above it may be looser (a bone whose sphere stays above it in every
+        frame is bounded by its sphere alone), which callers that only need the frames below
+        it can afford.
 
         A skinned vertex is a blend of its bones' rigid copies, so it lies no lower than the
         lowest point of each bone's rigidly moved hull of the rest vertices it influences; the
@@ -504,9 +508,10 @@ class AnnyBody(BodyModel):
                         except QhullError:
                             pass
                     hulls.append((U[b] @ R[b].T @ (pts - h[b]).T) if len(pts) else None)  # (3, H) in G's frame
+                radii = [None if hb is None else float(np.linalg.norm(hb, axis=0).max()) for hb in hulls]
                 cache.clear()
-                cache[key] = (U, parent, q_off, hulls)
-            U, parent, q_off, hulls = cache[key]
+                cache[key] = (U, parent, q_off, hulls, radii)
+            U, parent, q_off, hulls, radii = cache[key]
             rv = torch.cat([p.global_orient[:, None], p.body_pose], 1)  # (B, J+1, 3)
             moved = (rv.abs().amax(0) > 0).nonzero()[:, 0].tolist()
             from scipy.spatial.transform import Rotation
@@ -526,7 +531,11 @@ class AnnyBody(BodyModel):
                     g[c] = (g[q][:, None, :] @ D[c])[:, 0] if c in D else g[q]
                     z[c] = z[q] + g[q] @ q_off[c]
                 if hulls[c] is not None:
-                    bound = np.minimum(bound, (g[c] @ hulls[c]).min(1) + z[c])
+                    sphere = z[c] - radii[c]  # the bone's vertices lie within radii[c] of its head
+                    if sphere.min() > cutoff:
+                        bound = np.minimum(bound, sphere)
+                    else:
+                        bound = np.minimum(bound, (g[c] @ hulls[c]).min(1) + z[c])
         return torch.from_numpy(bound)
 
     def skinning(self, params: BodyParams) -> "Skinning":

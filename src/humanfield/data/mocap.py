@@ -141,6 +141,32 @@ class Motion:
     scale: float
 
 
+def _threads(fn, items) -> list:
+    """``[fn(x) for x in items]`` on as many threads as torch uses (numpy releases the GIL in
+    its array loops: a long clip's per-bone work runs on every core)."""
+    items = list(items)
+    n = max(1, torch.get_num_threads())
+    if n == 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))
+
+
+def _parallel_fk(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
+    """The clip's world rotations (J, T, 3, 3) and positions (J, T, 3), frame chunks on threads."""
+    from humanfield.data.bvh import _world_joint_major
+
+    T = clip.num_frames
+    n = max(1, torch.get_num_threads())
+    if T < 4096 or n == 1:
+        return _world_joint_major(clip)
+    cuts = np.linspace(0, T, n + 1).astype(int)
+    parts = _threads(lambda k: _world_joint_major(dataclasses.replace(clip, motion=clip.motion[cuts[k] : cuts[k + 1]])), range(n))
+    return np.concatenate([p[0] for p in parts], 1), np.concatenate([p[1] for p in parts], 1)
+
+
 def _rotmat_power(R: np.ndarray, f: float) -> np.ndarray:
     """R^f for (..., 3, 3) rotations (through the rotation vector)."""
     from scipy.spatial.transform import Rotation
@@ -196,9 +222,7 @@ def retarget(
     heads = rest.joints[0].numpy()  # (J+1, 3) rest bone heads of this person
 
     M = skeleton.axes
-    from humanfield.data.bvh import _world_joint_major
-
-    world_r, world_p = _world_joint_major(clip)  # (J, T, ...)
+    world_r, world_p = _parallel_fk(clip)  # (J, T, ...)
     A_cache: dict[int, np.ndarray] = {}
 
     def A(j: int) -> np.ndarray:  # source joint j's world rotations in Anny axes, (T, 3, 3)
@@ -260,7 +284,7 @@ def retarget(
                     G[idx[b]] = g
             else:
                 D[j] = L
-                G[j] = Gp @ L
+                G[j] = target  # = Gp @ L
                 for b in m.bones[1:]:
                     G[idx[b]] = G[j]
         elif j not in G:  # undriven (and not inside a chain, whose bones were set above): at rest
@@ -283,8 +307,10 @@ def retarget(
         keys = sorted(D)
         out = np.empty((T, len(names) - 1, 3))
         out[:] = 0.0
-        for k in keys:  # bone by bone: contiguous (T, 3, 3) blocks, no stacked copy
+        def convert(k):  # bone by bone: contiguous (T, 3, 3) blocks, no stacked copy
             out[:, k - 1] = rotmat_to_rotvec(D[k])
+
+        _threads(convert, keys)
         rv = torch.from_numpy(out)
     go = torch.from_numpy(rotmat_to_rotvec(G[0]))
     params = BodyParams(
@@ -324,9 +350,17 @@ def lowest_point(model, params: BodyParams, chunk: int = 256, tolerance: float =
     T = params.batch_size
     if T <= 4 * chunk or not bool((params.shape == params.shape[:1]).all()):
         return _lowest_skinned(model, params, torch.arange(T), chunk)
-    bound = torch.cat([model.lowest_bounds(params[i : i + 16384]) for i in range(0, T, 16384)])
+    # In chunks, on as many threads as torch uses (numpy's products release the GIL); the first
+    # chunk alone, as it builds the person's hulls.
+    # A first answer from a few frames caps what matters: bones that stay above it need no hull.
+    some = torch.linspace(0, T - 1, chunk // 4).long()
+    cap = _lowest_skinned(model, params, some, chunk)
+    starts = list(range(0, T, 16384))
+    parts = [model.lowest_bounds(params[: starts[1] if len(starts) > 1 else T], cutoff=cap)]
+    parts += _threads(lambda i: model.lowest_bounds(params[i : i + 16384], cutoff=cap), starts[1:])
+    bound = torch.cat(parts)
     order = torch.argsort(bound)
-    low = math.inf
+    low = cap
     for i in range(0, T, chunk):
         if float(bound[order[i]]) >= low - tolerance:
             break
