@@ -94,6 +94,39 @@ def test_every_variant_imports_to_the_same_pose(clips, body_model):
             assert err.max() <= 1.0, (key, err.max())
 
 
+def test_extra_links_and_twist_bones_are_absorbed(clips, body_model):
+    """Extra joints the rig has and Anny's map does not use: links inside a chain (a sixth and
+    seventh spine joint, a second thigh link) and twist leaves lying on the upper arms and
+    thighs, named (Unreal-style) or not at all."""
+    clip = clips["05_02"]
+    ref = limb_dirs(body_model, mocap.retarget(clip, body_model, ground=False).params)
+    v = rv.split_bone(clip, "Spine", "SpineExtra", 0.5)
+    v = rv.split_bone(v, "Spine1", "SpineExtra2", 0.3)
+    v = rv.split_bone(v, "LeftLeg", "LeftUpLegPart", 0.5)  # a second thigh link, Rigify-style
+    v = rv.add_leaf(v, "LeftArm", "LeftForeArm", "upperarm_twist_01_l")
+    v = rv.add_leaf(v, "RightUpLeg", "RightLeg", "thigh_twist_01_r")
+    _, P0 = mocap.forward_kinematics(clip)
+    _, P1 = mocap.forward_kinematics(v)
+    assert np.abs(P1[:, [v.index(n) for n in clip.names]] - P0).max() < 1e-9  # the same motion
+    for variant in (v, rv.rename(v, {**rv.CMU_RENAMES["rigify"], "LeftUpLegPart": "DEF-thigh.L.001"})):
+        h = rigs.identify(variant)
+        assert h.method == "names" and len(h.spine) == 5
+        err = angles(limb_dirs(body_model, mocap.retarget(variant, body_model, ground=False).params), ref)
+        # limbs exact; the spine's bend is spread over other links (an unrotated extra link takes
+        # its parent's rotation where the original split it), so its chord moves a little
+        limbs, spine = err[:, [k for k in range(err.shape[1]) if k not in (10, 11)]], err[:, [10, 11]]
+        assert limbs.max() < 0.5 and spine.max() < 5.0, (limbs.max(), spine.max())
+        rep = rigs.describe(variant, h)
+        assert "upperarm_twist_01_l" in rep.absorbed and "thigh_twist_01_r" in rep.absorbed
+    # names that say nothing: the structure skips the twist leaves (the in-chain thigh link is
+    # beyond what lengths alone can tell, so that one is left out here)
+    w = rv.add_leaf(rv.add_leaf(rv.split_bone(clip, "Spine", "SpineExtra"), "LeftArm", "LeftForeArm", "t1"), "RightUpLeg", "RightLeg", "t2")
+    h = rigs.identify(rv.anonymous(w, seed=5))
+    assert h.method == "structure"
+    err = angles(limb_dirs(body_model, mocap.retarget(rv.anonymous(w, seed=5), body_model, ground=False).params), ref)
+    assert err[:, [k for k in range(err.shape[1]) if k not in (10, 11)]].max() < 0.5 and err[:, [10, 11]].max() < 5.0
+
+
 def test_the_report_maps_each_convention_to_the_right_joints(clips):
     clip = clips["35_01"]
     truth = rigs.identify(clip).roles()  # the CMU names of every role

@@ -198,3 +198,37 @@ def reaxis(clip: BvhClip, R: np.ndarray) -> BvhClip:
             motion[:, idx] = motion[:, idx] @ R.T
     out = dataclasses.replace(clip, offsets=clip.offsets @ R.T, end_sites={j: R @ e for j, e in clip.end_sites.items()}, motion=motion)
     return _with_rotations(out, new)
+
+
+def _insert(clip: BvhClip, at: int, name: str, parent: int, offset: np.ndarray, reparent: int | None) -> BvhClip:
+    """A joint ``name`` inserted at file position ``at`` under ``parent`` with ``offset`` and
+    zero rotation channels; ``reparent``: a joint that becomes its child (offset reduced)."""
+    names = clip.names[:at] + [name] + clip.names[at:]
+    old_to_new = {j: (j if j < at else j + 1) for j in range(len(clip.names))}
+    parents = [old_to_new[int(p)] if p >= 0 else -1 for p in clip.parents]
+    parents = parents[:at] + [old_to_new[parent]] + parents[at:]
+    offsets = np.concatenate([clip.offsets[:at], offset[None], clip.offsets[at:]])
+    if reparent is not None:
+        parents[old_to_new[reparent]] = at
+        offsets[old_to_new[reparent]] = clip.offsets[reparent] - offset
+    channels = clip.channels[:at] + [["Zrotation", "Yrotation", "Xrotation"]] + clip.channels[at:]
+    cols = sum(len(c) for c in clip.channels[:at])
+    motion = np.concatenate([clip.motion[:, :cols], np.zeros((clip.num_frames, 3)), clip.motion[:, cols:]], 1)
+    ends = {old_to_new[j]: e for j, e in clip.end_sites.items()}
+    return dataclasses.replace(clip, names=names, parents=np.array(parents), offsets=offsets, channels=channels, motion=motion, end_sites=ends)
+
+
+def split_bone(clip: BvhClip, child: str, name: str, fraction: float = 0.5) -> BvhClip:
+    """An extra link in a chain: ``name`` inserted part-way along the bone ending at ``child``
+    (a Rigify ``.001`` link, a sixth spine joint), at rest and never rotated; world positions
+    unchanged."""
+    c = clip.index(child)
+    p = int(clip.parents[c])
+    return _insert(clip, c, name, p, clip.offsets[c] * fraction, reparent=c)
+
+
+def add_leaf(clip: BvhClip, joint: str, toward: str, name: str, fraction: float = 0.5) -> BvhClip:
+    """A twist-like leaf: ``name`` under ``joint``, part-way towards its child ``toward``
+    (Unreal's ``upperarm_twist_01_l``), at rest; world positions of the others unchanged."""
+    j, t = clip.index(joint), clip.index(toward)
+    return _insert(clip, t + 1 if t + 1 <= len(clip.names) else len(clip.names), name, j, clip.offsets[t] * fraction, reparent=None)
