@@ -309,6 +309,11 @@ def test_round_trips_animate_glb_and_bvh_out(body_model, tmp_path):
         assert mocap.load_motion(tmp_path / "back.npz", body_model).params.batch_size == ref.batch_size
     assert main(["mocap", "export", str(tmp_path / "back.npz"), "--out", str(tmp_path / "again.bvh")]) == 0
     assert mocap.parse_bvh(tmp_path / "again.bvh").num_frames == ref.batch_size
+    # other tools' files drive animate directly
+    for clip_file in ("walk_blender.glb", "mixamo_apose_blender.fbx"):
+        out = tmp_path / f"{clip_file}.glb"
+        assert main(["animate", str(fit), "--motion", str(FIXTURES / clip_file), "--out", str(out), "--in-place"]) == 0
+        assert motion_files.read_motion(out).num_frames == 24
 
 
 def test_grounding_a_long_clip_is_exact_without_skinning_every_frame(body_model):
