@@ -66,6 +66,10 @@ def test_upload_checks_refuse_with_one_sentence_and_classify_by_content(tmp_path
     with pytest.raises(uploads.UploadError, match="a scan is one of"):
         uploads.classify("c.xyz", b"0 0 0\n", lim, want="scan")
     assert uploads.classify("w.bvh", b"  HIERARCHY\nROOT Hips", lim) == ("motion", ".bvh")
+    fbx = (pathlib.Path(__file__).parent / "data" / "mocap" / "walk_blender.fbx").read_bytes()[:4096]
+    assert uploads.classify("walk.FBX", fbx, lim) == ("motion", ".fbx")
+    with pytest.raises(uploads.UploadError, match="not an FBX file"):
+        uploads.classify("walk.fbx", b"HIERARCHY\n", lim)
 
 
 def test_uploads_land_under_the_session_folder_whatever_the_name(tmp_path):
