@@ -300,8 +300,6 @@ def retarget(
     # Anny's root transform maps its rest head h0 to transl: put the head at the source root.
     transl = root_p
 
-    import roma
-
     rv = torch.zeros(T, len(names) - 1, 3, dtype=torch.float64)
     if D:
         keys = sorted(D)

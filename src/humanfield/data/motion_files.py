@@ -298,24 +298,55 @@ def _same_scale(a: np.ndarray, b: np.ndarray, parents: list[int]) -> bool:
 # ------------------------------------------------------------------------ FBX
 def read_fbx_motion(path: str | pathlib.Path) -> BvhClip:
     """The bone skeleton and first animation stack of an FBX file as a BVH clip (module doc)."""
+    path = pathlib.Path(path)
+    names, parents, rest, W, fps, source = _fbx_arrays_isolated(path)
+    clip = clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(W[..., :3, :3]),
+                           W[..., :3, 3], 1.0 / fps, source)  # fmt: skip
+    return _faced(clip)
+
+
+def _fbx_arrays_isolated(path: pathlib.Path):
+    """:func:`_fbx_arrays` in a child process. ufbx 0.0.5's Python objects can crash the
+    interpreter when they are freed (seen at random, in a third to most of the runs of one
+    command on a skinned FBX), so the file is read in a process that writes the arrays and
+    leaves without freeing anything; a crash there becomes a one-line error here."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = pathlib.Path(tmp) / "fbx.npz"
+        code = "import sys; from humanfield.data.motion_files import _fbx_dump; _fbx_dump(sys.argv[1], sys.argv[2])"
+        run = subprocess.run([sys.executable, "-c", code, str(path), str(out)], capture_output=True, text=True)
+        if not out.exists():
+            said = (run.stderr.strip().splitlines() or [""])[-1]
+            if said.startswith("humanfield.data.bvh.BvhError: "):
+                raise BvhError(said.split(": ", 1)[1])
+            raise BvhError(f"{path}: the FBX reader failed (ufbx, exit status {run.returncode}){': ' + said[:120] if said else ''}")
+        with np.load(out, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            return meta["names"], meta["parents"], z["rest"], z["world"], meta["fps"], meta["source"]
+
+
+def _fbx_dump(path: str, out: str) -> None:
+    """The child of :func:`_fbx_arrays_isolated`: read, write, and exit at once (no teardown)."""
+    import json
+    import os
+
     try:
         import ufbx
     except ImportError:  # pragma: no cover - a dependency; the message says what to install
         raise BvhError("reading FBX needs the ufbx package: pip install ufbx") from None
-    path = pathlib.Path(path)
+    p = pathlib.Path(path)
     try:
-        scene = ufbx.load_file(str(path))
+        scene = ufbx.load_file(str(p))
     except Exception as exc:
-        raise BvhError(f"{path}: not a readable FBX file ({type(exc).__name__}: {str(exc)[:80]})") from None
-    # Everything is read into numpy inside _fbx_arrays, whose ufbx objects are all gone when it
-    # returns, before the scene is: freeing a scene under live node wrappers crashes ufbx 0.0.5.
-    try:
-        names, parents, rest, W, fps, source = _fbx_arrays(scene, path)
-    finally:
-        del scene
-    clip = clip_from_world(names, parents, _orthonormal(rest[:, :3, :3]), rest[:, :3, 3], _orthonormal(W[..., :3, :3]),
-                           W[..., :3, 3], 1.0 / fps, source)  # fmt: skip
-    return _faced(clip)
+        raise BvhError(f"{p}: not a readable FBX file ({type(exc).__name__}: {str(exc)[:80]})") from None
+    names, parents, rest, W, fps, source = _fbx_arrays(scene, p)
+    meta = json.dumps({"names": names, "parents": [int(x) for x in parents], "fps": float(fps), "source": source})
+    np.savez(out, rest=rest, world=W, meta=np.array(meta))
+    os._exit(0)
 
 
 def _fbx_arrays(scene, path: pathlib.Path):
@@ -355,7 +386,6 @@ def _fbx_arrays(scene, path: pathlib.Path):
     chain_nodes = [n for n in sorted(nodes, key=lambda n: n.node_depth) if n.element_id in needed]
     world: dict[int, np.ndarray] = {}
     anim = stack.anim
-    T = len(times)
     for n in chain_nodes:
         local = np.stack([mat(n.evaluate_transform(anim, float(t))) for t in times])
         p = n.parent
