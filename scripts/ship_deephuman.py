@@ -17,11 +17,13 @@ import shutil
 import sys
 
 
-def _last_log(run: pathlib.Path) -> dict | None:
+def _last_log(run: pathlib.Path, key: str | None = None) -> dict | None:
+    """The run's last log row (with ``key``: the last row holding it, e.g. a held-out one)."""
     path = run / "log.jsonl"
     if not path.is_file():
         return None
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if key is None or key in r]
     return rows[-1] if rows else None
 
 
@@ -40,7 +42,9 @@ def _trained_on(run: dict) -> str:
     model = run.get("model", {})
     if model.get("output") == "residual":
         text += (f"; H predicts the clothing on the body (its signed distance plus growth, removal bounded to {model.get('removal_bound', 0.03):g} m), "
-                 f"clamped to the mask's visual hull dilated by {model.get('hull_dilation', 1)} columns")  # fmt: skip
+                 f"clamped in training to the mask's visual hull dilated by {model.get('hull_dilation', 1)} columns; at inference "
+                 "(Detailer.predict) to the photo's perspective hull, every camera ray through the mask made to meet the surface, "
+                 "and the removal bounded to 1 cm on the lower legs, feet and head")  # fmt: skip
     if train.get("mirror"):
         text += f"; {train['mirror']:.0%} of the examples mirrored"
     if train.get("init"):
@@ -76,6 +80,7 @@ def main() -> None:
         **json.loads((run / "model.json").read_text()),
         "last_log": _last_log(run),
         "vol2vol_last_log": _last_log(pathlib.Path(args.vol2vol_run)) if args.vol2vol_run else None,
+        "vol2vol_last_val": _last_log(pathlib.Path(args.vol2vol_run), "val_iou_zshift") if args.vol2vol_run else None,
         "trained_on": _trained_on(json.loads(det.meta["run"])),
         "torch": torch.__version__,
         "note": args.note,

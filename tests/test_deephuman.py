@@ -547,7 +547,8 @@ def test_the_shipped_checkpoint_dresses_held_out_bodies_better_than_the_body_its
     body_iou, pred_iou = [], []
     for ex in examples_from_engine(body_model, eng, 0, cfg, extras=True):
         truth = unpack(ex["truth"], cfg.volume_shape)
-        res = det.predict(ex["estimate"], body_model.faces, body_model.semantics, ex["camera"], ex["mask"])
+        # On the example's own grid (a residual H's default output is twice as fine).
+        res = det.predict(ex["estimate"], body_model.faces, body_model.semantics, ex["camera"], ex["mask"], scale=1, parts=body_model.part)
         body_iou.append(float(iou_zshift(torch.from_numpy(res.body.astype(bool)), truth)[0]))
         pred_iou.append(float(iou_zshift(torch.from_numpy(res.probability > res.threshold), truth)[0]))
     assert len(pred_iou) == 4

@@ -351,3 +351,185 @@ def test_mask_jitter_grows_or_shrinks_the_mask_by_one_column():
     shrunk[3, 3] = 1.0
     assert torch.equal(out[0, 0], grown) and torch.equal(out[1, 0], shrunk)
     assert torch.equal(out[:, 1:], img[:, 1:])
+
+
+def _sphere_mask(cam, centre_c: torch.Tensor, radius: float) -> torch.Tensor:
+    """(H, W) bool, the exact silhouette of a camera-frame sphere: pixels whose ray passes
+    within ``radius`` of its centre."""
+    _, d = cam.rays()
+    d_c = d[0] @ cam.R[0].T  # camera-frame unit directions
+    along = d_c @ centre_c
+    dist2 = (centre_c @ centre_c) - along**2
+    return (dist2 < radius**2).reshape(cam.height, cam.width)
+
+
+def test_the_photo_hull_is_the_perspective_visual_hull_voxel_by_voxel():
+    """photo_hull against a naive per-voxel projection through Camera.project (world frame),
+    and on an analytic case: a sphere far off the optical axis, nearer than the grid's middle,
+    whose every voxel lies in the hull of its own exact silhouette (dilated by one pixel) while
+    the one-depth column hull at the grid's middle depth misses a good part of it."""
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_detail import columns_image, mask_pixels, photo_hull
+
+    cam = Camera.photo(96, 128, 110.0).to(dtype=torch.float32)
+    centre = torch.tensor([0.35, 0.55, 1.2])  # camera frame: right, down, 1.2 m ahead
+    sphere = _sphere_mask(cam, centre, 0.12)
+    assert 50 < int(sphere.sum()) < 4000
+    origin, voxel, shape = torch.tensor([0.1, 0.3, 1.0]), 0.02, (24, 26, 40)
+    hull = photo_hull(mask_pixels(sphere.float().numpy(), 1), cam, origin, voxel, shape)
+    # Naive: every voxel centre to the world, projected by the camera, looked up one by one.
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3).float()
+    pc = origin + voxel * idx
+    uv, z = cam.project(cam.camera_to_world(pc[None]))
+    dil = mask_pixels(sphere.float().numpy(), 1)
+    expect = torch.zeros(idx.shape[0], dtype=torch.bool)
+    for i in range(idx.shape[0]):
+        u, v = int(torch.round(uv[0, i, 0])), int(torch.round(uv[0, i, 1]))
+        if z[0, i] > 0 and 0 <= u < cam.width and 0 <= v < cam.height:
+            expect[i] = bool(dil[v, u])
+    assert torch.equal(hull.reshape(-1), expect)
+    inside = ((pc - centre).norm(dim=1) < 0.12).reshape(shape)
+    assert int(inside.sum()) > 300 and bool(hull[inside].all())
+    # The column hull at the grid's middle depth (1.39 m) puts the near sphere's columns elsewhere.
+    cols = columns_image(sphere.float()[None], cam, origin, voxel, shape, depth=float(origin[2]) + voxel * (shape[2] - 1) / 2)[0] >= 0.5
+    col_hull = cols.T[:, :, None].expand(shape)  # (X, Y) -> (X, Y, Z)
+    assert float(col_hull[inside].float().mean()) < 0.8  # 0.70: it misses 30 % of the sphere
+
+
+def test_every_camera_ray_through_the_mask_meets_the_surface():
+    """fill_photo_rays on a hand-built volume: a faint blob (below the level) and a bright one.
+    Afterwards every ray through a True pixel meets the level (checked by an independent
+    trilinear sampler, scipy's map_coordinates, at twice the rule's steps), rays that already
+    met it and voxels away from the faint blob are unchanged, and what was raised lies within
+    a cell of the faint blob's peak along each filled ray."""
+    from scipy.ndimage import map_coordinates
+
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_detail import fill_photo_rays
+
+    cam = Camera.photo(40, 40, 60.0).to(dtype=torch.float32)
+    origin, voxel, shape = torch.tensor([-0.3, -0.3, 0.7]), 0.02, (31, 31, 31)
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing="ij"), -1).float()
+    pc = origin + voxel * idx
+    faint = 0.2 * torch.exp(-((pc - torch.tensor([-0.1, 0.0, 1.0])).norm(dim=-1) / 0.05) ** 2)
+    bright = 0.9 * torch.exp(-((pc - torch.tensor([0.12, 0.0, 1.0])).norm(dim=-1) / 0.05) ** 2)
+    prob = faint + bright
+    inside = torch.zeros(40, 40, dtype=torch.bool)
+    inside[15:25, 8:32] = True  # across both blobs and the air around them
+
+    def ray_samples(p, u, v, steps=200):
+        z = np.linspace(0.7, 0.7 + voxel * 30, steps)
+        pts = np.stack([(u - cam.cx[0].item()) / 60.0 * z, (v - cam.cy[0].item()) / 60.0 * z, z], 1)
+        ijk = ((pts - origin.numpy()) / voxel).T
+        return ijk, map_coordinates(p.numpy(), ijk, order=1, mode="constant", cval=0.0)
+
+    def ray_max(p, u, v):
+        return float(ray_samples(p, u, v)[1].max())
+
+    def ray_peak(p, u, v):
+        ijk, val = ray_samples(p, u, v)
+        return torch.from_numpy(ijk[:, int(val.argmax())]).float()
+
+    out, filled = fill_photo_rays(prob, cam, origin, voxel, inside, 0.3)
+    met_before = {(v, u): ray_max(prob, u, v) >= 0.3 for v, u in inside.nonzero().tolist()}
+    assert 0 < sum(not m for m in met_before.values()) == filled
+    for (v, u), met in met_before.items():
+        assert ray_max(out, u, v) >= 0.3 - 1e-6  # every ray through the mask meets the level now
+    changed = out != prob
+    assert bool(changed.any()) and torch.allclose(out[changed], torch.full_like(out[changed], 0.35))
+    # The wall stands where each filled ray peaked (where the net hedged most): its peak, found
+    # by the independent sampler, lies within about a cell of a raised voxel.
+    raised = changed.nonzero().float()
+    for (v, u), met in met_before.items():
+        if not met:
+            peak = ray_peak(prob, u, v)
+            assert float((raised - peak).abs().amax(1).min()) <= 1.5
+    # Rays outside the mask are left alone: with only the mask's top rows, the bottom rows'
+    # rays that missed the level still miss it.
+    top = inside.clone()
+    top[20:] = False
+    out_top, filled_top = fill_photo_rays(prob, cam, origin, voxel, top, 0.3)
+    assert 0 < filled_top < filled
+    for (v, u), met in met_before.items():
+        if v >= 21 and not met:
+            assert ray_max(out_top, u, v) < 0.3
+
+
+def test_a_residual_detailer_fills_the_photo_mask_and_stays_inside_its_hull(body_model, posed_output):
+    """An untrained residual H given a mask wider than the body (the body's silhouette dilated
+    by 4 pixels, as clothes would be): the detailed surface's silhouette covers every pixel of
+    the mask but its outermost pixel ring, and adds nothing outside the hull (the mask dilated
+    by the margin), where only the body itself may show."""
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.models.deephuman_detail import mask_pixels
+    from humanfield.render.raster import render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    body_hit = render_mesh(v, posed_output.faces, cam).hit[0]
+    mask = mask_pixels(body_hit.numpy().astype(np.float32), 4).numpy().astype(np.float32)
+    det = Detailer(DeepHuman(DeepHumanConfig(**TINY)), Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.5})
+    res = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, hull_margin=0.01)
+    mesh = res.mesh()
+    hit = render_mesh(mesh.vertices.float(), mesh.faces, cam).hit[0]
+    eroded = mask_pixels(mask, -1)
+    assert float((hit & eroded).sum() / eroded.sum()) > 0.995
+    rows = np.flatnonzero(mask.any(1))
+    hull = mask_pixels(mask, max(1, round(0.01 * (rows[-1] - rows[0] + 1))) + 1)
+    assert int((hit & ~hull & ~body_hit).sum()) == 0
+    # The one-depth column rule (as trained) leaves much of the ring uncovered or spills past it.
+    cols = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, silhouette="columns").mesh()
+    hit_c = render_mesh(cols.vertices.float(), cols.faces, cam).hit[0]
+    iou = lambda a, b: float((a & b).sum() / (a | b).sum())  # noqa: E731
+    assert iou(hit, torch.from_numpy(mask > 0.5)) > iou(hit_c, torch.from_numpy(mask > 0.5))
+
+
+def test_part_bounds_keep_every_lower_leg_foot_and_head_voxel_against_an_eraser(body_model, posed_output):
+    """part_removal_scale against a brute-force nearest-vertex part lookup, and the Detailer
+    with an eraser H (it removes all it may and adds nothing): given the body's parts, every body
+    voxel of the lower legs, feet and head stays occupied (the 1 cm bound lies inside the
+    0.25 level's 1.1 cm), while without them the eraser thins those parts."""
+    from humanfield.body.parts import PART_NAMES
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.models.deephuman_detail import PART_BOUNDS, body_sdf, grid_around, part_removal_scale
+    from humanfield.render.raster import parity_occupancy, render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    cam32 = cam.to(dtype=torch.float32)
+    pc = cam32.world_to_camera(v[None].float())[0]
+    parts = body_model.part
+    shape = (32, 48, 32)
+    origin, voxel = grid_around(pc, shape, 0.08)
+    occ = parity_occupancy((pc - origin) / voxel, posed_output.faces, shape)
+    sdf = body_sdf(pc, posed_output.faces, occ, origin, voxel)
+    scale = part_removal_scale(pc, posed_output.faces, parts, sdf, origin, voxel, PART_BOUNDS, 0.03)
+    shell = (sdf <= 0) & (sdf > -0.03)
+    assert torch.equal(scale[~shell], torch.ones_like(scale[~shell]))
+    pts = origin + voxel * shell.nonzero().float()
+    nearest = parts[torch.cdist(pts, pc).argmin(1)]  # brute force: the nearest vertex's part
+    limb = torch.tensor([PART_NAMES[int(k)] in PART_BOUNDS for k in nearest])
+    expect = torch.where(limb, torch.tensor(1 / 3), torch.tensor(1.0))
+    assert float((scale[shell] - expect).abs().lt(1e-6).float().mean()) > 0.95  # nearest vertex vs nearest triangle corner
+    with pytest.raises(ValueError, match="unknown body parts"):
+        part_removal_scale(pc, posed_output.faces, parts, sdf, origin, voxel, {"tail": 0.01}, 0.03)
+
+    mask = render_mesh(v, posed_output.faces, cam).hit[0].numpy().astype(np.float32)
+    net = DeepHuman(DeepHumanConfig(**TINY))
+    with torch.no_grad():
+        net.vol2vol.up[-1].bias.copy_(torch.tensor([-1e4, 1e4]))
+    det = Detailer(net, Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.25})
+    kept = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, parts=parts)
+    thin = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask)
+    from humanfield.fields import MeshField
+
+    body = kept.body.astype(bool)
+    idx = torch.from_numpy(np.argwhere(body))
+    part = MeshField(pc, posed_output.faces, None, parts).query((torch.from_numpy(kept.origin).float() + kept.voxel * idx.float())[None], with_semantics=True).part[0]
+    on_limb = torch.tensor([PART_NAMES[int(k)] in PART_BOUNDS for k in part]).numpy()
+    limb_voxels = tuple(idx[on_limb].T.numpy())
+    assert on_limb.sum() > 1000
+    assert bool(kept.occupancy[limb_voxels].all())
+    assert float(thin.occupancy[limb_voxels].mean()) < 0.9

@@ -91,7 +91,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body_kind: str | None = 
             cam = ex["camera"]
             truth = unpack(ex["truth"], cfg.volume_shape)
             body = unpack(ex["body"], cfg.volume_shape)
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner)
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part)
             # The Detailer re-derives the body's voxels from the world-frame estimate; the round
             # trip through the camera can flip a voxel where a parity ray grazes an edge.
             differ = int((res.body != body.numpy()).sum())
@@ -318,7 +318,7 @@ def _detailer_speed(runs: int, median_s) -> dict:
     last = {}
 
     def step():
-        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine)
+        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine, parts=out.part)
         t = time.perf_counter()
         r.mesh()
         last.update(r.seconds, mesh=time.perf_counter() - t, grid=list(r.probability.shape))
@@ -441,7 +441,7 @@ def case_deephuman_fine(count: int = 32) -> dict:
                 break
             cam = ex["camera"]
             t0 = time.perf_counter()
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner)
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part)
             seconds = time.perf_counter() - t0
             shape = cfg.volume_shape
             origin, voxel = torch.from_numpy(np.asarray(ex["origin"])).float(), float(ex["voxel"])

@@ -81,7 +81,7 @@ class Session:
         self.upload = gui.add_upload_button("Upload a file", icon=None, hint="a photo of one person, a scan, a point cloud, or a BVH motion clip")
         self.mesh_as = gui.add_dropdown("Mesh files are", ("auto", "scans", "point clouds"), initial_value="auto",
                                         hint="a .ply / .obj / .glb with triangles is a scan by default, one without a cloud")  # fmt: skip
-        self.detail = gui.add_checkbox("Detailed surface (photos)", False, hint="also run the learned vol2vol detail (reconstruct --detail vol2vol)")
+        self.detail = gui.add_checkbox("Detailed surface (photos)", True, hint="DeepHuman's learned detail (reconstruct --detail full); off: the outline's dressed layer only (--detail none)")
         self.status = gui.add_markdown("Waiting for a file.")
         self.bar = gui.add_progress_bar(0.0, visible=False)
         with gui.add_folder("View"):
@@ -157,8 +157,8 @@ class Session:
         from humanfield.jobs import JOBS, Request
 
         options = JOBS[COMMANDS[kind]].options()
-        if kind == PHOTO and self.detail.value:
-            options.detail = "vol2vol"
+        if kind == PHOTO and not self.detail.value:
+            options.detail = "none"
         request = Request(COMMANDS[kind], [str(path)], str(out), options)
         self._submit(f"{COMMANDS[kind]} {shown}", request, lambda: self._show_result(out, kind, path))
 

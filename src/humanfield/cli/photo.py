@@ -47,9 +47,9 @@ def add_parsers(sub) -> None:
                    help="the fit's start: regress (the learned regressor's body and its depth, the starts as a fallback), fit (facing and "
                    "seated starts only); auto (default): regress with --shape-space phenotypes, else fit")
     p.add_argument("--checkpoint", help="with --init regress: an ImpHMR model.safetensors (default: the shipped one)")
-    p.add_argument("--detail", default="none", choices=["none", "vol2vol", "full"],
-                   help="vol2vol: DeepHuman's learned dressed occupancy (detailed.ply, occupancy.npz); full: its visible side moved to agree with the normal refinement")
-    p.add_argument("--detail-checkpoint", help="with --detail vol2vol: a vol2vol model.safetensors (humanfield train deephuman)")
+    p.add_argument("--detail", default="full", choices=["none", "vol2vol", "full"],
+                   help="full (default): DeepHuman's learned dressed surface (detailed.ply, occupancy.npz; dressed.ply fitted to it) with its visible side moved to agree with the normal refinement; vol2vol: without the refinement; none: the dressed layer from the mask's outline only")
+    p.add_argument("--detail-checkpoint", help="with --detail vol2vol or full: a DeepHuman model.safetensors (humanfield train deephuman; default: the shipped one)")
     p.set_defaults(func=cmd_job, request=request_reconstruct)
 
     p = sub.add_parser("regress", help="photos to bodies with the learned regressor alone (ImpHMR; no fitting), in one batch")

@@ -166,9 +166,21 @@ def outline_offsets(
     # mask. Spreading puts sleeve thickness on the shoulders' tops, say, where the outline
     # shows none; pull every such vertex back by its overshoot, a few times (moving along the
     # normal shifts the projection by less than the offset, so this converges from above).
-    nn_ = n.double().numpy()
-    vv = v.double().numpy()
-    for _ in range(config.carve_iters):
+    out = carve_offsets(out, v, n, cam, sd, config.carve_iters)
+    return np.clip(out, -config.max_in, config.max_out), contour
+
+
+def carve_offsets(offsets: np.ndarray, vertices: torch.Tensor, normals: torch.Tensor, camera: Camera, sd: np.ndarray, iters: int) -> np.ndarray:
+    """The visual-hull carve of per-vertex outward ``offsets`` (V,): every vertex whose displaced
+    point projects outside the mask (``sd`` its signed distance transform in pixels, > 0
+    outside) is pulled back by its overshoot, ``iters`` times (moving along the normal shifts
+    the projection by less than the offset, so this converges from above). Not differentiable."""
+    cam = camera.to(dtype=torch.float32)[0:1]
+    f = float(cam.fx[0])
+    out = np.array(offsets, dtype=np.float64)
+    nn_ = normals.detach().double().numpy()
+    vv = vertices.detach().double().numpy()
+    for _ in range(iters):
         moved = torch.from_numpy(vv + out[:, None] * nn_).float()
         uv2, z2 = cam.project(moved[None])
         uv2, z2 = uv2[0].numpy(), z2[0].numpy()
@@ -177,7 +189,7 @@ def outline_offsets(
         if not shrink.any():
             break
         out[shrink] = np.maximum(out[shrink] - over[shrink], 0.0)
-    return np.clip(out, -config.max_in, config.max_out), contour
+    return out
 
 
 def dressed_from_mask(
@@ -196,14 +208,32 @@ def dressed_from_mask(
     outline (see module doc). ``body_field``: that MeshField (with semantics) when the caller
     has made it, so that its tree and sign tables are built once. Returns the layer, the
     per-vertex offsets (V,) and figures."""
-    from scipy.spatial import cKDTree
-
     from humanfield.fields import MeshField
-    from humanfield.geometry import sample_surface
 
     t0 = time.perf_counter()
     body = body_field if body_field is not None else MeshField(body_vertices.detach().float(), faces, semantics=semantics.float())
     offsets, contour = outline_offsets(body_vertices, faces, rest_vertices, part, camera, mask, config, body)
+    mlp, info = residual_from_offsets(body, body_vertices, faces, offsets, config, progress)
+    info.update(
+        {
+            "seconds": time.perf_counter() - t0,
+            "contour_vertices": int(contour.sum()),
+            "offset_m": {"mean": float(offsets.mean()), "max": float(offsets.max()), "min": float(offsets.min())},
+        }
+    )
+    return mlp, offsets, info
+
+
+def residual_from_offsets(body, body_vertices: torch.Tensor, faces: torch.Tensor, offsets: np.ndarray, config: DressedConfig = DressedConfig(),
+                          progress=None) -> tuple[ResidualMLP, dict]:  # fmt: skip
+    """The residual layer of a body displaced by per-vertex ``offsets`` (V,) metres (outward >
+    0): the MLP is trained on ``config.samples`` points spread around the body (1 and 4 cm) with
+    targets s - offset(nearest vertex), so ``ResidualField(body, mlp)`` is that displaced body
+    and reposes with it. ``body`` is the body's MeshField with semantics."""
+    from scipy.spatial import cKDTree
+
+    from humanfield.geometry import sample_surface
+
     g = torch.Generator().manual_seed(config.train.seed)
     v = body_vertices.detach().double()
     pts, _, _, _ = sample_surface(v, faces, config.samples, generator=g)
@@ -214,13 +244,5 @@ def dressed_from_mask(
         s = body.query(x[None], with_semantics=True)
     bs, bc = s.sdf[0].float(), s.semantics[0].float()
     _, j = cKDTree(v.numpy()).query(x.double().numpy())
-    target = bs - torch.from_numpy(offsets[j]).float()
-    mlp, info = train_residual(bs, bc, target, config.train, progress)
-    info.update(
-        {
-            "seconds": time.perf_counter() - t0,
-            "contour_vertices": int(contour.sum()),
-            "offset_m": {"mean": float(offsets.mean()), "max": float(offsets.max()), "min": float(offsets.min())},
-        }
-    )
-    return mlp, offsets, info
+    target = bs - torch.from_numpy(np.asarray(offsets)[j]).float()
+    return train_residual(bs, bc, target, config.train, progress)

@@ -57,8 +57,8 @@ class ReconstructConfig:
         detail: "none", "vol2vol" (DeepHuman's learned dressed occupancy from the fitted body's
             semantic volume and the person mask: ``detailed.ply``, ``occupancy.npz``; the dressed
             residual layer is then fitted to that surface instead of the outline) or "full"
-            (then the visible side moved to agree with the normal refinement's map; the
-            checkpoint must have a trained refinement); ``detail_checkpoint``: its
+            (the default: then the visible side moved to agree with the normal refinement's
+            map; the checkpoint must have a trained refinement); ``detail_checkpoint``: its
             checkpoint (default: the shipped one).
     """
 
@@ -76,7 +76,7 @@ class ReconstructConfig:
     regressor_phenotypes: bool = False
     dressed_resolution: int = 128
     volume_shape: tuple[int, int, int] = (128, 192, 128)
-    detail: str = "none"
+    detail: str = "full"
     detail_checkpoint: str | None = None
     fit: PhotoFitConfig = dataclasses.field(default_factory=PhotoFitConfig)
     dressed_config: DressedConfig = dataclasses.field(default_factory=DressedConfig)
@@ -259,7 +259,7 @@ def reconstruct(
         t = time.perf_counter()
         progress("vol2vol", 0.0)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
-            output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full"
+            output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
@@ -309,9 +309,11 @@ def reconstruct(
 
 _REGRESSORS: dict = {}
 
-# The residual layer fitted to vol2vol's surface: the photo's small, fast layer (fit/dressed.py)
-# on samples of the detailed surface.
-DETAIL_RESIDUAL = ResidualTrainConfig(surface_samples=20000, space_samples=4000, steps=200, batch=1024, width=64, lr=5e-3, fourier=4)
+# The residual layer fitted to vol2vol's surface: the photo's small layer (fit/dressed.py) on
+# samples of the detailed surface. 200 steps at 5e-3 with 4 octaves underfit it (its silhouette
+# fell 0.05-0.12 IoU short of detailed.ply's on real photos); 1,200 at 1e-2 with 6 octaves
+# follow it within 0.02-0.07 for 1.8 s more (runs on 4 testdata people, 2026-12-24).
+DETAIL_RESIDUAL = ResidualTrainConfig(surface_samples=20000, space_samples=4000, steps=1200, batch=1024, width=64, lr=1e-2, fourier=6)
 
 
 def _regressor(cls, model, path, phenotypes=None):

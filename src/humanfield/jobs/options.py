@@ -46,7 +46,8 @@ class ReconstructOptions:
             body first); ``report.json``'s "init" says which ran.
         checkpoint: with ``init="regress"``, an ImpHMR ``model.safetensors`` (None: shipped).
         detail: "none", "vol2vol" (DeepHuman's learned occupancy: ``detailed.ply``,
-            ``occupancy.npz``) or "full" (its visible side moved by the normal refinement).
+            ``occupancy.npz``) or "full" (the default: its visible side moved by the normal
+            refinement).
         detail_checkpoint: a vol2vol ``model.safetensors`` (None: the shipped one).
     """
 
@@ -62,7 +63,7 @@ class ReconstructOptions:
     pose_prior: str = "hand"
     init: str = "auto"
     checkpoint: str | None = None
-    detail: str = "none"
+    detail: str = "full"
     detail_checkpoint: str | None = None
 
 

@@ -278,18 +278,21 @@ def hull_columns(mask: torch.Tensor, dilation: int) -> torch.Tensor:
     return m[:, 0] > 0.5
 
 
-def residual_logits(sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, temperature: float, bound: float,
+def residual_logits(sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, temperature: float, bound: float | torch.Tensor,
                     hull: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
     """Occupancy logits of the dressed person as the body plus clothing: s = d + R - A, logits
     = -s / temperature, with d the body's signed distance (B, 1, Z, Y, X) (metres, > 0 outside),
     A >= 0 what is added and R in [0, bound] what is removed (same shape). With ``hull`` (B, Y, X)
     bool, columns outside it get A = 0 and R = bound: nothing is added there, and only the body's
-    outer ``bound`` goes. Whatever A and R are, a voxel with d < -bound has s < 0: the body's
-    core never vanishes. Differentiable in A and R."""
+    outer ``bound`` goes (a float, or a tensor of ``removal``'s shape: a bound per voxel); a
+    (B, Z, Y, X) ``hull`` does the same voxel by voxel (the photo's
+    perspective hull, :func:`~humanfield.models.deephuman_detail.photo_hull`). Whatever A and R
+    are, a voxel with d < -bound has s < 0: the body's core never vanishes. Differentiable in A
+    and R."""
     if hull is not None:
-        h = hull[:, None, None]
+        h = hull[:, None, None] if hull.dim() == 3 else hull[:, None]
         growth = growth * h
-        removal = torch.where(h, removal, torch.full_like(removal, bound))
+        removal = torch.where(h, removal, torch.as_tensor(bound, dtype=removal.dtype).expand_as(removal))
     return -(sdf + removal - growth) / temperature
 
 
@@ -400,16 +403,23 @@ class Vol2Vol(nn.Module):
         growth, removal = growth_removal(raw, self.cfg)
         return self.logits_from(volume[:, -1:] * SDF_CLAMP, growth, removal, image[:, 0] if self.cfg.hull else None, 1)
 
-    def logits_from(self, sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, mask: torch.Tensor | None, scale: int) -> torch.Tensor:
+    def logits_from(self, sdf: torch.Tensor, growth: torch.Tensor, removal: torch.Tensor, mask: torch.Tensor | None, scale: int,
+                    hull: torch.Tensor | None = None, removal_scale: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         """A residual H's logits on a grid ``scale`` x finer than its own (1: its own): ``sdf``
         (B, 1, sZ, sY, sX) the body's signed distance there, ``growth`` and ``removal`` on H's grid
         (upsampled trilinearly, cell-centred), ``mask`` (B, sY, sX) the mask on those columns
-        (None: no hull clamp)."""
+        (None: no hull clamp), or ``hull`` (B, sZ, sY, sX) bool a voxel hull given directly
+        (then ``mask`` is ignored). ``removal_scale`` (B, 1, sZ, sY, sX) in [0, 1] scales the
+        removal and its bound voxel by voxel (a smaller bound on thin parts)."""
         if scale > 1:
             up = nn.functional.interpolate(torch.cat([growth, removal], 1), scale_factor=scale, mode="trilinear", align_corners=False)
             growth, removal = up[:, :1], up[:, 1:]
-        hull = None if mask is None else hull_columns(mask, self.cfg.hull_dilation * scale)
-        return residual_logits(sdf, growth, removal, self.cfg.temperature, self.cfg.removal_bound, hull)
+        if hull is None and mask is not None:
+            hull = hull_columns(mask, self.cfg.hull_dilation * scale)
+        bound: float | torch.Tensor = self.cfg.removal_bound
+        if removal_scale is not None:
+            removal, bound = removal * removal_scale, bound * removal_scale.expand_as(removal)
+        return residual_logits(sdf, growth, removal, self.cfg.temperature, bound, hull)
 
     def raw(self, volume: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
         """The U-Net's raw output (B, 1 or 2, Z, Y, X): the correction logits, or (residual) the

@@ -154,6 +154,126 @@ def fine_body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ_fine: torch
     return out
 
 
+# ---------------------------------------------------------------------- the photo's silhouette
+# The removal bound on the thin or far parts (metres; the network's own is 3 cm): at the
+# surface level 0.25 (s = 1.1 cm at a 1 cm temperature) a bound of 1 cm keeps every body voxel
+# there, so the lower legs, feet and head cannot thin away (issue 36's "limbs kept").
+PART_BOUNDS: dict[str, float] = {"lowerleg_l": 0.01, "lowerleg_r": 0.01, "foot_l": 0.01, "foot_r": 0.01, "head": 0.01}
+HULL_MARGIN = 0.01  # the detector's median boundary error, a share of the person's height (deephuman-mask-error: 0.0086)
+
+
+def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: torch.Tensor, sdf: torch.Tensor, origin: torch.Tensor,
+                       voxel: float, part_bounds: dict[str, float], bound: float) -> torch.Tensor:  # fmt: skip
+    """(X, Y, Z) float in [0, 1]: each voxel's removal bound as a share of ``bound``, from the
+    body part nearest it (``parts`` (V,) Anny's part index per vertex, nearest corner of the
+    closest triangle): ``part_bounds[name] / bound`` on the named parts, 1 elsewhere. Only the
+    voxels the removal can reach (inside the body by less than ``bound``, by ``sdf`` (X, Y, Z)
+    metres) are queried. Not differentiable."""
+    from humanfield.body.parts import PART_NAMES
+    from humanfield.fields import MeshField
+
+    unknown = sorted(set(part_bounds) - set(PART_NAMES))
+    if unknown:
+        raise ValueError(f"unknown body parts {unknown}; the parts are {PART_NAMES}")
+    out = torch.ones(sdf.shape, dtype=torch.float32)
+    shell = (sdf <= 0) & (sdf > -bound)
+    idx = shell.nonzero()
+    if idx.shape[0] == 0 or not part_bounds:
+        return out
+    table = torch.ones(len(PART_NAMES))
+    for name, b in part_bounds.items():
+        table[PART_NAMES.index(name)] = min(max(float(b) / bound, 0.0), 1.0)
+    part = MeshField(vertices_c.float(), faces, None, parts).query(_grid_points(origin, voxel, idx)[None], with_semantics=True).part[0]
+    out[shell] = table[part.long()]
+    return out
+
+
+def mask_pixels(mask: np.ndarray | torch.Tensor, radius: int) -> torch.Tensor:
+    """(H, W) person probability -> (H, W) bool, the mask (>= 0.5) dilated (``radius`` > 0) or
+    eroded (< 0) by ``|radius|`` pixels (a square neighbourhood)."""
+    m = (torch.as_tensor(np.asarray(mask), dtype=torch.float32) >= 0.5).float()[None, None]
+    r = abs(int(radius))
+    if r:
+        m = nn.functional.max_pool2d(m if radius > 0 else -m, 2 * r + 1, 1, r)
+        m = m if radius > 0 else -m
+    return m[0, 0] > 0.5
+
+
+def margin_pixels(mask: np.ndarray | torch.Tensor, margin: float) -> int:
+    """``margin`` (a share of the person's height) in pixels of ``mask``: the rows the mask
+    (>= 0.5) spans times ``margin``, rounded (0 for an empty mask)."""
+    rows = np.flatnonzero((np.asarray(mask) >= 0.5).any(1))
+    return int(round(margin * (rows[-1] - rows[0] + 1))) if rows.size else 0
+
+
+def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int]) -> torch.Tensor:
+    """The visual hull of one view, voxel by voxel, in perspective: (X, Y, Z) bool, True where
+    the voxel centre (camera frame, ``origin + voxel * index``) projects through ``camera``'s
+    intrinsics onto a True pixel of ``inside`` (H, W) bool (at the camera's size); centres behind
+    the camera or off the image are outside. Unlike :func:`~humanfield.models.deephuman.hull_columns`
+    (one depth per column) it is exact for limbs nearer or farther than the body's mean depth.
+    Not differentiable."""
+    cam = camera.to(dtype=torch.float32)
+    fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
+    H, W = inside.shape
+    ax = [float(origin[i]) + voxel * torch.arange(n, dtype=torch.float32) for i, n in enumerate(shape)]
+    z = ax[2].clamp_min(1e-6)[None, None, :]
+    u = torch.round(fx * ax[0][:, None, None] / z + cx).long()  # (X, 1, Z)
+    v = torch.round(fy * ax[1][None, :, None] / z + cy).long()  # (1, Y, Z)
+    u, v = torch.broadcast_tensors(u, v)
+    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (ax[2] > 0)[None, None, :]
+    out = torch.zeros(shape, dtype=torch.bool)
+    out[ok] = inside[v[ok], u[ok]]
+    return out
+
+
+def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, inside: torch.Tensor, threshold: float,
+                    max_rays: int = 120_000, chunk: int = 4096) -> tuple[torch.Tensor, int]:  # fmt: skip
+    """Every camera ray through a True pixel of ``inside`` (H, W) bool meets the surface:
+    ``prob`` (X, Y, Z) occupancy probability (camera frame, ``origin + voxel * index``) is
+    sampled trilinearly along each pixel's ray at half-voxel steps across the grid; where the
+    largest sample stays below ``threshold``, the 8 voxels of the cell holding that sample
+    (where the network hedged most: for a residual H, next to the body) are raised to
+    ``threshold + 0.05``, so the ray then meets the ``threshold`` surface there, in a wall one
+    cell thick that reaches no further than the pixel's own ray cell. Pixels are
+    thinned by a stride to at most ``max_rays``. Returns the new probability and the number of
+    rays filled. Not differentiable (a rule after the network)."""
+    cam = camera.to(dtype=torch.float32)
+    fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
+    X, Y, Z = prob.shape
+    pix = inside.nonzero()  # (N, 2) v, u
+    if pix.shape[0] == 0:
+        return prob, 0
+    pix = pix[:: max(1, -(-pix.shape[0] // max_rays))]
+    z0, z1 = float(origin[2]), float(origin[2]) + voxel * (Z - 1)
+    zs = torch.linspace(max(z0, 1e-3), max(z1, 2e-3), max(2, 2 * Z))
+    vol = prob.permute(2, 1, 0)[None, None].float()  # (1, 1, Z, Y, X) for grid_sample
+    n = torch.tensor([X - 1, Y - 1, Z - 1], dtype=torch.float32).clamp_min(1)
+    raise_to = min(1.0, threshold + 0.05)
+    out = prob.clone()
+    filled = 0
+    for i in range(0, pix.shape[0], chunk):
+        p = pix[i : i + chunk].float()
+        d = torch.stack([(p[:, 1] - cx) / fx, (p[:, 0] - cy) / fy, torch.ones(p.shape[0])], 1)  # (R, 3), z = 1
+        pts = d[:, None, :] * zs[None, :, None]  # (R, K, 3) camera frame
+        idx = (pts - origin.float()) / voxel
+        g = 2 * idx / n - 1
+        val = nn.functional.grid_sample(vol, g[None, None], mode="bilinear", padding_mode="zeros", align_corners=True)[0, 0, 0]  # (R, K)
+        top, arg = val.max(1)
+        empty = (top < threshold) & (top > 0)
+        if not bool(empty.any()):
+            continue
+        corner = torch.floor(idx[empty, arg[empty]]).long()  # (E, 3) the cell's lowest corner
+        filled += int(empty.sum())
+        off = torch.stack(torch.meshgrid(*[torch.arange(0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        cells = (corner[:, None] + off[None]).reshape(-1, 3)
+        lim = torch.tensor([X - 1, Y - 1, Z - 1])
+        cells = torch.minimum(cells.clamp_min(0), lim)
+        cur = out[cells[:, 0], cells[:, 1], cells[:, 2]]
+        out[cells[:, 0], cells[:, 1], cells[:, 2]] = torch.clamp_min(cur, raise_to)
+    return out, filled
+
+
 # ---------------------------------------------------------------------- inference
 @dataclasses.dataclass
 class DetailResult:
@@ -258,14 +378,23 @@ class Detailer:
 
     @torch.no_grad()
     def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
-                refine: bool = False, scale: int | None = None) -> DetailResult:  # fmt: skip
+                refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
+                parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
+        ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
+        H's removal bound is ``part_bounds`` (default :data:`PART_BOUNDS`) on those parts.
         ``scale``: a residual H's output grid is ``scale`` x its own (default 2: 128 x 192 x 128
         from the 64 x 96 x 64 network; the body's exact signed distance there, H's growth and
         removal upsampled, the hull from the mask at those columns); a correction H has only
-        its own grid. With a residual H every column inside the (eroded) mask is made to meet
-        the surface (:func:`~humanfield.models.deephuman.fill_rays`)."""
+        its own grid. ``silhouette`` (a residual H): ``"photo"`` clamps to the photo's hull in
+        perspective, voxel by voxel (:func:`photo_hull`: the mask dilated by ``hull_margin`` of
+        the person's height: the detector's measured error), and makes every camera ray through
+        the mask (eroded by a pixel) meet the surface (:func:`fill_photo_rays`); ``"columns"`` does both on the grid's columns at
+        the body's mean depth, as training does (:func:`~humanfield.models.deephuman.hull_columns`,
+        :func:`~humanfield.models.deephuman.fill_rays`)."""
+        if silhouette not in ("photo", "columns"):
+            raise ValueError(f"silhouette must be 'photo' or 'columns', got {silhouette!r}")
         if refine and not self.has_refiner:
             raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
                              "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
@@ -318,9 +447,24 @@ class Detailer:
                 sdf = fine_body_sdf(pc, faces, out_body, sdf, out_origin, out_voxel, scale)
                 mask_cols = columns_image(img[:1], cam, origin, voxel, shape, depth, scale=scale)[0]
             hull_mask = mask_cols[None] if self.net.cfg.hull else None
-            logits = self.net.vol2vol.logits_from(sdf.permute(2, 1, 0)[None, None], growth, removal, hull_mask, scale)[0, 0]
+            vhull = None
+            if self.net.cfg.hull and silhouette == "photo":
+                radius = max(1, margin_pixels(mask, hull_margin))
+                out_shape = tuple(out_body.shape)
+                vhull = photo_hull(mask_pixels(mask, radius), cam, out_origin, out_voxel, out_shape).permute(2, 1, 0)[None]
+            rscale = None
+            bounds = PART_BOUNDS if part_bounds is None else part_bounds
+            if parts is not None and bounds:
+                rscale = part_removal_scale(pc, faces, parts, sdf, out_origin, out_voxel, bounds, self.net.cfg.removal_bound)
+                rscale = rscale.permute(2, 1, 0)[None, None]
+            logits = self.net.vol2vol.logits_from(sdf.permute(2, 1, 0)[None, None], growth, removal, hull_mask, scale, hull=vhull,
+                                                  removal_scale=rscale)[0, 0]  # fmt: skip
         p = torch.sigmoid(logits)
-        if self.residual:  # issue 36's rule; issue 15's checkpoints keep their output
+        filled = None
+        if self.residual and silhouette == "photo":  # issue 36's rule; issue 15's checkpoints keep their output
+            p, filled = fill_photo_rays(p.permute(2, 1, 0), cam, out_origin, out_voxel, mask_pixels(mask, -1), threshold)
+            p = p.permute(2, 1, 0)
+        elif self.residual:
             from humanfield.models.deephuman import fill_rays
 
             inside = -torch.nn.functional.max_pool2d(-(mask_cols >= 0.5).float()[None, None], 3, 1, 1)[0] > 0.5  # eroded by a column
