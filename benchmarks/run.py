@@ -48,6 +48,7 @@ CASES = {
     "deephuman-mask-error": ("deephuman", lambda: deephuman.case_mask_error()),
     "deephuman-fine": ("deephuman", lambda n=32: deephuman.case_deephuman_fine(int(n))),
     "deephuman-dressed": ("deephuman", lambda: deephuman.case_deephuman_dressed()),
+    "deephuman-ceiling": ("deephuman", lambda n=32: deephuman.case_deephuman_ceiling(int(n))),
     "deephuman-real-masks": ("deephuman", lambda detail="": deephuman.case_deephuman_real_masks(detail)),
     "imghum": ("imghum", lambda n=100, r=256, poses="mocap", ckpt="": imghum.case_imghum(int(n), int(r), poses, ckpt or None)),
 }  # fmt: skip

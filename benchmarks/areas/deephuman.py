@@ -497,6 +497,63 @@ def case_deephuman_fine(count: int = 32) -> dict:
     return res
 
 
+def case_deephuman_ceiling(count: int = 32) -> dict:
+    """The residual design's ceiling on issue 36's held-out table (the same 32 people and fits
+    as ``deephuman-fine``): the best occupancy any network output can give, the truth plus the
+    body's core that no output removes (voxels deeper than the removal bound less the surface
+    level's offset, 1.1 cm at 0.25; with and without the 1 cm part bounds), IoU with z-shift at
+    128 x 192 x 128. Below 1 only where the fit's body pokes out of the true person."""
+    import dataclasses
+    import os
+
+    import numpy as np
+
+    from humanfield.body import load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import iou_zshift
+    from humanfield.models.deephuman import SDF_CLAMP
+    from humanfield.models.deephuman_data import Detailer, examples_from_engine
+    from humanfield.models.deephuman_detail import PART_BOUNDS, body_sdf, fine_body_sdf, fine_grid, part_removal_scale
+    from humanfield.render.raster import parity_occupancy
+
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    det = Detailer.load(ckpt)
+    cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
+                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    fits = pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
+    thr = float(det.meta.get("threshold", 0.5))
+    bound, level = det.net.cfg.removal_bound, det.net.cfg.temperature * float(np.log((1 - thr) / thr))
+    rows, k = [], 0
+    while len(rows) < count:
+        for ex in examples_from_engine(model, eng, k, cfg, extras=True, fit_cache=fits):
+            if len(rows) >= count:
+                break
+            cam = ex["camera"]
+            origin, voxel = torch.from_numpy(np.asarray(ex["origin"])).float(), float(ex["voxel"])
+            o2, v2, shape2 = fine_grid(origin, voxel, cfg.volume_shape, 2)
+            est_c = cam.world_to_camera(ex["estimate"][None].float())[0]
+            true_c = cam.world_to_camera(ex["truth_vertices"][None].float())[0]
+            truth2 = parity_occupancy((true_c - o2) / v2, model.faces, shape2)
+            body = parity_occupancy((est_c - origin) / voxel, model.faces, cfg.volume_shape)
+            body2 = parity_occupancy((est_c - o2) / v2, model.faces, shape2)
+            sdf2 = fine_body_sdf(est_c, model.faces, body2, body_sdf(est_c, model.faces, body, origin, voxel, SDF_CLAMP), o2, v2)
+            scale = part_removal_scale(est_c, model.faces, model.part, sdf2, o2, v2, PART_BOUNDS, bound)
+            row = {"seed_batch": k, "body_iou_zshift_128": float(iou_zshift(body2, truth2)[0])}
+            for name, b in (("ceiling", torch.full_like(sdf2, bound)), ("ceiling_part_bounds", bound * scale)):
+                row[f"{name}_iou_zshift_128"] = float(iou_zshift(truth2 | (sdf2 < level - b), truth2)[0])
+            rows.append(row)
+        k += 1
+    res = {"case": f"deephuman-ceiling-{count}", "checkpoint": ckpt, "examples": len(rows), "level_offset_m": level}
+    for key in rows[0]:
+        if key != "seed_batch":
+            res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+    res["per_example"] = rows
+    return res
+
+
 DRESSED_CASES = (("profile, shirt and trousers", ("shirt", "trousers"), 90.0), ("shirt and trousers, 20 degrees off", ("shirt", "trousers"), 20.0),
                  ("skirt, 30 degrees off", ("shirt", "skirt", "long_hair"), 30.0))  # fmt: skip
 

@@ -29,8 +29,8 @@ def add_parsers(sub) -> None:
     """Add this group's commands to the ``humanfield`` subparsers."""
     p = sub.add_parser("reconstruct", help="one photo to a 3D human: body fit, dressed surface, semantic map and volume")
     p.add_argument("photo", help="photo of one person (PNG, JPEG, WebP, TIFF; any size)")
-    p.add_argument("--out", required=True, help="directory for params.json, body.ply/.glb, dressed.ply, overlay.png, views.png, "
-                   "silhouette.png, keypoints_2d.json, semantic_map.png, semantic_volume.npz, report.json")
+    p.add_argument("--out", required=True, help="directory for params.json, body.ply/.glb, detailed.ply, occupancy.npz, dressed.ply/.glb, overlay.png, "
+                   "views.png, silhouette.png, keypoints_2d.json, semantic_map.png, semantic_volume.npz, report.json")
     p.add_argument("--fov", type=float, help="camera field of view across the longer side, degrees (default: EXIF, else 55)")
     p.add_argument("--focal", type=float, help="focal length in pixels (overrides --fov and EXIF)")
     p.add_argument("--height", type=float, help="the person's height in metres (a metric scale cue)")
