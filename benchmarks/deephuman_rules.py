@@ -10,7 +10,9 @@ detailed surface's silhouette is scored against the hand mask and the detector's
 Variants: ``columns`` (the hull and the ray rule on the grid's columns at the body's mean
 depth, as training applies them), ``photo`` (the default: in perspective, voxel by voxel, at
 the photo's pixels, the hull dilated by 1 % of the person's height), ``photo, hull 0.5 %``,
-``photo, no part bounds`` (the network's 3 cm removal bound everywhere).
+``photo, no part bounds`` (the network's 3 cm removal bound everywhere), ``photo, one-cell
+walls`` (the ray rule's walls one cell deep instead of as deep as the pixel lies inside the
+mask).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ VARIANTS = {
     "photo": {},
     "photo, hull 0.5 %": {"hull_margin": 0.005},
     "photo, no part bounds": {"part_bounds": {}},
+    "photo, one-cell walls": {"fill_depth": False},
 }
 
 

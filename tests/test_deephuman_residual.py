@@ -444,6 +444,22 @@ def test_every_camera_ray_through_the_mask_meets_the_surface():
         if not met:
             peak = ray_peak(prob, u, v)
             assert float((raised - peak).abs().amax(1).min()) <= 1.5
+    # With a depth per pixel the wall spans the peak +- that many pixels' worth of metres.
+    half = torch.full((40, 40), 3.0)  # pixels: at z = 1 m and f = 60 px, +- 5 cm = +- 2.5 voxels
+    deep, filled_deep = fill_photo_rays(prob, cam, origin, voxel, inside, 0.3, half_depth_px=half)
+    assert filled_deep == filled and int((deep != prob).sum()) > 3 * int(changed.sum())
+    for (v, u), met in met_before.items():
+        assert ray_max(deep, u, v) >= 0.3 - 1e-6
+    v0, u0 = next(k for k, met in met_before.items() if not met)
+    peak = ray_peak(prob, u0, v0)
+    z_peak = float(origin[2]) + voxel * float(peak[2])
+    h = 3.0 * z_peak / 60.0
+    ijk, _ = ray_samples(prob, u0, v0)
+    on_ray = np.abs(ijk[2] * voxel + float(origin[2]) - z_peak) <= h
+    cells = np.floor(ijk[:, on_ray]).astype(int)
+    assert bool((deep[cells[0], cells[1], cells[2]] >= 0.35 - 1e-6).all())  # the whole span is raised
+    zr = (deep != prob)[int(round(float(peak[0]))), int(round(float(peak[1])))].nonzero()[:, 0].float()
+    assert abs(float(zr.max() - zr.min()) * voxel - 2 * h) <= 2.5 * voxel  # about 2 h deep (cells, ray slant)
     # Rays outside the mask are left alone: with only the mask's top rows, the bottom rows'
     # rays that missed the level still miss it.
     top = inside.clone()

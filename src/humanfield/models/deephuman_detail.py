@@ -228,14 +228,18 @@ def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel
 
 
 def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, inside: torch.Tensor, threshold: float,
-                    max_rays: int = 120_000, chunk: int = 4096) -> tuple[torch.Tensor, int]:  # fmt: skip
+                    max_rays: int = 120_000, chunk: int = 4096, half_depth_px: torch.Tensor | None = None) -> tuple[torch.Tensor, int]:  # fmt: skip
     """Every camera ray through a True pixel of ``inside`` (H, W) bool meets the surface:
     ``prob`` (X, Y, Z) occupancy probability (camera frame, ``origin + voxel * index``) is
     sampled trilinearly along each pixel's ray at half-voxel steps across the grid; where the
     largest sample stays below ``threshold``, the 8 voxels of the cell holding that sample
     (where the network hedged most: for a residual H, next to the body) are raised to
     ``threshold + 0.05``, so the ray then meets the ``threshold`` surface there, in a wall one
-    cell thick that reaches no further than the pixel's own ray cell. Pixels are
+    cell thick that reaches no further than the pixel's own ray cell. ``half_depth_px`` (H, W)
+    gives the wall a depth instead: the cells of every sample within that many pixels' worth of
+    metres at the peak's depth (``half_depth_px * z / fx``) before and after the peak are raised
+    too (e.g. each pixel's distance to the mask's edge: a lens thickest next to the body, thin at
+    the outline, where a sleeve or a skirt would be, instead of a fin seen edge-on). Pixels are
     thinned by a stride to at most ``max_rays``. Returns the new probability and the number of
     rays filled. Not differentiable (a rule after the network)."""
     cam = camera.to(dtype=torch.float32)
@@ -263,7 +267,14 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
         empty = (top < threshold) & (top > 0)
         if not bool(empty.any()):
             continue
-        corner = torch.floor(idx[empty, arg[empty]]).long()  # (E, 3) the cell's lowest corner
+        if half_depth_px is None:
+            corner = torch.floor(idx[empty, arg[empty]]).long()  # (E, 3) the cell's lowest corner
+        else:
+            pe = p[empty].long()
+            z_peak = zs[arg[empty]]  # (E,)
+            h = half_depth_px[pe[:, 0], pe[:, 1]].float() * z_peak / fx  # metres
+            span = (zs[None, :] - z_peak[:, None]).abs() <= h[:, None] + 1e-9  # (E, K), the peak included
+            corner = torch.floor(idx[empty][span]).long()
         filled += int(empty.sum())
         off = torch.stack(torch.meshgrid(*[torch.arange(0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
         cells = (corner[:, None] + off[None]).reshape(-1, 3)
@@ -379,7 +390,7 @@ class Detailer:
     @torch.no_grad()
     def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
-                parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None) -> DetailResult:  # fmt: skip
+                parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
@@ -462,7 +473,11 @@ class Detailer:
         p = torch.sigmoid(logits)
         filled = None
         if self.residual and silhouette == "photo":  # issue 36's rule; issue 15's checkpoints keep their output
-            p, filled = fill_photo_rays(p.permute(2, 1, 0), cam, out_origin, out_voxel, mask_pixels(mask, -1), threshold)
+            from scipy.ndimage import distance_transform_edt
+
+            inside = mask_pixels(mask, -1)
+            depth_px = torch.from_numpy(distance_transform_edt(inside.numpy())).float() if fill_depth else None
+            p, filled = fill_photo_rays(p.permute(2, 1, 0), cam, out_origin, out_voxel, inside, threshold, half_depth_px=depth_px)
             p = p.permute(2, 1, 0)
         elif self.residual:
             from humanfield.models.deephuman import fill_rays
