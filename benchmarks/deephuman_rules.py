@@ -43,28 +43,16 @@ def _fits(work: pathlib.Path, model) -> list[dict]:
     path = work / "fits.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
-    from PIL import Image
-
-    from areas.common import TESTDATA
-    from areas.photo import _coco_mask
+    from areas.deephuman import hand_masked_people
     from humanfield.fit.reconstruct import ReconstructConfig, reconstruct
     from humanfield.observe.photo import MediapipeDetector, load_photo
 
     det = MediapipeDetector()
-    cases = [("ryota.png", TESTDATA / "photos" / "ryota.png", np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png")) > 127, None)]
-    coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
-    images = {im["id"]: im for im in coco["images"]}
-    for ann in coco["annotations"]:
-        if not isinstance(ann.get("segmentation"), list) or ann.get("iscrowd") or ann["area"] < 4000:
-            continue
-        im = images[ann["image_id"]]
-        x, y, w, h = ann["bbox"]
-        cases.append((f"{im['file_name']}#{ann['id']}", TESTDATA / "photos_coco" / im["file_name"], _coco_mask(ann, im["height"], im["width"]), (x, y, x + w, y + h)))
     out = []
-    for name, photo, hand, box in cases:
+    for name, photo, hand, box in hand_masked_people():
         rec = reconstruct(load_photo(photo), model, det, ReconstructConfig(detail="none", dressed=False, bbox=box))
         out.append({"name": name, "vertices": rec.output.vertices[0].detach().clone(), "camera": rec.camera, "mask": np.asarray(rec.observation.mask),
-                    "hand": hand[..., 0] if hand.ndim == 3 else hand})  # fmt: skip
+                    "hand": hand})  # fmt: skip
         print(f"fitted {name}", file=sys.stderr, flush=True)
     work.mkdir(parents=True, exist_ok=True)
     path.write_bytes(pickle.dumps(out))

@@ -413,8 +413,7 @@ def case_deephuman_fine(count: int = 32) -> dict:
     import numpy as np
     from skimage.measure import marching_cubes
 
-    from humanfield.body import BodyParams, load_body_model
-    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+    from humanfield.body import BodyParams
     from humanfield.fields import MeshField
     from humanfield.fields.residual import ResidualField
     from humanfield.fit.dressed import dressed_from_mask
@@ -426,11 +425,7 @@ def case_deephuman_fine(count: int = 32) -> dict:
 
     ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
     det = Detailer.load(ckpt)
-    cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
-    model = load_body_model("anny")
-    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
-                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
-    fits = pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
+    cfg, model, eng, fits = _held_out_fits(det)
     faces = model.faces
     rows = []
     k = 0
@@ -503,13 +498,10 @@ def case_deephuman_ceiling(count: int = 32) -> dict:
     body's core that no output removes (voxels deeper than the removal bound less the surface
     level's offset, 1.1 cm at 0.25; with and without the 1 cm part bounds), IoU with z-shift at
     128 x 192 x 128. Below 1 only where the fit's body pokes out of the true person."""
-    import dataclasses
     import os
 
     import numpy as np
 
-    from humanfield.body import load_body_model
-    from humanfield.data.engine import EngineConfig, TrainingDataEngine
     from humanfield.fit.reconstruct import default_detail_checkpoint
     from humanfield.metrics import iou_zshift
     from humanfield.models.deephuman import SDF_CLAMP
@@ -519,11 +511,7 @@ def case_deephuman_ceiling(count: int = 32) -> dict:
 
     ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
     det = Detailer.load(ckpt)
-    cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
-    model = load_body_model("anny")
-    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
-                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
-    fits = pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
+    cfg, model, eng, fits = _held_out_fits(det)
     thr = float(det.meta.get("threshold", 0.5))
     bound, level = det.net.cfg.removal_bound, det.net.cfg.temperature * float(np.log((1 - thr) / thr))
     rows, k = [], 0
@@ -619,6 +607,45 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
     return {"case": "deephuman-dressed", "checkpoint": ckpt, "detail": detail, "seed": seed, "rows": rows}
 
 
+def hand_masked_people() -> list[tuple]:
+    """Every real photo with a hand-made mask: ryota.png (its hand mask) and the labelled people
+    of photos_coco (their polygons; area >= 4000 px): (name, photo path, (H, W) bool hand mask,
+    the person's box (u0, v0, u1, v1) or None)."""
+    import numpy as np
+    from PIL import Image
+
+    from areas.photo import _coco_mask
+
+    hand = np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png")) > 127
+    cases = [("ryota.png", TESTDATA / "photos" / "ryota.png", hand[..., 0] if hand.ndim == 3 else hand, None)]
+    coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
+    images = {im["id"]: im for im in coco["images"]}
+    for ann in coco["annotations"]:
+        if not isinstance(ann.get("segmentation"), list) or ann.get("iscrowd") or ann["area"] < 4000:
+            continue
+        im = images[ann["image_id"]]
+        x, y, w, h = ann["bbox"]
+        m = _coco_mask(ann, im["height"], im["width"])
+        cases.append((f"{im['file_name']}#{ann['id']}", TESTDATA / "photos_coco" / im["file_name"], m[..., 0] if m.ndim == 3 else m, (x, y, x + w, y + h)))
+    return cases
+
+
+def _held_out_fits(det):
+    """Issue 36's held-out people as ``deephuman-fine`` sees them: (data config, body model,
+    engine, fit cache) for the "test" mocap subjects, seed 7, all dressed, the photo fits kept in
+    benchmarks/results/deephuman_fits/."""
+    import dataclasses
+
+    from humanfield.body import load_body_model
+    from humanfield.data.engine import EngineConfig, TrainingDataEngine
+
+    cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
+    model = load_body_model("anny")
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
+                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    return cfg, model, eng, pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
+
+
 def case_deephuman_real_masks(detail: str = "") -> dict:
     """Issue 36's real-photo check: ``reconstruct`` with ``--detail none`` (the outline residual)
     and with the checkpoint's detail (``full`` when it has a trained refinement, else vol2vol)
@@ -630,9 +657,7 @@ def case_deephuman_real_masks(detail: str = "") -> dict:
     import os
 
     import numpy as np
-    from PIL import Image
 
-    from areas.photo import _coco_mask
     from humanfield.body import load_body_model
     from humanfield.fit.reconstruct import ReconstructConfig, _upsample_mask, default_detail_checkpoint, mask_iou, reconstruct, render_camera
     from humanfield.models.deephuman_detail import Detailer
@@ -643,18 +668,8 @@ def case_deephuman_real_masks(detail: str = "") -> dict:
     detail = detail or ("full" if Detailer.load(ckpt).has_refiner else "vol2vol")
     model = load_body_model("anny")
     det = MediapipeDetector()
-    cases = [("ryota.png", TESTDATA / "photos" / "ryota.png", np.asarray(Image.open(TESTDATA / "photos" / "ryota_mask.png")) > 127, None)]
-    coco = json.loads((TESTDATA / "photos_coco" / "test_coco.json").read_text())
-    images = {im["id"]: im for im in coco["images"]}
-    for ann in coco["annotations"]:
-        if not isinstance(ann.get("segmentation"), list) or ann.get("iscrowd") or ann["area"] < 4000:
-            continue
-        im = images[ann["image_id"]]
-        x, y, w, h = ann["bbox"]
-        cases.append((f"{im['file_name']}#{ann['id']}", TESTDATA / "photos_coco" / im["file_name"], _coco_mask(ann, im["height"], im["width"]), (x, y, x + w, y + h)))
     rows = []
-    for name, path, hand, box in cases:
-        hand = hand[..., 0] if hand.ndim == 3 else hand
+    for name, path, hand, box in hand_masked_people():
         row = {"photo": name}
         for variant in ("none", detail):
             try:
