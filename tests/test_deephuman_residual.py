@@ -487,6 +487,7 @@ def test_a_residual_detailer_fills_the_photo_mask_and_stays_inside_its_hull(body
     mask = mask_pixels(body_hit.numpy().astype(np.float32), 4).numpy().astype(np.float32)
     det = Detailer(DeepHuman(DeepHumanConfig(**TINY)), Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.5})
     res = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, hull_margin=0.01)
+    assert res.rays_filled > 100  # the untrained H adds 2.4 mm: the 4-pixel ring is the ray rule's
     mesh = res.mesh()
     hit = render_mesh(mesh.vertices.float(), mesh.faces, cam).hit[0]
     eroded = mask_pixels(mask, -1)

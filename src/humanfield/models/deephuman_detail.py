@@ -302,6 +302,8 @@ class DetailResult:
         normals: None, or (3, 2Y, 2X) the normal refinement's camera-space normal map of the
             visible side (``full``); :meth:`mesh` then moves the visible side to agree with it.
         refine_info: after :meth:`mesh` with normals, what the move did.
+        rays_filled: the camera rays through the mask that the ray rule made meet the surface
+            (the network's output left them empty), or None when the rule did not run.
     """
 
     probability: np.ndarray
@@ -313,6 +315,7 @@ class DetailResult:
     threshold: float = 0.5
     normals: np.ndarray | None = None
     refine_info: dict = dataclasses.field(default_factory=dict)
+    rays_filled: int | None = None
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -494,4 +497,4 @@ class Detailer:
             _, ref = coarse_and_refined(self.net, vol, col[None], fine[None], coarse_logits)
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2
-        return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals)
+        return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals, rays_filled=filled)
