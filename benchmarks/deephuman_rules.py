@@ -12,7 +12,7 @@ depth, as training applies them), ``photo`` (the default: in perspective, voxel 
 the photo's pixels, the hull dilated by 1 % of the person's height), ``photo, hull 0.5 %``,
 ``photo, no part bounds`` (the network's 3 cm removal bound everywhere), ``photo, one-cell
 walls`` (the ray rule's walls one cell deep instead of as deep as the pixel lies inside the
-mask).
+mask), ``photo, unsmoothed walls`` (the filled cells left as boxes).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ VARIANTS = {
     "photo, hull 0.5 %": {"hull_margin": 0.005},
     "photo, no part bounds": {"part_bounds": {}},
     "photo, one-cell walls": {"fill_depth": False},
+    "photo, unsmoothed walls": {"smooth_fill": False},
 }
 
 

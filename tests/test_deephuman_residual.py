@@ -495,6 +495,16 @@ def test_a_residual_detailer_fills_the_photo_mask_and_stays_inside_its_hull(body
     rows = np.flatnonzero(mask.any(1))
     hull = mask_pixels(mask, max(1, round(0.01 * (rows[-1] - rows[0] + 1))) + 1)
     assert int((hit & ~hull & ~body_hit).sum()) == 0
+    # Unsmoothed, the filled cells are boxes: more of the surface faces along a grid axis.
+    boxy = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, hull_margin=0.01, smooth_fill=False).mesh()
+
+    def axis_aligned(m):
+        fn = torch.nn.functional.normalize(torch.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
+                                                       m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]], dim=1), dim=1)  # fmt: skip
+        fc = fn @ cam.R[0].T.float()  # the grid's axes are the camera's
+        return float((fc.abs().amax(1) > 0.996).float().mean())
+
+    assert axis_aligned(mesh) < axis_aligned(boxy)
     # The one-depth column rule (as trained) leaves much of the ring uncovered or spills past it.
     cols = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, silhouette="columns").mesh()
     hit_c = render_mesh(cols.vertices.float(), cols.faces, cam).hit[0]

@@ -206,29 +206,40 @@ def margin_pixels(mask: np.ndarray | torch.Tensor, margin: float) -> int:
     return int(round(margin * (rows[-1] - rows[0] + 1))) if rows.size else 0
 
 
-def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int]) -> torch.Tensor:
-    """The visual hull of one view, voxel by voxel, in perspective: (X, Y, Z) bool, True where
-    the voxel centre (camera frame, ``origin + voxel * index``) projects through ``camera``'s
-    intrinsics onto a True pixel of ``inside`` (H, W) bool (at the camera's size); centres behind
-    the camera or off the image are outside. Unlike :func:`~humanfield.models.deephuman.hull_columns`
-    (one depth per column) it is exact for limbs nearer or farther than the body's mean depth.
-    Not differentiable."""
+def grid_pixels(camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where each voxel centre of a camera-frame grid (``origin + voxel * index``, ``shape``
+    (X, Y, Z)) projects through ``camera``'s intrinsics: the nearest pixel's (u, v) and whether
+    it lies on the image in front of the camera, each (X, Y, Z) (long, long, bool)."""
     cam = camera.to(dtype=torch.float32)
     fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
-    H, W = inside.shape
     ax = [float(origin[i]) + voxel * torch.arange(n, dtype=torch.float32) for i, n in enumerate(shape)]
     z = ax[2].clamp_min(1e-6)[None, None, :]
     u = torch.round(fx * ax[0][:, None, None] / z + cx).long()  # (X, 1, Z)
     v = torch.round(fy * ax[1][None, :, None] / z + cy).long()  # (1, Y, Z)
     u, v = torch.broadcast_tensors(u, v)
-    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (ax[2] > 0)[None, None, :]
+    ok = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & (ax[2] > 0)[None, None, :]
+    return u, v, ok
+
+
+def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, shape: tuple[int, int, int],
+               pixels: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:  # fmt: skip
+    """The visual hull of one view, voxel by voxel, in perspective: (X, Y, Z) bool, True where
+    the voxel centre (camera frame, ``origin + voxel * index``) projects through ``camera``'s
+    intrinsics onto a True pixel of ``inside`` (H, W) bool (at the camera's size); centres behind
+    the camera or off the image are outside. Unlike :func:`~humanfield.models.deephuman.hull_columns`
+    (one depth per column) it is exact for limbs nearer or farther than the body's mean depth.
+    ``pixels``: :func:`grid_pixels` of the same grid, when already known. Not differentiable."""
+    u, v, ok = pixels if pixels is not None else grid_pixels(camera, origin, voxel, shape)
+    if tuple(inside.shape) != (camera.height, camera.width):
+        raise ValueError(f"the mask is {tuple(inside.shape)}, the camera {camera.height} x {camera.width}")
     out = torch.zeros(shape, dtype=torch.bool)
     out[ok] = inside[v[ok], u[ok]]
     return out
 
 
 def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, inside: torch.Tensor, threshold: float,
-                    max_rays: int = 120_000, chunk: int = 4096, half_depth_px: torch.Tensor | None = None) -> tuple[torch.Tensor, int]:  # fmt: skip
+                    max_rays: int = 120_000, chunk: int = 4096, half_depth_px: torch.Tensor | None = None,
+                    with_pixels: bool = False) -> tuple:  # fmt: skip
     """Every camera ray through a True pixel of ``inside`` (H, W) bool meets the surface:
     ``prob`` (X, Y, Z) occupancy probability (camera frame, ``origin + voxel * index``) is
     sampled trilinearly along each pixel's ray at half-voxel steps across the grid; where the
@@ -241,13 +252,15 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
     too (e.g. each pixel's distance to the mask's edge: a lens thickest next to the body, thin at
     the outline, where a sleeve or a skirt would be, instead of a fin seen edge-on). Pixels are
     thinned by a stride to at most ``max_rays``. Returns the new probability and the number of
-    rays filled. Not differentiable (a rule after the network)."""
+    rays filled (and, ``with_pixels``, the (H, W) bool pixels whose rays were filled). Not
+    differentiable (a rule after the network)."""
     cam = camera.to(dtype=torch.float32)
     fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
     X, Y, Z = prob.shape
     pix = inside.nonzero()  # (N, 2) v, u
+    done = torch.zeros(inside.shape, dtype=torch.bool)
     if pix.shape[0] == 0:
-        return prob, 0
+        return (prob, 0, done) if with_pixels else (prob, 0)
     pix = pix[:: max(1, -(-pix.shape[0] // max_rays))]
     z0, z1 = float(origin[2]), float(origin[2]) + voxel * (Z - 1)
     zs = torch.linspace(max(z0, 1e-3), max(z1, 2e-3), max(2, 2 * Z))
@@ -276,13 +289,14 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
             span = (zs[None, :] - z_peak[:, None]).abs() <= h[:, None] + 1e-9  # (E, K), the peak included
             corner = torch.floor(idx[empty][span]).long()
         filled += int(empty.sum())
+        done[pix[i : i + chunk][empty, 0], pix[i : i + chunk][empty, 1]] = True
         off = torch.stack(torch.meshgrid(*[torch.arange(0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
         cells = (corner[:, None] + off[None]).reshape(-1, 3)
         lim = torch.tensor([X - 1, Y - 1, Z - 1])
         cells = torch.minimum(cells.clamp_min(0), lim)
         cur = out[cells[:, 0], cells[:, 1], cells[:, 2]]
         out[cells[:, 0], cells[:, 1], cells[:, 2]] = torch.clamp_min(cur, raise_to)
-    return out, filled
+    return (out, filled, done) if with_pixels else (out, filled)
 
 
 # ---------------------------------------------------------------------- inference
@@ -393,7 +407,8 @@ class Detailer:
     @torch.no_grad()
     def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
-                parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True) -> DetailResult:  # fmt: skip
+                parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True,
+                smooth_fill: bool = True) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
@@ -461,11 +476,12 @@ class Detailer:
                 sdf = fine_body_sdf(pc, faces, out_body, sdf, out_origin, out_voxel, scale)
                 mask_cols = columns_image(img[:1], cam, origin, voxel, shape, depth, scale=scale)[0]
             hull_mask = mask_cols[None] if self.net.cfg.hull else None
-            vhull = None
+            vhull = grid_px = None
             if self.net.cfg.hull and silhouette == "photo":
                 radius = max(1, margin_pixels(mask, hull_margin))
                 out_shape = tuple(out_body.shape)
-                vhull = photo_hull(mask_pixels(mask, radius), cam, out_origin, out_voxel, out_shape).permute(2, 1, 0)[None]
+                grid_px = grid_pixels(cam, out_origin, out_voxel, out_shape)
+                vhull = photo_hull(mask_pixels(mask, radius), cam, out_origin, out_voxel, out_shape, grid_px).permute(2, 1, 0)[None]
             rscale = None
             bounds = PART_BOUNDS if part_bounds is None else part_bounds
             if parts is not None and bounds:
@@ -480,7 +496,26 @@ class Detailer:
 
             inside = mask_pixels(mask, -1)
             depth_px = torch.from_numpy(distance_transform_edt(inside.numpy())).float() if fill_depth else None
-            p, filled = fill_photo_rays(p.permute(2, 1, 0), cam, out_origin, out_voxel, inside, threshold, half_depth_px=depth_px)
+            before = p.permute(2, 1, 0)
+            p, filled, rays = fill_photo_rays(before, cam, out_origin, out_voxel, inside, threshold, half_depth_px=depth_px, with_pixels=True)
+            if smooth_fill and filled:
+                # The walls come in whole cells (boxes seen from the side): blur them into their
+                # neighbourhood inside the mask, never below the network's own output, then make
+                # the few rays the blur emptied meet the surface again with one-cell walls.
+                # (Within the box of the raised cells: the rest of the grid is untouched.)
+                idx = (p != before).nonzero()
+                lo, hi = (idx.amin(0) - 2).clamp_min(0), torch.minimum(idx.amax(0) + 3, torch.tensor(p.shape))
+                box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+                pb, bb = p[box], before[box]
+                near = nn.functional.max_pool3d((pb != bb).float()[None, None], 3, 1, 1)[0, 0] > 0
+                px = tuple(t[box] for t in grid_px) if grid_px is not None else None
+                near &= photo_hull(inside, cam, out_origin + out_voxel * lo.float(), out_voxel, tuple(pb.shape), px)  # within the mask
+                blur = nn.functional.avg_pool3d(pb[None, None], 3, 1, 1, count_include_pad=False)[0, 0]
+                p = p.clone()
+                p[box] = torch.where(near, torch.maximum(blur, bb), pb)
+                # Only the rays filled above can have been emptied (elsewhere the blur never lowers).
+                p, again = fill_photo_rays(p, cam, out_origin, out_voxel, rays, threshold)
+                filled += again
             p = p.permute(2, 1, 0)
         elif self.residual:
             from humanfield.models.deephuman import fill_rays
