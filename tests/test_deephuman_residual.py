@@ -199,6 +199,17 @@ def test_a_128x192x128_volume_round_trips_to_its_mesh():
     r = (mesh.vertices.float() - world_centre).norm(dim=1)
     assert float((r - radius).abs().max()) < 0.1 * voxel
     assert mesh.vertices.shape[0] > 20000
+    # The mesh comes from the box around the occupied voxels: the same vertices as marching
+    # cubes on the whole padded grid (skimage directly, the reference).
+    from skimage.measure import marching_cubes
+
+    ref, _, _, _ = marching_cubes(np.pad(prob, 1), level=0.5, spacing=(voxel,) * 3, gradient_direction="ascent")
+    ref_world = ((torch.from_numpy(ref.copy()).float() + origin - voxel) - cam.t[0].float()) @ cam.R[0].float()
+    from scipy.spatial import cKDTree
+
+    a, b = mesh.vertices.float().numpy(), ref_world.numpy()
+    assert a.shape == b.shape
+    assert cKDTree(b).query(a)[0].max() < 1e-5 and cKDTree(a).query(b)[0].max() < 1e-5
 
 
 def test_a_tiny_residual_vol2vol_overfits_two_examples():

@@ -342,10 +342,20 @@ class DetailResult:
 
         from humanfield.geometry.mesh import Mesh
 
-        p = np.pad(self.probability, 1)  # closed at the grid's sides
+        # Only the box around the occupied voxels (one voxel of air kept on each side, so every
+        # edge the surface crosses is inside it): the same triangles, a fraction of the grid.
+        occ = self.probability >= self.threshold
+        lo = np.zeros(3, dtype=int)
+        prob = self.probability
+        if occ.any():
+            idx = np.argwhere(occ)
+            lo = np.maximum(idx.min(0) - 1, 0)
+            hi = np.minimum(idx.max(0) + 2, np.array(prob.shape))
+            prob = prob[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+        p = np.pad(prob, 1)  # closed at the grid's sides
         verts, faces, _, _ = marching_cubes(p, level=self.threshold, spacing=(self.voxel,) * 3, gradient_direction="ascent")  # higher inside
         origin = torch.from_numpy(self.origin).float()
-        pc = torch.from_numpy(verts.copy()).float() + origin - self.voxel
+        pc = torch.from_numpy(verts.copy()).float() + origin - self.voxel + self.voxel * torch.from_numpy(lo).float()
         faces_t = torch.from_numpy(faces.astype(np.int64))
         if self.normals is not None:
             from humanfield.models.deephuman import refine_visible_surface
