@@ -257,13 +257,13 @@ def reconstruct(
         from humanfield.models.deephuman_detail import Detailer
 
         t = time.perf_counter()
-        progress("vol2vol", 0.0)
+        progress("detail (DeepHuman)", 0.0)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
             output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
-        progress("vol2vol", 1.0)
+        progress("detail (DeepHuman)", 1.0)
         if config.dressed:
             # The reposable dressed result: issue 4's residual layer fitted to vol2vol's surface
             # (instead of to the mask's outline), so that `humanfield repose` works as on scans.
