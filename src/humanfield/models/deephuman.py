@@ -227,36 +227,46 @@ def refine_visible_surface(vertices: torch.Tensor, faces: torch.Tensor, normals:
     target = target_at(centroids)
     has = fvis & (target.norm(dim=1) > 0.5)
     target = nn.functional.normalize(target, dim=1)
-    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])[has.repeat(3)]
+    # Only the vertices of the faces with a target move (the others have no term but the anchor,
+    # which keeps them where they are): optimise on that sub-mesh; the same minimiser, less work.
+    fh = f[has]
+    used, fsub = torch.unique(fh, return_inverse=True)
+    edges = torch.cat([fsub[:, [0, 1]], fsub[:, [1, 2]], fsub[:, [2, 0]]])
+    target_has = target[has]
+    n_visible = int(visible.sum())
 
-    def face_normals(v):
-        t = v[f[has]]
+    def face_normals(v, faces_):
+        # index_select, not v[faces_]: its backward is an index_add (advanced indexing's is a
+        # much slower accumulate on the CPU)
+        t = v.index_select(0, faces_.reshape(-1)).view(-1, 3, 3)
         return nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), dim=1)
 
     def mean_deg(v):
         if not bool(has.any()):
             return float("nan")
-        return float(torch.rad2deg(torch.acos((face_normals(v) * target[has]).sum(1).clamp(-1, 1))).mean())
+        return float(torch.rad2deg(torch.acos((face_normals(v, fh) * target_has).sum(1).clamp(-1, 1))).mean())
 
     before = mean_deg(v0)
     if not bool(has.any()):
         return v0.clone(), {"moved": 0, "normal_deg_before": before, "normal_deg_after": before}
-    dz = torch.zeros(v0.shape[0], requires_grad=True)
+    vs = v0[used]
+    dz = torch.zeros(used.shape[0], requires_grad=True)
     opt = torch.optim.Adam([dz], lr=lr)
-    move = visible.float()
+    zero = torch.zeros(used.shape[0])
     with torch.enable_grad():
         for _ in range(steps):
-            z = (max_move * torch.tanh(dz / max_move)) * move  # voxels, bounded
-            v = v0 + torch.stack([torch.zeros_like(z), torch.zeros_like(z), z * voxel], 1)
-            loss = (1.0 - (face_normals(v) * target[has]).sum(1)).mean()
-            loss = loss + w_smooth * ((z[edges[:, 0]] - z[edges[:, 1]]) ** 2).mean() + w_anchor * (z[visible] ** 2).mean()
+            z = max_move * torch.tanh(dz / max_move)  # voxels, bounded
+            v = vs + torch.stack([zero, zero, z * voxel], 1)
+            loss = (1.0 - (face_normals(v, fsub) * target_has).sum(1)).mean()
+            # (the anchor's mean over every visible vertex: those off the sub-mesh add zero)
+            loss = loss + w_smooth * ((z.index_select(0, edges[:, 0]) - z.index_select(0, edges[:, 1])) ** 2).mean() + w_anchor * (z**2).sum() / n_visible
             opt.zero_grad()
             loss.backward()
             opt.step()
     with torch.no_grad():
-        z = (max_move * torch.tanh(dz / max_move)) * move
-        out = v0 + torch.stack([torch.zeros_like(z), torch.zeros_like(z), z * voxel], 1)
-    return out, {"moved": int(visible.sum()), "normal_deg_before": before, "normal_deg_after": mean_deg(out)}
+        out = v0.clone()
+        out[used, 2] += max_move * torch.tanh(dz / max_move) * voxel
+    return out, {"moved": n_visible, "normal_deg_before": before, "normal_deg_after": mean_deg(out)}
 
 
 def growth_removal(raw: torch.Tensor, cfg: "DeepHumanConfig") -> tuple[torch.Tensor, torch.Tensor]:

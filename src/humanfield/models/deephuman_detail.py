@@ -97,35 +97,47 @@ def columns_image(image: torch.Tensor, camera: Camera, origin: torch.Tensor, vox
     return torch.nn.functional.grid_sample(image[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
 
 
-def _unsigned_distance(vertices_c: torch.Tensor, faces: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """(N, 3) points -> (N,) distance (m) to the mesh's closest triangle (warp's BVH)."""
+def _unsigned_distance(vertices_c: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, cap: float | None = None, field=None) -> torch.Tensor:
+    """(N, 3) points -> (N,) distance (m) to the mesh's closest triangle (warp's BVH), at most
+    ``cap``: the BVH descent then skips every node farther than it (the band of a clamped
+    distance costs a tenth of an uncapped query; the same values below the cap)."""
     from humanfield.fields import MeshField
 
     if points.shape[0] == 0:
         return torch.zeros(0)
-    return MeshField(vertices_c.float(), faces).query_outside(points[None].float(), with_semantics=False).sdf[0].abs()
+    field = MeshField(vertices_c.float(), faces) if field is None else field
+    return field.march(points[None].float(), cap)[0]
 
 
 def _grid_points(origin: torch.Tensor, voxel: float, index: torch.Tensor) -> torch.Tensor:
     return origin.float() + voxel * index.float()
 
 
-def body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ: torch.Tensor, origin: torch.Tensor, voxel: float, clamp: float = 0.127) -> torch.Tensor:
+def _dilate_axis(m: torch.Tensor, n: int, axis: int) -> torch.Tensor:
+    """Bool ``m`` dilated by ``n`` cells either way along ``axis`` (a running count over a
+    window of 2n + 1 from a cumulative sum: O(1) a cell, unlike a wide max-pool)."""
+    c = nn.functional.pad(m.to(torch.int32).movedim(axis, -1), (n + 1, n)).cumsum(-1)
+    return (c[..., 2 * n + 1 :] - c[..., : -(2 * n + 1)] > 0).movedim(-1, axis)
+
+
+def body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ: torch.Tensor, origin: torch.Tensor, voxel: float, clamp: float = 0.127,
+             field=None) -> torch.Tensor:  # fmt: skip
     """The body's signed distance at the grid's voxel centres: (X, Y, Z) float32 metres, > 0
     outside, clamped to +-``clamp``; the sign is ``occ``'s (the parity occupancy the volume
     holds), the magnitude the exact distance to the mesh, computed only within ``clamp`` of
-    the occupancy's boundary (beyond it the value is the clamp). Not differentiable."""
+    the occupancy's boundary (beyond it the value is the clamp). ``field``: a
+    :class:`~humanfield.fields.MeshField` of the same mesh, when one is built already. Not
+    differentiable."""
     n = int(math.ceil(clamp / voxel)) + 1
     o = occ.float()[None, None]
     # Boundary voxels (a 6-neighbour of the other kind), grown by n along each axis in turn.
     edge = (nn.functional.max_pool3d(o, 3, 1, 1) > 0.5) & (-nn.functional.max_pool3d(-o, 3, 1, 1) < 0.5)
-    band = edge.float()
-    for k in ((2 * n + 1, 1, 1), (1, 2 * n + 1, 1), (1, 1, 2 * n + 1)):
-        band = nn.functional.max_pool3d(band, k, 1, tuple(x // 2 for x in k))
-    band = band[0, 0] > 0.5
+    band = edge[0, 0]
+    for axis in range(3):
+        band = _dilate_axis(band, n, axis)
     idx = band.nonzero()
     d = torch.full(occ.shape, clamp, dtype=torch.float32)
-    d[band] = _unsigned_distance(vertices_c, faces, _grid_points(origin, voxel, idx)).clamp_max(clamp)
+    d[band] = _unsigned_distance(vertices_c, faces, _grid_points(origin, voxel, idx), clamp, field)
     return torch.where(occ.bool(), -d, d)
 
 
@@ -137,18 +149,18 @@ def fine_grid(origin: torch.Tensor, voxel: float, shape: tuple[int, int, int], s
 
 
 def fine_body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ_fine: torch.Tensor, coarse_sdf: torch.Tensor, origin_f: torch.Tensor,
-                  voxel_f: float, scale: int = 2, band: float = 2.5) -> torch.Tensor:  # fmt: skip
+                  voxel_f: float, scale: int = 2, band: float = 2.5, field=None) -> torch.Tensor:  # fmt: skip
     """The body's signed distance on the fine grid (:func:`fine_grid`): exact (and signed by
     ``occ_fine``, the fine parity occupancy) within ``band`` coarse voxels of the surface and
     wherever the upsampled coarse distance disagrees with that sign; elsewhere the coarse
     :func:`body_sdf` upsampled trilinearly (smooth there: a distance field is 1-Lipschitz).
-    (sX, sY, sZ) float32 metres. Not differentiable."""
+    (sX, sY, sZ) float32 metres. ``field``: as :func:`body_sdf`'s. Not differentiable."""
     up = nn.functional.interpolate(coarse_sdf[None, None], scale_factor=scale, mode="trilinear", align_corners=False)[0, 0]
     inside = occ_fine.bool()
     near = (up.abs() < band * voxel_f * scale) | ((up < 0) != inside)
     idx = near.nonzero()
     clamp = float(coarse_sdf.abs().max()) if coarse_sdf.numel() else 0.127
-    d = _unsigned_distance(vertices_c, faces, _grid_points(origin_f, voxel_f, idx)).clamp_max(clamp)
+    d = _unsigned_distance(vertices_c, faces, _grid_points(origin_f, voxel_f, idx), clamp, field)
     out = up.clone()
     out[near] = torch.where(inside[near], -d, d)
     return out
@@ -163,12 +175,13 @@ HULL_MARGIN = 0.01  # the detector's median boundary error, a share of the perso
 
 
 def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: torch.Tensor, sdf: torch.Tensor, origin: torch.Tensor,
-                       voxel: float, part_bounds: dict[str, float], bound: float) -> torch.Tensor:  # fmt: skip
+                       voxel: float, part_bounds: dict[str, float], bound: float, field=None) -> torch.Tensor:  # fmt: skip
     """(X, Y, Z) float in [0, 1]: each voxel's removal bound as a share of ``bound``, from the
     body part nearest it (``parts`` (V,) Anny's part index per vertex, nearest corner of the
     closest triangle): ``part_bounds[name] / bound`` on the named parts, 1 elsewhere. Only the
     voxels the removal can reach (inside the body by less than ``bound``, by ``sdf`` (X, Y, Z)
-    metres) are queried. Not differentiable."""
+    metres) are queried. ``field``: a :class:`~humanfield.fields.MeshField` of the same mesh
+    with ``parts``, when one is built already. Not differentiable."""
     from humanfield.body.parts import PART_NAMES
     from humanfield.fields import MeshField
 
@@ -183,7 +196,9 @@ def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: tor
     table = torch.ones(len(PART_NAMES))
     for name, b in part_bounds.items():
         table[PART_NAMES.index(name)] = min(max(float(b) / bound, 0.0), 1.0)
-    part = MeshField(vertices_c.float(), faces, None, parts).query(_grid_points(origin, voxel, idx)[None], with_semantics=True).part[0]
+    # Only the closest triangle matters, not the sign: the unsigned query (no winding number).
+    field = MeshField(vertices_c.float(), faces, None, parts) if field is None else field
+    part = field.query_outside(_grid_points(origin, voxel, idx)[None], with_semantics=True).part[0]
     out[shell] = table[part.long()]
     return out
 
@@ -232,9 +247,8 @@ def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel
     u, v, ok = pixels if pixels is not None else grid_pixels(camera, origin, voxel, shape)
     if tuple(inside.shape) != (camera.height, camera.width):
         raise ValueError(f"the mask is {tuple(inside.shape)}, the camera {camera.height} x {camera.width}")
-    out = torch.zeros(shape, dtype=torch.bool)
-    out[ok] = inside[v[ok], u[ok]]
-    return out
+    # A gather at clamped pixels, masked by ``ok`` (cheaper than boolean indexing of the grid).
+    return inside[v.clamp(0, camera.height - 1), u.clamp(0, camera.width - 1)] & ok
 
 
 def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, inside: torch.Tensor, threshold: float,
@@ -471,7 +485,10 @@ class Detailer:
         else:
             from humanfield.models.deephuman import SDF_CLAMP, growth_removal
 
-            sdf = body_sdf(pc, faces, occ, origin, voxel, SDF_CLAMP)
+            from humanfield.fields import MeshField
+
+            mfield = MeshField(pc, faces, None, parts)  # one BVH for every distance and part query below
+            sdf = body_sdf(pc, faces, occ, origin, voxel, SDF_CLAMP, mfield)
             sdf = (sdf * 1000).round().clamp(-127, 127) / 1000  # as the examples store it (int8 mm)
             vol = torch.cat([vol, (sdf / SDF_CLAMP).permute(2, 1, 0)[None, None]], 1)
             t1 = time.perf_counter()
@@ -483,7 +500,7 @@ class Detailer:
             if scale > 1:
                 out_origin, out_voxel, fshape = fine_grid(origin, voxel, shape, scale)
                 out_body = parity_occupancy((pc - out_origin) / out_voxel, faces, fshape)
-                sdf = fine_body_sdf(pc, faces, out_body, sdf, out_origin, out_voxel, scale)
+                sdf = fine_body_sdf(pc, faces, out_body, sdf, out_origin, out_voxel, scale, field=mfield)
                 mask_cols = columns_image(img[:1], cam, origin, voxel, shape, depth, scale=scale)[0]
             hull_mask = mask_cols[None] if self.net.cfg.hull else None
             vhull = grid_px = None
@@ -495,7 +512,7 @@ class Detailer:
             rscale = None
             bounds = PART_BOUNDS if part_bounds is None else part_bounds
             if parts is not None and bounds:
-                rscale = part_removal_scale(pc, faces, parts, sdf, out_origin, out_voxel, bounds, self.net.cfg.removal_bound)
+                rscale = part_removal_scale(pc, faces, parts, sdf, out_origin, out_voxel, bounds, self.net.cfg.removal_bound, mfield)
                 rscale = rscale.permute(2, 1, 0)[None, None]
             logits = self.net.vol2vol.logits_from(sdf.permute(2, 1, 0)[None, None], growth, removal, hull_mask, scale, hull=vhull,
                                                   removal_scale=rscale)[0, 0]  # fmt: skip
