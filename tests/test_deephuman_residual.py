@@ -177,6 +177,22 @@ def test_body_signed_distances_on_both_grids_against_the_exact_ones(posed_output
     assert float((df - ref_f).abs().mean()) < 0.05 * vf
 
 
+def test_the_running_sum_dilation_is_a_box_max_pool():
+    """body_sdf's band: _dilate_axis along each axis in turn equals a (2n+1)^3 max-pool
+    (torch's, the reference) on random sparse masks, at the grid's edges too."""
+    from humanfield.models.deephuman_detail import _dilate_axis
+
+    g = torch.Generator().manual_seed(3)
+    for n, shape in ((1, (9, 7, 5)), (4, (20, 31, 12)), (7, (16, 40, 23))):
+        m = torch.rand(shape, generator=g) > 0.98
+        m[0, 0, 0] = m[-1, -1, -1] = True
+        ref = torch.nn.functional.max_pool3d(m.float()[None, None], 2 * n + 1, 1, n)[0, 0] > 0.5
+        out = m
+        for axis in range(3):
+            out = _dilate_axis(out, n, axis)
+        assert torch.equal(out, ref)
+
+
 def test_a_128x192x128_volume_round_trips_to_its_mesh():
     """An analytic ball's probability at 128 x 192 x 128 (the residual logits of its signed
     distance) -> DetailResult.mesh in the world frame: its vertices lie on the sphere."""
