@@ -587,3 +587,45 @@ def test_part_bounds_keep_every_lower_leg_foot_and_head_voxel_against_an_eraser(
     assert on_limb.sum() > 1000
     assert bool(kept.occupancy[limb_voxels].all())
     assert float(thin.occupancy[limb_voxels].mean()) < 0.9
+
+
+def test_the_outline_blend_displaces_the_body_by_its_offsets(body_model, posed_output):
+    """outline_residual against a brute-force nearest vertex (torch.cdist) with random offsets,
+    the removal bounded; the Detailer with an untrained H and the outline's offsets at weight
+    1 puts its surface at the offset from the body (a constant 3 cm: the median distance of
+    the mesh to the body within half a voxel), and at weight 0 gives the network's output."""
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.models.deephuman_detail import body_sdf, grid_around, mask_pixels, outline_residual
+    from humanfield.render.raster import parity_occupancy, render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    f = posed_output.faces
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    pc = cam.to(dtype=torch.float32).world_to_camera(v[None].float())[0]
+    shape = (32, 48, 32)
+    origin, voxel = grid_around(pc, shape, 0.08)
+    occ = parity_occupancy((pc - origin) / voxel, f, shape)
+    sdf = body_sdf(pc, f, occ, origin, voxel)
+    off = (torch.rand(pc.shape[0], generator=torch.Generator().manual_seed(0)) - 0.5) * 0.12  # -6 .. 6 cm
+    g, r = outline_residual(pc, off, origin, voxel, sdf, 0.03)
+    assert g.shape == r.shape == (1, 1, 32, 48, 32)
+    band = sdf.abs() < float(sdf.abs().max())
+    idx = band.nonzero()[::7]
+    ref = off[torch.cdist((origin + voxel * idx.float()).double(), pc.double()).argmin(1)]  # float64: float32's cdist flips near ties
+    got_g, got_r = g[0, 0].permute(2, 1, 0)[tuple(idx.T)], r[0, 0].permute(2, 1, 0)[tuple(idx.T)]
+    assert float(((got_g - got_r) - ref.clamp(-0.03, None)).abs().lt(1e-7).float().mean()) > 0.99  # ties aside
+    assert float(got_r.max()) <= 0.03 and float(got_g.min()) >= 0.0
+    assert float(g[0, 0].permute(2, 1, 0)[~band].abs().max()) == 0.0
+
+    body_mask = render_mesh(v, f, cam).hit[0].numpy()
+    mask = mask_pixels(body_mask.astype(np.float32), 4).numpy().astype(np.float32)  # wider than 3 cm (~3 px): the hull does not bind
+    det = Detailer(DeepHuman(DeepHumanConfig(**TINY)), Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.5})
+    const = np.full(pc.shape[0], 0.03)
+    res = det.predict(v, f, posed_output.semantics, cam, mask, outline=const, outline_weight=1.0, threshold=0.5)
+    d = MeshField(v, f).query(res.mesh().vertices[None].float(), with_semantics=False).sdf[0]
+    assert abs(float(d.median()) - 0.03) < 0.5 * res.voxel
+    plain = det.predict(v, f, posed_output.semantics, cam, mask)
+    none = det.predict(v, f, posed_output.semantics, cam, mask, outline=const, outline_weight=0.0, threshold=0.5)
+    assert np.array_equal(plain.probability, none.probability)

@@ -296,14 +296,16 @@ def case_deephuman_speed(runs: int = 3) -> dict:
 
 def _detailer_speed(runs: int, median_s) -> dict:
     """The whole detail step as ``reconstruct`` runs it, warm, on a held-out person rendered by
-    the project (make_photo seed 503, its true mask): the checkpoint's ``Detailer.predict``
+    the project (make_photo seed 503, its true mask): the outline layer's offsets
+    (``outline_offsets``, blended in), the checkpoint's ``Detailer.predict``
     (inputs, vol2vol, a residual checkpoint's 128 x 192 x 128 output, the refinement's normal
     map when trained) and ``mesh()`` (marching cubes, the visible side's move). Checkpoint:
     $HUMANFIELD_DEEPHUMAN, else the shipped one."""
     import os
 
-    from humanfield.body import load_body_model
+    from humanfield.body import BodyParams, load_body_model
     from humanfield.data.synthetic import make_photo
+    from humanfield.fit.dressed import outline_offsets
     from humanfield.fit.reconstruct import default_detail_checkpoint
     from humanfield.models.deephuman_detail import Detailer
 
@@ -317,11 +319,17 @@ def _detailer_speed(runs: int, median_s) -> dict:
     refine = det.has_refiner
     last = {}
 
+    with torch.no_grad():
+        rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(sp.params.body_pose), torch.zeros(1, 3), sp.params.shape)).vertices[0]
+
     def step():
-        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine, parts=out.part)
+        t = time.perf_counter()
+        offsets, _ = outline_offsets(out.vertices[0], out.faces, rest, out.part, sp.camera, mask)  # as reconstruct blends it in
+        t_outline = time.perf_counter() - t
+        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine, parts=out.part, outline=offsets)
         t = time.perf_counter()
         r.mesh()
-        last.update(r.seconds, mesh=time.perf_counter() - t, grid=list(r.probability.shape))
+        last.update(r.seconds, mesh=time.perf_counter() - t, outline_offsets=t_outline, grid=list(r.probability.shape))
 
     total = median_s(step)
     return {"detailer_checkpoint": ckpt, "detailer_refine": refine, "detailer_grid": last["grid"], "detailer_total_s": total,
@@ -395,7 +403,7 @@ def _limb_voxels(model, est_c: torch.Tensor, body: torch.Tensor, origin: torch.T
     return out
 
 
-def case_deephuman_fine(count: int = 32) -> dict:
+def case_deephuman_fine(count: int = 32, body: str = "fitted", outline: bool = True) -> dict:
     """Issue 36's held-out table: DeepHuman at 128 x 192 x 128 on held-out engine people (the
     "test" mocap subjects, seed 7, all dressed, outfits and views all round) given the photo
     pipeline's own fit of each render (``body="fitted"``: the fits are kept in
@@ -406,7 +414,11 @@ def case_deephuman_fine(count: int = 32) -> dict:
     64 x 96 x 64 grid and upsampled trilinearly; vol2vol: a residual checkpoint's own fine
     output, an older one's probability upsampled), the mean surface distance both ways after
     the best scale about the camera centre (cm), and the share of the body's lower-leg, foot
-    and head voxels kept. Checkpoint: $HUMANFIELD_DEEPHUMAN, else the shipped one."""
+    and head voxels kept. ``body="truth"``: the same people given their true naked bodies
+    instead of the fits (the network's own limit, apart from the fit's errors). ``outline``:
+    the Detailer blends in the outline layer's offsets, as ``reconstruct`` does (False: the
+    network alone, as before issue 36's fourth session). Checkpoint:
+    $HUMANFIELD_DEEPHUMAN, else the shipped one."""
     import dataclasses
     import os
 
@@ -416,7 +428,7 @@ def case_deephuman_fine(count: int = 32) -> dict:
     from humanfield.body import BodyParams
     from humanfield.fields import MeshField
     from humanfield.fields.residual import ResidualField
-    from humanfield.fit.dressed import dressed_from_mask
+    from humanfield.fit.dressed import dressed_from_mask, outline_offsets
     from humanfield.fit.reconstruct import default_detail_checkpoint
     from humanfield.metrics import iou_zshift
     from humanfield.models.deephuman_data import Detailer, examples_from_engine
@@ -426,6 +438,9 @@ def case_deephuman_fine(count: int = 32) -> dict:
     ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
     det = Detailer.load(ckpt)
     cfg, model, eng, fits = _held_out_fits(det)
+    if body not in ("fitted", "truth"):
+        raise ValueError(f"body must be 'fitted' or 'truth', got {body!r}")
+    cfg = dataclasses.replace(cfg, body=body)
     faces = model.faces
     rows = []
     k = 0
@@ -435,8 +450,14 @@ def case_deephuman_fine(count: int = 32) -> dict:
             if len(rows) >= count:
                 break
             cam = ex["camera"]
+            with torch.no_grad():
+                ep = ex["estimate_params"]
+                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
             t0 = time.perf_counter()
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part)
+            # As reconstruct runs it: the outline layer's offsets blended in (outline=).
+            offsets, _ = outline_offsets(ex["estimate"], faces, rest, model.part, cam, ex["mask"])
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part,
+                              outline=offsets if outline else None)  # fmt: skip
             seconds = time.perf_counter() - t0
             shape = cfg.volume_shape
             origin, voxel = torch.from_numpy(np.asarray(ex["origin"])).float(), float(ex["voxel"])
@@ -451,9 +472,6 @@ def case_deephuman_fine(count: int = 32) -> dict:
                 up = torch.nn.functional.interpolate(torch.from_numpy(res.probability)[None, None], scale_factor=2, mode="trilinear", align_corners=False)[0, 0]
                 pred2 = up >= res.threshold
             # The outline residual on the same fit and mask, its field on the coarse grid.
-            with torch.no_grad():
-                ep = ex["estimate_params"]
-                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
             mlp, _, _ = dressed_from_mask(ex["estimate"], faces, model.semantics, rest, model.part, cam, ex["mask"])
             field = ResidualField(MeshField(ex["estimate"][None].float(), faces, model.semantics.float(), model.part), mlp)
             idx = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1).reshape(-1, 3)
@@ -482,13 +500,63 @@ def case_deephuman_fine(count: int = 32) -> dict:
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
         k += 1
-    res = {"case": f"deephuman-fine-{count}", "checkpoint": ckpt, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+    res = {"case": f"deephuman-fine-{count}" + ("" if body == "fitted" else f"-{body}") + ("" if outline else "-network-only"), "checkpoint": ckpt,
+           "body": body, "outline_blend": outline, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
            "residual": det.residual, "seconds": time.perf_counter() - t_all, "data": dataclasses.asdict(cfg)}  # fmt: skip
     for key in rows[0]:
         if key not in ("seed_batch", "dressed"):
             res[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
     res["vol2vol_beats_outline"] = int(sum(r["vol2vol_iou_zshift_128"] > r["outline_iou_zshift_128"] for r in rows))
     res["per_example"] = rows
+    return res
+
+
+def case_deephuman_train_gap(count: int = 32) -> dict:
+    """What the shipped vol2vol makes of its own training examples against held-out ones, as the
+    campaign's curve measures them (64 x 96 x 64, IoU with z-shift at the checkpoint's level
+    and the best of the campaign's levels; no rules after the network): the first ``count``
+    training examples (the photo fits committed in campaigns/deephuman_v2/fits) and the first
+    ``count`` validation ones (the "test" mocap subjects). Training IoU far above held-out means
+    more data would help; both low means the inputs leave the surface undetermined."""
+    import dataclasses
+    import os
+
+    import numpy as np
+
+    from humanfield.body import load_body_model
+    from humanfield.fit.reconstruct import default_detail_checkpoint
+    from humanfield.metrics import iou_zshift
+    from humanfield.models.deephuman import load_network
+    from humanfield.models.deephuman_data import load_examples, make_examples
+    from humanfield.models.deephuman_train import THRESHOLDS, Vol2VolRun, _Inputs
+    from humanfield.paths import cache_dir
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    run = Vol2VolRun.from_dict(json.loads((root / "campaigns" / "deephuman_v2" / "config.json").read_text()))
+    ckpt = os.environ.get("HUMANFIELD_DEEPHUMAN") or str(default_detail_checkpoint())
+    net, meta = load_network(ckpt)
+    net.eval()
+    level = float(meta.get("threshold", 0.5))  # the level the Detailer uses
+    model = load_body_model("anny")
+    data_dir = cache_dir() / "deephuman_v2_examples"
+    fits = root / run.train.fit_cache
+    res: dict = {"case": f"deephuman-train-gap-{count}", "checkpoint": ckpt, "level": level, "data": dataclasses.asdict(run.data)}
+    for split, seed in (("train", run.train.data_seed), ("test", run.train.val_seed)):
+        paths = make_examples(model, data_dir, count, split, seed, run.data, shard=16, fit_cache=fits)
+        inputs = _Inputs(load_examples(paths)[:count], run.data.volume_shape, model.faces, model.semantics, True)
+        ious = {t: [] for t in THRESHOLDS}
+        with torch.no_grad():
+            for i in range(len(inputs)):
+                vol, img, truth = inputs.batch([i])
+                p = torch.sigmoid(net.vol2vol(vol, img)[0, 0]).permute(2, 1, 0)
+                t = truth[0].permute(2, 1, 0)
+                for th in THRESHOLDS:
+                    ious[th].append(float(iou_zshift(p >= th, t)[0]))
+        mean = {th: float(np.mean(v)) for th, v in ious.items()}
+        res[f"{split}_iou_zshift_at_level"] = mean.get(level, float("nan"))
+        res[f"{split}_iou_zshift_best"] = max(mean.values())
+        res[f"{split}_examples"] = len(inputs)
+        print(json.dumps({split: mean}), file=sys.stderr, flush=True)
     return res
 
 
@@ -559,8 +627,9 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
     import math
     import os
 
-    from humanfield.body import load_body_model
+    from humanfield.body import BodyParams, load_body_model
     from humanfield.data.synthetic import make_photo
+    from humanfield.fit.dressed import outline_offsets
     from humanfield.fields import MeshField
     from humanfield.fit.reconstruct import ReconstructConfig, default_detail_checkpoint, reconstruct
     from humanfield.geometry import sample_surface

@@ -256,10 +256,19 @@ def reconstruct(
     if config.detail in ("vol2vol", "full") and obs.mask is not None:
         from humanfield.models.deephuman_detail import Detailer
 
+        from humanfield.fit.dressed import outline_offsets
+
         t = time.perf_counter()
         progress("detail (DeepHuman)", 0.0)
+        # The outline layer's per-vertex offsets (what --detail none fits its layer to) are
+        # blended into the network's growth and removal: right where the body is, the outline
+        # is the better guess, and the network where it is not (docs/deephuman.md).
+        with torch.no_grad():
+            rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+        offsets, _ = outline_offsets(output.vertices[0], output.faces, rest, output.part, camera, obs.mask, config.dressed_config)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
-            output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part
+            output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part,
+            outline=offsets,
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t
@@ -301,7 +310,8 @@ def reconstruct(
         report["detail"] = {"method": "full" if detail.normals is not None else "vol2vol", "grid": list(detail.probability.shape),
                             "voxel_size_m": detail.voxel, "threshold": detail.threshold,
                             "occupied": int(detail.occupancy.sum()), "body_occupied": int(detail.body.sum()),
-                            "network_seconds": round(detail.seconds["network"], 3), "rays_filled": detail.rays_filled}  # fmt: skip
+                            "network_seconds": round(detail.seconds["network"], 3), "rays_filled": detail.rays_filled,
+                            "outline_weight": detail.outline_weight}  # fmt: skip
         if detail.refine_info:
             report["detail"]["normal_refinement"] = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in detail.refine_info.items()}
     return Reconstruction(photo, obs, camera, focal_source, fit, output, body_hit, mlp, dmesh, dhit, volume, report, res, detail, detail_mesh)

@@ -166,6 +166,36 @@ def fine_body_sdf(vertices_c: torch.Tensor, faces: torch.Tensor, occ_fine: torch
     return out
 
 
+# ---------------------------------------------------------------------- the outline's layer
+# The blend of the network's growth and removal with the outline layer's (issue 36, fourth
+# session), chosen on the campaign's 32 validation people (benchmarks/deephuman_outline_blend.py):
+# IoU 0.695 for the network alone, 0.707 with 0.3 of the outline at level 0.35 (a flat optimum:
+# 0.4 at 0.4 gives the same).
+OUTLINE_WEIGHT = 0.3
+OUTLINE_LEVEL = 0.35
+
+
+def outline_residual(vertices_c: torch.Tensor, offsets: torch.Tensor, origin: torch.Tensor, voxel: float, sdf: torch.Tensor,
+                     bound: float) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """The body displaced by per-vertex outward ``offsets`` (V,) metres, as a residual H's two
+    channels on its grid: every voxel within the signed distance's clamp band of the body
+    (``sdf`` (X, Y, Z) metres, :func:`body_sdf`) takes its nearest vertex's offset o (camera
+    frame ``vertices_c`` (V, 3), voxel centres ``origin + voxel * index``); growth max(o, 0),
+    removal min(max(-o, 0), ``bound``), each (1, 1, Z, Y, X) like
+    :func:`~humanfield.models.deephuman.growth_removal`'s (0 outside the band). Then s = d + R - A
+    is d - o there: the offset body's signed distance to first order. Not differentiable."""
+    from scipy.spatial import cKDTree
+
+    band = sdf.abs() < float(sdf.abs().max())  # the band body_sdf computed exactly
+    off = torch.zeros(sdf.shape, dtype=torch.float32)
+    idx = band.nonzero()
+    if idx.shape[0]:
+        _, j = cKDTree(vertices_c.detach().double().numpy()).query(_grid_points(origin, voxel, idx).double().numpy(), workers=-1)
+        off[band] = offsets.float()[torch.from_numpy(np.asarray(j))]
+    off = off.permute(2, 1, 0)[None, None]
+    return off.clamp_min(0.0), (-off).clamp(0.0, bound)
+
+
 # ---------------------------------------------------------------------- the photo's silhouette
 # The removal bound on the thin or far parts (metres; the network's own is 3 cm): at the
 # surface level 0.25 (s = 1.1 cm at a 1 cm temperature) a bound of 1 cm keeps every body voxel
@@ -332,6 +362,8 @@ class DetailResult:
         refine_info: after :meth:`mesh` with normals, what the move did.
         rays_filled: the camera rays through the mask that the ray rule made meet the surface
             (the network's output left them empty), or None when the rule did not run.
+        outline_weight: the share of the outline layer blended into the network's growth and
+            removal (None: the network alone).
     """
 
     probability: np.ndarray
@@ -344,6 +376,7 @@ class DetailResult:
     normals: np.ndarray | None = None
     refine_info: dict = dataclasses.field(default_factory=dict)
     rays_filled: int | None = None
+    outline_weight: float | None = None
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -432,7 +465,8 @@ class Detailer:
     def predict(self, vertices: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor, camera: Camera, mask: np.ndarray,
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
                 parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True,
-                smooth_fill: bool = True) -> DetailResult:  # fmt: skip
+                smooth_fill: bool = True, outline: np.ndarray | torch.Tensor | None = None, outline_weight: float | None = None,
+                threshold: float | None = None) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
@@ -445,7 +479,15 @@ class Detailer:
         the person's height: the detector's measured error), and makes every camera ray through
         the mask (eroded by a pixel) meet the surface (:func:`fill_photo_rays`); ``"columns"`` does both on the grid's columns at
         the body's mean depth, as training does (:func:`~humanfield.models.deephuman.hull_columns`,
-        :func:`~humanfield.models.deephuman.fill_rays`)."""
+        :func:`~humanfield.models.deephuman.fill_rays`).
+
+        ``outline`` (V,): the body's per-vertex outward offsets (metres) from the mask's outline
+        (:func:`~humanfield.fit.dressed.outline_offsets`, the ``--detail none`` layer's): a
+        residual H's growth and removal are blended with that displaced body's
+        (:func:`outline_residual`), ``outline_weight`` of it (default :data:`OUTLINE_WEIGHT`),
+        before the bounds, the hull and the ray rule (which hold as without it); the surface
+        level is then :data:`OUTLINE_LEVEL` unless ``threshold`` is given (default: the
+        checkpoint's level)."""
         if silhouette not in ("photo", "columns"):
             raise ValueError(f"silhouette must be 'photo' or 'columns', got {silhouette!r}")
         if refine and not self.has_refiner:
@@ -474,7 +516,9 @@ class Detailer:
         col = (col.clamp(0, 1) * 255).round() / 255
         t1 = time.perf_counter()
         vol = volume_tensor(occ, sem)[None]
-        threshold = float(self.meta.get("threshold", 0.5))
+        w = OUTLINE_WEIGHT if outline_weight is None else float(outline_weight)
+        if threshold is None:
+            threshold = OUTLINE_LEVEL if (outline is not None and self.residual) else float(self.meta.get("threshold", 0.5))
         scale = (2 if scale is None else int(scale)) if self.residual else 1
         out_origin, out_voxel, out_body = origin, voxel, occ
         if not self.residual:
@@ -494,6 +538,9 @@ class Detailer:
             t1 = time.perf_counter()
             growth, removal = growth_removal(self.net.vol2vol.raw(vol, col[None]), self.net.cfg)
             t2 = time.perf_counter()
+            if outline is not None:
+                go, ro = outline_residual(pc, torch.as_tensor(np.asarray(outline), dtype=torch.float32), origin, voxel, sdf, self.net.cfg.removal_bound)
+                growth, removal = (1 - w) * growth + w * go, (1 - w) * removal + w * ro
             mask_cols = col[0]
             hull = col[:1] if self.net.cfg.hull else None
             coarse_logits = self.net.vol2vol.logits_from(vol[:, -1:] * SDF_CLAMP, growth, removal, hull, 1)[:, 0]  # as its forward gives
@@ -559,4 +606,5 @@ class Detailer:
             _, ref = coarse_and_refined(self.net, vol, col[None], fine[None], coarse_logits)
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2
-        return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals, rays_filled=filled)
+        return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals, rays_filled=filled,
+                            outline_weight=w if outline is not None and self.residual else None)  # fmt: skip
