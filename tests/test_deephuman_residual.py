@@ -587,6 +587,10 @@ def test_part_bounds_keep_every_lower_leg_foot_and_head_voxel_against_an_eraser(
     assert on_limb.sum() > 1000
     assert bool(kept.occupancy[limb_voxels].all())
     assert float(thin.occupancy[limb_voxels].mean()) < 0.9
+    # At a higher surface level (the outline blend's 0.35: s = 0.62 cm, inside the 1 cm bound)
+    # the bounds are capped below the level's s: still every voxel.
+    kept35 = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, parts=parts, threshold=0.35)
+    assert bool(kept35.occupancy[limb_voxels].all())
 
 
 def test_the_outline_blend_displaces_the_body_by_its_offsets(body_model, posed_output):

@@ -199,7 +199,9 @@ def outline_residual(vertices_c: torch.Tensor, offsets: torch.Tensor, origin: to
 # ---------------------------------------------------------------------- the photo's silhouette
 # The removal bound on the thin or far parts (metres; the network's own is 3 cm): at the
 # surface level 0.25 (s = 1.1 cm at a 1 cm temperature) a bound of 1 cm keeps every body voxel
-# there, so the lower legs, feet and head cannot thin away (issue 36's "limbs kept").
+# there, so the lower legs, feet and head cannot thin away (issue 36's "limbs kept"); at a
+# higher level (the outline blend's 0.35: s = 0.62 cm) Detailer.predict caps the bounds 1 mm
+# inside the level's s.
 PART_BOUNDS: dict[str, float] = {"lowerleg_l": 0.01, "lowerleg_r": 0.01, "foot_l": 0.01, "foot_r": 0.01, "head": 0.01}
 HULL_MARGIN = 0.01  # the detector's median boundary error, a share of the person's height (deephuman-mask-error: 0.0086)
 
@@ -558,6 +560,12 @@ class Detailer:
                 vhull = photo_hull(mask_pixels(mask, radius), cam, out_origin, out_voxel, out_shape, grid_px).permute(2, 1, 0)[None]
             rscale = None
             bounds = PART_BOUNDS if part_bounds is None else part_bounds
+            if bounds:
+                # A part bound keeps every body voxel of the part only if it lies inside the
+                # surface level's signed distance (1.1 cm at 0.25, 0.62 cm at 0.35): capped 1 mm
+                # below it.
+                s_level = self.net.cfg.temperature * math.log((1.0 - threshold) / threshold) if 0.0 < threshold < 1.0 else 0.0
+                bounds = {k: min(float(b), max(s_level - 0.001, 0.0)) for k, b in bounds.items()}
             if parts is not None and bounds:
                 rscale = part_removal_scale(pc, faces, parts, sdf, out_origin, out_voxel, bounds, self.net.cfg.removal_bound, mfield)
                 rscale = rscale.permute(2, 1, 0)[None, None]
