@@ -524,6 +524,33 @@ def test_refining_a_voxelised_balls_visible_side_with_the_analytic_normals_bring
     assert float((out - v)[:, 2].abs().max()) <= 1.5 * voxel + 1e-6
 
 
+def test_the_visible_moves_closed_form_gradient_is_autograds():
+    """visible_move_loss's loss and gradient against autograd through the same objective written
+    plainly (face normals by cross products, the smoothness and anchor terms), in float64, on a
+    random patch of a sphere with random moves, targets and edges."""
+    from humanfield.models.deephuman import visible_move_loss
+
+    g = torch.Generator().manual_seed(5)
+    U, F = 40, 60
+    v = torch.randn(U, 3, generator=g, dtype=torch.float64) * 0.1 + torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)
+    faces = torch.stack([torch.randperm(U, generator=g)[:3] for _ in range(F)])
+    target = torch.nn.functional.normalize(torch.randn(F, 3, generator=g, dtype=torch.float64), dim=1)
+    edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    dz = (torch.randn(U, generator=g, dtype=torch.float64) * 0.7).requires_grad_(True)
+    voxel, m, ws, wa, na = 0.01, 1.5, 0.2, 0.05, 55
+
+    z = m * torch.tanh(dz / m)
+    p = v + torch.stack([torch.zeros_like(z), torch.zeros_like(z), z * voxel], 1)
+    t = p[faces]
+    n = torch.nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), dim=1)
+    ref = (1 - (n * target).sum(1)).mean() + ws * ((z[edges[:, 0]] - z[edges[:, 1]]) ** 2).mean() + wa * (z**2).sum() / na
+    ref.backward()
+    with torch.no_grad():
+        loss, grad = visible_move_loss(dz, v, faces, target, edges, voxel, m, ws, wa, na)
+    assert abs(float(loss - ref.detach())) < 1e-12
+    assert torch.allclose(grad, dz.grad, rtol=1e-9, atol=1e-12)
+
+
 def test_the_shipped_checkpoint_dresses_held_out_bodies_better_than_the_body_itself(body_model):
     """The shipped vol2vol against the engine's exact truth, on 4 fresh held-out dressed people
     (the "test" mocap subjects, seed 11: neither the validation's seed 1 nor the benchmark's 7).

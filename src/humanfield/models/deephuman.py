@@ -252,21 +252,48 @@ def refine_visible_surface(vertices: torch.Tensor, faces: torch.Tensor, normals:
     vs = v0[used]
     dz = torch.zeros(used.shape[0], requires_grad=True)
     opt = torch.optim.Adam([dz], lr=lr)
-    zero = torch.zeros(used.shape[0])
-    with torch.enable_grad():
+    with torch.no_grad():
         for _ in range(steps):
-            z = max_move * torch.tanh(dz / max_move)  # voxels, bounded
-            v = vs + torch.stack([zero, zero, z * voxel], 1)
-            loss = (1.0 - (face_normals(v, fsub) * target_has).sum(1)).mean()
-            # (the anchor's mean over every visible vertex: those off the sub-mesh add zero)
-            loss = loss + w_smooth * ((z.index_select(0, edges[:, 0]) - z.index_select(0, edges[:, 1])) ** 2).mean() + w_anchor * (z**2).sum() / n_visible
-            opt.zero_grad()
-            loss.backward()
+            _, grad = visible_move_loss(dz, vs, fsub, target_has, edges, voxel, max_move, w_smooth, w_anchor, n_visible)
+            dz.grad = grad  # the closed-form gradient (autograd's, 3x the time on the CPU)
             opt.step()
     with torch.no_grad():
         out = v0.clone()
         out[used, 2] += max_move * torch.tanh(dz / max_move) * voxel
     return out, {"moved": n_visible, "normal_deg_before": before, "normal_deg_after": mean_deg(out)}
+
+
+def visible_move_loss(dz: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, target: torch.Tensor, edges: torch.Tensor, voxel: float,
+                      max_move: float, w_smooth: float, w_anchor: float, n_anchor: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """:func:`refine_visible_surface`'s objective and its gradient in closed form. ``dz`` (U,) the
+    free depth changes of ``vertices`` (U, 3) (the move is z = max_move tanh(dz / max_move)
+    voxels); ``faces`` (F, 3) into them with unit ``target`` normals (F, 3); ``edges`` (E, 2).
+    Loss: mean over faces of 1 - n.t (n the moved face's unit normal) + w_smooth mean over edges
+    of (z_i - z_j)^2 + w_anchor sum z^2 / n_anchor. Returns (loss, d loss / d dz (U,)); equals
+    autograd's (tests/test_deephuman.py)."""
+    th = torch.tanh(dz / max_move)
+    z = max_move * th
+    p = vertices.clone()
+    p[:, 2] = p[:, 2] + z * voxel
+    a, b, c = p.index_select(0, faces[:, 0]), p.index_select(0, faces[:, 1]), p.index_select(0, faces[:, 2])
+    e1, e2 = b - a, c - a
+    n = torch.linalg.cross(e1, e2)
+    norm = n.norm(dim=1).clamp_min(1e-12)
+    nh = n / norm[:, None]
+    cos = (nh * target).sum(1)
+    F = faces.shape[0]
+    zi, zj = z.index_select(0, edges[:, 0]), z.index_select(0, edges[:, 1])
+    E = max(edges.shape[0], 1)
+    loss = (1.0 - cos).mean() + w_smooth * ((zi - zj) ** 2).sum() / E + w_anchor * (z**2).sum() / n_anchor
+    g = -(target - cos[:, None] * nh) / (norm[:, None] * F)  # d loss / d n
+    d1 = (-g[:, 0] * e2[:, 1] + g[:, 1] * e2[:, 0]) * voxel  # d loss / d z_b (through e1's z)
+    d2 = (g[:, 0] * e1[:, 1] - g[:, 1] * e1[:, 0]) * voxel  # d loss / d z_c (through e2's z)
+    gz = torch.zeros_like(z)
+    gz.index_add_(0, faces[:, 1], d1).index_add_(0, faces[:, 2], d2).index_add_(0, faces[:, 0], -(d1 + d2))
+    ds = 2.0 * w_smooth * (zi - zj) / E
+    gz.index_add_(0, edges[:, 0], ds).index_add_(0, edges[:, 1], -ds)
+    gz = gz + 2.0 * w_anchor * z / n_anchor
+    return loss, gz * (1.0 - th**2)
 
 
 def growth_removal(raw: torch.Tensor, cfg: "DeepHumanConfig") -> tuple[torch.Tensor, torch.Tensor]:
