@@ -459,6 +459,7 @@ def case_deephuman_fine(count: int = 32, body: str = "fitted", outline: bool = T
             res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part,
                               outline=offsets if outline else None)  # fmt: skip
             seconds = time.perf_counter() - t0
+            level = res.threshold
             shape = cfg.volume_shape
             origin, voxel = torch.from_numpy(np.asarray(ex["origin"])).float(), float(ex["voxel"])
             o2, v2, shape2 = fine_grid(origin, voxel, shape, 2)
@@ -501,7 +502,7 @@ def case_deephuman_fine(count: int = 32, body: str = "fitted", outline: bool = T
             print(json.dumps(row), file=sys.stderr, flush=True)
         k += 1
     res = {"case": f"deephuman-fine-{count}" + ("" if body == "fitted" else f"-{body}") + ("" if outline else "-network-only"), "checkpoint": ckpt,
-           "body": body, "outline_blend": outline, "examples": len(rows), "threshold": float(det.meta.get("threshold", 0.5)),
+           "body": body, "outline_blend": outline, "examples": len(rows), "threshold": float(level),
            "residual": det.residual, "seconds": time.perf_counter() - t_all, "data": dataclasses.asdict(cfg)}  # fmt: skip
     for key in rows[0]:
         if key not in ("seed_batch", "dressed"):
@@ -627,9 +628,8 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
     import math
     import os
 
-    from humanfield.body import BodyParams, load_body_model
+    from humanfield.body import load_body_model
     from humanfield.data.synthetic import make_photo
-    from humanfield.fit.dressed import outline_offsets
     from humanfield.fields import MeshField
     from humanfield.fit.reconstruct import ReconstructConfig, default_detail_checkpoint, reconstruct
     from humanfield.geometry import sample_surface

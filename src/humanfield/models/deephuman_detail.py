@@ -511,7 +511,7 @@ class Detailer:
         sem = volume_semantics(occ, pc, faces, semantics, origin, voxel, 2)
         ras = rasterize(v, faces, cam, attributes=True)
         sem_map = ras.interpolate(semantics.float(), faces)[0]
-        img = torch.cat([torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
+        img = torch.cat([torch.tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
         depth = float(pc[:, 2].mean())
         col = columns_image(img, cam, origin, voxel, shape, depth)
         # The column image as the training examples stored it (uint8).
