@@ -241,3 +241,33 @@ def test_a_moved_mesh_field_answers_as_a_fresh_one(body_model):
         old(q, with_semantics=False)
     with pytest.raises(ValueError, match="shape"):
         moved.moved(b[:, :10])
+
+
+def test_meshfield_workers_run_no_torch_op_so_they_start_no_openmp_team():
+    """Queries split over MeshField's worker threads (march, query_outside, ray_cast) with
+    non-contiguous float64 points: the process gains no thread beyond the pool's own. (A torch
+    op on a worker, e.g. the copy a non-contiguous slice needs, gives it an OpenMP team; libgomp
+    then throttles every team's spin-waits and the main thread's small torch ops ran 2x slower
+    afterwards: the dressed layer's training inside reconstruct, docs/benchmarks.md.)"""
+    import os
+
+    import humanfield.fields.mesh_field as mf
+    from humanfield.fields import MeshField
+
+    if not os.path.isdir("/proc/self/task"):
+        raise RuntimeError("this test counts threads in /proc/self/task (Linux)")
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    field = MeshField(torch.from_numpy(sphere.vertices).float(), torch.from_numpy(sphere.faces).long())
+    g = torch.Generator().manual_seed(0)
+    pts = (torch.randn(3, 60000, generator=g, dtype=torch.float64) * 0.6).T  # (N, 3), not contiguous
+    assert not pts.is_contiguous()
+    list(mf._pool().map(lambda x: x, range(8)))  # the pool's threads exist before counting
+    torch.rand(1_000_000).sort()  # and the main thread's own OpenMP team
+    before = len(os.listdir("/proc/self/task"))
+    d = field.march(pts[None], 0.5)[0]
+    s = field.query_outside(pts[None], with_semantics=False).sdf[0]
+    t = field.ray_cast(pts[None], torch.nn.functional.normalize(pts, dim=1)[None], torch.full((1, pts.shape[0]), 2.0))
+    assert len(os.listdir("/proc/self/task")) == before
+    ref = (pts.norm(dim=1) - 1.0).abs().clamp_max(0.5)  # the unit icosphere: distances near |p| - 1
+    assert float((d.double() - ref).abs().max()) < 0.02 and float((s.abs().double().clamp_max(0.5) - ref).abs().max()) < 0.02
+    assert t.shape == (1, pts.shape[0])

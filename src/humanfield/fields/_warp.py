@@ -244,14 +244,15 @@ def unsigned_distances(mesh, points: torch.Tensor, cap: float = 1.0e6) -> torch.
 
 def cast_rays(mesh, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """First hit of (N, 3) rays (unit dirs) within ``t_max`` (N,): t (N,) float32 (-1 on a miss)
-    and the hit face (N,) long (-1 on a miss). Not differentiable."""
+    and the hit face (N,) int32 (-1 on a miss; no torch op here, see :func:`closest_faces`). Not
+    differentiable."""
     wp = warp()
     n, dev = origins.shape[0], str(mesh.device)
     t = wp.empty(n, dtype=wp.float32, device=dev)
     face = wp.empty(n, dtype=wp.int32, device=dev)
     tm = wp.from_torch(t_max.detach().to(torch.float32).contiguous())
     _launch("ray", dim=n, inputs=[mesh.id, _wp_vec3(origins), _wp_vec3(dirs), tm], outputs=[t, face], device=dev)
-    return wp.to_torch(t), wp.to_torch(face).long()
+    return wp.to_torch(t), wp.to_torch(face)
 
 
 def build_mesh(vertices: np.ndarray, faces: np.ndarray, device: str = "cpu"):
@@ -265,9 +266,15 @@ def build_mesh(vertices: np.ndarray, faces: np.ndarray, device: str = "cpu"):
 
 
 def closest_faces(mesh, points: torch.Tensor, sign_mode: str, accuracy: float = 2.0):
-    """Closest face, warp barycentrics (u, v) and sign (+1 outside, -1 inside) for (N, 3) points.
+    """Closest face (int32), warp barycentrics (u, v) and sign (+1 outside, -1 inside) for (N, 3)
+    points.
 
     Not differentiable (indices); callers rebuild distances in torch. Runs in the mesh's device.
+    No torch operation runs here (the faces stay int32; the caller widens them): this runs on
+    MeshField's worker threads, and a torch op there gives each of them its own OpenMP team,
+    after which libgomp throttles its spin-waits and every small parallel op of the main
+    thread's team pays a sleep and a wake-up (``train_residual`` ran 2.4x slower after a
+    ``reconstruct``).
     """
     wp = warp()
     device = str(mesh.device)
@@ -278,7 +285,7 @@ def closest_faces(mesh, points: torch.Tensor, sign_mode: str, accuracy: float = 
     sign = wp.empty(n, dtype=wp.float32, device=device)
     inputs = [mesh.id, pts, float(accuracy)]
     _launch(sign_mode, dim=n, inputs=inputs, outputs=[face, bary, sign], device=device)
-    return wp.to_torch(face).long(), wp.to_torch(bary), wp.to_torch(sign)
+    return wp.to_torch(face), wp.to_torch(bary), wp.to_torch(sign)
 
 
 def edge_neighbours(faces: np.ndarray) -> np.ndarray:

@@ -227,15 +227,20 @@ class MeshField(Field):
             order = morton_order(points)
             points = points[order]
 
+        # Float32 and contiguous here, on the calling thread: the workers then slice without a
+        # torch op (one there gives each worker its own OpenMP team, and libgomp then throttles
+        # every team's spin-waits: small torch ops on the main thread ran 2x slower after).
+        points32 = points.detach().to(torch.float32).contiguous()
+
         def run(s: int, e: int):
-            p = points[s:e]
+            p = points32[s:e]
             if mode == "outside":
                 f, uv, _ = closest_faces(mesh, p, "normal")
                 return f, uv, None
             return closest_faces(mesh, p, mode, accuracy)
 
         parts = self._parallel(n, run)
-        face = torch.cat([p[0] for p in parts]).to(points.device)
+        face = torch.cat([p[0] for p in parts]).to(points.device).long()  # (int32 from the workers: no torch op there)
         bary = torch.cat([p[1] for p in parts]).to(points.device)
         sign = torch.ones_like(face, dtype=torch.float32) if outside else torch.cat([p[2] for p in parts]).to(points.device)
         if order is not None:
@@ -315,7 +320,7 @@ class MeshField(Field):
 
     def march_one(self, b: int, points: torch.Tensor, cap: float | None = None) -> torch.Tensor:
         """Unsigned distance (1, N), at most ``cap``, of field ``b`` at (1, N, 3) points."""
-        p = points[0].detach()
+        p = points[0].detach().to(torch.float32).contiguous()  # no torch op on the workers (see _locate)
         self.query_count += p.shape[0]
         c = 1.0e6 if cap is None else float(cap)
         parts = self._parallel(p.shape[0], lambda s, e: unsigned_distances(self._meshes[b], p[s:e], c))
@@ -326,7 +331,8 @@ class MeshField(Field):
 
     def ray_cast_one(self, b: int, origins: torch.Tensor, dirs: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         """First-hit distance (1, N) along (1, N, 3) unit rays of field ``b`` (inf on a miss)."""
-        o, d, tm = origins[0].detach(), dirs[0].detach(), t_max[0].detach()
+        # (float32 and contiguous on this thread: no torch op on the workers, see _locate)
+        o, d, tm = (x[0].detach().to(torch.float32).contiguous() for x in (origins, dirs, t_max))
         parts = self._parallel(
             o.shape[0], lambda s, e: cast_rays(self._meshes[b], o[s:e], d[s:e], tm[s:e])[0]
         )
