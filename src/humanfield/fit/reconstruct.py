@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from humanfield.fields.residual import ResidualTrainConfig
-from humanfield.fit.dressed import DressedConfig, dressed_from_mask
+from humanfield.fit.dressed import DressedConfig, dressed_from_mask, outline_offsets
 from humanfield.fit.photo import PhotoFit, PhotoFitConfig, fit_photo, photo_camera
 from humanfield.geometry.camera import Camera
 from humanfield.observe.photo import Detector, Observation2D, Photo, observe_photo
@@ -126,6 +126,15 @@ def render_camera(camera: Camera, limit: int = RENDER_MAX) -> Camera:
     return camera.resized(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
 
 
+def _rest_vertices(model, params) -> torch.Tensor:
+    """(V, 3) the fitted body's shape at rest (zero pose, orientation and translation): the
+    frame the outline layer spreads its offsets in."""
+    from humanfield.body import BodyParams
+
+    with torch.no_grad():
+        return model(BodyParams(torch.zeros(1, 3), torch.zeros_like(params.body_pose), torch.zeros(1, 3), params.shape, model.name)).vertices[0]
+
+
 def _upsample_mask(mask: np.ndarray, width: int, height: int) -> np.ndarray:
     if mask.shape == (height, width):
         return mask
@@ -146,7 +155,7 @@ def reconstruct(
     """Photo -> body (and dressed surface) with every derived product. Raises
     :class:`~humanfield.observe.photo.NoPersonError` when nobody is found. ``pose_prior``: see
     :func:`~humanfield.fit.photo.fit_photo`."""
-    from humanfield.body import BodyParams, load_body_model
+    from humanfield.body import load_body_model
     from humanfield.body.regressor import default_landmarks
     from humanfield.extract.volume import semantic_volume
     from humanfield.fields import MeshField
@@ -237,8 +246,7 @@ def reconstruct(
         dressed_info: dict = {}
         if config.dressed and obs.mask is not None and config.detail == "none":
             t = time.perf_counter()
-            with torch.no_grad():
-                rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+            rest = _rest_vertices(model, fit.params)
             body_field = MeshField.from_body(output)  # one tree and sign table for both uses
             mlp, offsets, dressed_info = dressed_from_mask(
                 output.vertices[0], output.faces, output.semantics, rest, output.part, camera, obs.mask, config.dressed_config, progress,
@@ -256,15 +264,12 @@ def reconstruct(
     if config.detail in ("vol2vol", "full") and obs.mask is not None:
         from humanfield.models.deephuman_detail import Detailer
 
-        from humanfield.fit.dressed import outline_offsets
-
         t = time.perf_counter()
         progress("detail (DeepHuman)", 0.0)
         # The outline layer's per-vertex offsets (what --detail none fits its layer to) are
         # blended into the network's growth and removal: right where the body is, the outline
         # is the better guess, and the network where it is not (docs/deephuman.md).
-        with torch.no_grad():
-            rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(fit.params.body_pose), torch.zeros(1, 3), fit.params.shape, model.name)).vertices[0]
+        rest = _rest_vertices(model, fit.params)
         offsets, _ = outline_offsets(output.vertices[0], output.faces, rest, output.part, camera, obs.mask, config.dressed_config)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
             output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part,
