@@ -529,3 +529,36 @@ def test_serve_refuses_bad_options_in_one_line(capsys):
             assert main(["serve", *argv]) == 2
             err = capsys.readouterr().err.strip().splitlines()
             assert len(err) == 1 and err[0].startswith("humanfield serve: error:") and words in err[0], err
+
+
+def test_an_aborted_websocket_handshake_logs_no_traceback_but_other_errors_do():
+    """A connection closed before its first request (websockets logs "opening handshake failed"
+    from InvalidMessage <- EOFError) is dropped by the app's filter, which the app installs on
+    websockets' server logger; the same message from any other exception, and other records,
+    pass it."""
+    import logging
+    import sys
+
+    from websockets.exceptions import InvalidMessage
+
+    from humanfield.app.server import _DropAbortedHandshakes, _quiet_aborted_handshakes
+
+    def record(msg, exc=None):
+        info = (type(exc), exc, None) if exc is not None else None
+        return logging.LogRecord("websockets.server", logging.ERROR, __file__, 1, msg, None, info)
+
+    try:
+        try:
+            raise EOFError("stream ends after 0 bytes, before end of line")
+        except EOFError as e:
+            raise InvalidMessage("did not receive a valid HTTP request") from e
+    except InvalidMessage:
+        aborted = sys.exc_info()[1]
+    f = _DropAbortedHandshakes()
+    assert f.filter(record("opening handshake failed", aborted)) is False
+    assert f.filter(record("opening handshake failed", ValueError("a real failure"))) is True
+    assert f.filter(record("opening handshake failed")) is True
+    assert f.filter(record("something else", aborted)) is True
+    _quiet_aborted_handshakes()
+    _quiet_aborted_handshakes()  # once only
+    assert sum(isinstance(x, _DropAbortedHandshakes) for x in logging.getLogger("websockets.server").filters) == 1

@@ -494,6 +494,7 @@ class App:
         self.sessions: dict[int, Session] = {}
         import contextlib
 
+        _quiet_aborted_handshakes()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's own address panel: serve() prints one line
             self.server = viser.ViserServer(host=config.host, port=config.port, label="humanfield", verbose=False)
         self.server.scene.set_up_direction("+z")
@@ -544,6 +545,32 @@ def _refuse_large_uploads(client, session: Session) -> None:
                 session.error(str(exc))
 
     conn.register_handler(_messages.FileTransferStartUpload, on_start)
+
+
+class _DropAbortedHandshakes:
+    """A logging filter for the websockets server (under viser): a connection closed before it
+    sent any request (a browser's speculative preconnect, a port probe) is logged by websockets
+    as "opening handshake failed" with three chained tracebacks; nothing failed, so drop it.
+    Every other record passes."""
+
+    def filter(self, record) -> bool:
+        if record.getMessage() != "opening handshake failed" or not record.exc_info:
+            return True
+        exc = record.exc_info[1]
+        while exc is not None:  # InvalidMessage <- EOFError: the peer sent nothing
+            if isinstance(exc, EOFError):
+                return False
+            exc = exc.__cause__
+        return True
+
+
+def _quiet_aborted_handshakes() -> None:
+    import logging
+
+    for name in ("websockets.server", "websockets"):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _DropAbortedHandshakes) for f in log.filters):
+            log.addFilter(_DropAbortedHandshakes())
 
 
 def serve(config: AppConfig, ready=None) -> None:
