@@ -633,3 +633,54 @@ def test_the_outline_blend_displaces_the_body_by_its_offsets(body_model, posed_o
     plain = det.predict(v, f, posed_output.semantics, cam, mask)
     none = det.predict(v, f, posed_output.semantics, cam, mask, outline=const, outline_weight=0.0, threshold=0.5)
     assert np.array_equal(plain.probability, none.probability)
+
+
+def _naive_components(occ: np.ndarray) -> list[set]:
+    """26-connected pieces of a small bool volume by breadth-first search (the reference)."""
+    seen, pieces = np.zeros_like(occ), []
+    for start in map(tuple, np.argwhere(occ)):
+        if seen[start]:
+            continue
+        piece, todo = set(), [start]
+        seen[start] = True
+        while todo:
+            c = todo.pop()
+            piece.add(c)
+            for d in np.ndindex(3, 3, 3):
+                n = tuple(int(a) + int(b) - 1 for a, b in zip(c, d))
+                if all(0 <= n[i] < occ.shape[i] for i in range(3)) and occ[n] and not seen[n]:
+                    seen[n] = True
+                    todo.append(n)
+        pieces.append(piece)
+    return pieces
+
+
+def test_floaters_off_the_body_are_dropped_and_nothing_joined_to_it_changes():
+    from humanfield.models.deephuman_detail import drop_floaters
+
+    g = torch.Generator().manual_seed(3)
+    prob = torch.rand(14, 12, 10, generator=g) ** 12  # sparse speckle: small pieces above 0.5 (6 %)
+    body = torch.zeros(14, 12, 10, dtype=torch.bool)
+    body[3:9, 2:8, 3:7] = True
+    prob[body] = 0.9  # the person
+    prob[10:13, 9:12, 7:10] = 0.0
+    prob[11, 10, 8] = 0.8  # a lone floater, and one touching the body only diagonally (kept)
+    prob[9, 8, 7] = 0.7
+    out, dropped = drop_floaters(prob, body, 0.5)
+    occ = (prob >= 0.5).numpy()
+    keep = np.zeros_like(occ)
+    for piece in _naive_components(occ):
+        if any(body.numpy()[c] for c in piece):
+            for c in piece:
+                keep[c] = True
+    got = (out >= 0.5).numpy()
+    assert np.array_equal(got, keep)
+    assert dropped == int(occ.sum() - keep.sum()) > 0 and not got[11, 10, 8] and got[9, 8, 7]
+    assert torch.equal(out[torch.from_numpy(keep)], prob[torch.from_numpy(keep)])  # what stays is untouched
+    assert bool((out <= prob).all())
+    # No piece on the body: the largest is kept.
+    lone = torch.zeros(6, 6, 6)
+    lone[0:2, 0:2, 0:2] = 0.9
+    lone[4:6, 4:6, 3:6] = 0.9
+    out, dropped = drop_floaters(lone, torch.zeros(6, 6, 6, dtype=torch.bool), 0.5)
+    assert dropped == 8 and bool((out[4:6, 4:6, 3:6] >= 0.5).all()) and not bool((out[0:2, 0:2, 0:2] >= 0.5).any())

@@ -5,7 +5,7 @@ import torch
 
 from humanfield.fields import SphereField
 from humanfield.metrics import (
-    chamfer_distance, esv, fscore, iou_zshift, mpjpe, normal_consistency, pa_mpjpe, pve, volumetric_iou,
+    chamfer_distance, esv, fscore, iou_zshift, mpjpe, normal_consistency, outer_faces, pa_mpjpe, pve, volumetric_iou,
 )
 
 
@@ -112,3 +112,36 @@ def test_surface_metrics_agree_with_the_metric_functions():
     assert math.isclose(m["normal_consistency"], float(normal_consistency(a, a, b, b / 1.05)), rel_tol=1e-5)
     naive_p2s = sum(float(((b - x) ** 2).sum(-1).min().sqrt()) for x in a) / len(a)
     assert math.isclose(m["p2s_m"], naive_p2s, rel_tol=1e-5)
+
+
+def _icosphere(radius, centre, subdivisions=4):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return torch.tensor(m.vertices, dtype=torch.float64) + torch.tensor(centre, dtype=torch.float64), torch.tensor(m.faces, dtype=torch.long)
+
+
+def test_outer_faces_of_overlapping_spheres_match_the_analytic_union():
+    # Two spheres pushed into each other as ONE mesh (as the engine's garment offsets overlap
+    # at the crotch): the faces of each inside the other are inside the person. A face is
+    # outside iff its centroid is outside the other sphere; faces that straddle the
+    # intersection circle (corners on both sides) may go either way.
+    va, fa = _icosphere(0.5, (0.0, 0.0, 0.0))
+    vb, fb = _icosphere(0.4, (0.6, 0.1, 0.0))
+    v = torch.cat([va, vb])
+    f = torch.cat([fa, fb + len(va)])
+    got = outer_faces(v, f)
+    owner = torch.cat([torch.zeros(len(fa), dtype=torch.long), torch.ones(len(fb), dtype=torch.long)])
+    centres, radii = torch.tensor([[0.0, 0.0, 0.0], [0.6, 0.1, 0.0]], dtype=torch.float64), torch.tensor([0.5, 0.4], dtype=torch.float64)
+    other = 1 - owner
+    corner_out = (v[f] - centres[other][:, None]).norm(dim=-1) > radii[other][:, None]  # (F, 3)
+    straddle = corner_out.any(1) & ~corner_out.all(1)
+    truth = (v[f].mean(1) - centres[other]).norm(dim=-1) > radii[other]
+    assert int((~truth).sum()) > 200  # a real share of faces is buried
+    assert torch.equal(got[~straddle], truth[~straddle])
+    # A sphere wholly inside another: every face of the inner one is buried, none of the outer's.
+    vi, fi = _icosphere(0.2, (0.05, 0.0, 0.0), subdivisions=2)
+    got = outer_faces(torch.cat([va, vi]), torch.cat([fa, fi + len(va)]))
+    assert bool(got[: len(fa)].all()) and not bool(got[len(fa):].any())
+    # A closed mesh with no self-intersection keeps every face.
+    assert bool(outer_faces(va, fa).all())

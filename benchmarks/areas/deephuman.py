@@ -12,23 +12,35 @@ import torch
 from areas.common import TESTDATA
 
 
-def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000) -> tuple[float, float, float]:
+def _outer(v, f, outer: bool):
+    """``f`` without the faces inside the mesh's own volume (``outer``), else ``f``."""
+    from humanfield.metrics import outer_faces
+
+    return f[outer_faces(v, f)] if outer else f
+
+
+def _scaled_surface_distance(pred_v, pred_f, true_v, true_f, n: int = 20000, outer: bool = True) -> tuple[float, float, float]:
     """Mean distance both ways (pred -> true, true -> pred; metres) between two camera-frame
     meshes after the best scale s of the prediction about the camera centre (single-view depth
     and size are one unknown): golden-section search of s in [0.8, 1.25]. Exact point-to-mesh
     distances from surface samples; d(t, sP) = s d(t / s, P), so each mesh's field is built once.
-    Returns (pred -> true, true -> pred, s)."""
+    ``outer`` (default): each mesh's outer surface only (:func:`~humanfield.metrics.outer_faces`:
+    the engine's dressed people are body meshes pushed out by their garments, and where the
+    offsets overlap, at the crotch, the armpits, an arm against the torso, 6-20 % of their area
+    lies inside the person); False: the meshes as they are (the figures before 2026-12-24's
+    fifth session). Returns (pred -> true, true -> pred, s)."""
     from humanfield.fields import MeshField
     from humanfield.geometry import sample_surface
 
+    pred_f, true_f = _outer(pred_v, pred_f, outer), _outer(true_v, true_f, outer)
     g = torch.Generator().manual_seed(0)
     pp = sample_surface(pred_v.double(), pred_f, n, generator=g)[0].float()
     tp = sample_surface(true_v.double(), true_f, n, generator=g)[0].float()
     ft, fp = MeshField(true_v.float(), true_f), MeshField(pred_v.float(), pred_f)
 
-    def cost(s):
-        a = float(ft.query((s * pp)[None], with_semantics=False).sdf.abs().mean())
-        b = s * float(fp.query((tp / s)[None], with_semantics=False).sdf.abs().mean())
+    def cost(s):  # unsigned distances (an outer surface has rims, where a sign would cost winding numbers)
+        a = float(ft.march((s * pp)[None]).mean())
+        b = s * float(fp.march((tp / s)[None]).mean())
         return a, b
 
     lo, hi = 0.8, 1.25
@@ -155,7 +167,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body_kind: str | None = 
                 ts = sample_surface(true_c.double(), faces, 20000, generator=g)[0].float()
                 row[f"{name}_p2s_cm"] = 100 * float(MeshField(pv, pf).query(ts[None], with_semantics=False).sdf.abs().mean())
                 row[f"{name}_chamfer_l1_cm"] = 100 * float(chamfer_distance(ps, ts, norm="l1"))
-                a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces)
+                a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces, outer=False)  # issue 15's figures: the meshes as they are
                 row[f"{name}_scaled_pred_to_true_cm"], row[f"{name}_scaled_true_to_pred_cm"], row[f"{name}_scale"] = 100 * a, 100 * b, sc
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
@@ -496,6 +508,9 @@ def case_deephuman_fine(count: int = 32, body: str = "fitted", outline: bool = T
                 row[f"{name}_iou_zshift_128"] = float(iou_zshift(occ, truth2)[0])
                 a, b, sc = _scaled_surface_distance(pv, pf, true_c, faces)
                 row[f"{name}_scaled_pred_to_true_cm"], row[f"{name}_scaled_true_to_pred_cm"] = 100 * a, 100 * b
+                if name == "vol2vol":  # also as measured before the outer surface (the meshes as they are)
+                    a, b, _ = _scaled_surface_distance(pv, pf, true_c, faces, outer=False)
+                    row[f"{name}_mesh_scaled_pred_to_true_cm"], row[f"{name}_mesh_scaled_true_to_pred_cm"] = 100 * a, 100 * b
                 row[f"{name}_limbs_kept"] = float((occ & limbs).sum() / max(int(limbs.sum()), 1))
                 row[f"{name}_body_kept"] = float((occ & body2).sum() / max(int(body2.sum()), 1))
             rows.append(row)
@@ -642,12 +657,13 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
     det = MediapipeDetector()
     rows = []
 
-    def raw_distances(pv, pf, tv, tf):
+    def raw_distances(pv, pf, tv, tf, outer=True):
+        pf, tf = _outer(pv, pf, outer), _outer(tv, tf, outer)
         g = torch.Generator().manual_seed(0)
         ps = sample_surface(pv.double(), pf, 20000, generator=g)[0].float()
         ts = sample_surface(tv.double(), tf, 20000, generator=g)[0].float()
-        a = float(MeshField(tv.float(), tf).query(ps[None], with_semantics=False).sdf.abs().mean())
-        b = float(MeshField(pv.float(), pf).query(ts[None], with_semantics=False).sdf.abs().mean())
+        a = float(MeshField(tv.float(), tf).march(ps[None]).mean())
+        b = float(MeshField(pv.float(), pf).march(ts[None]).mean())
         return a, b
 
     for name, outfit, turn in DRESSED_CASES:
@@ -671,6 +687,11 @@ def case_deephuman_dressed(seed: int = 503) -> dict:
                 sa, sb, sc = _scaled_surface_distance(pc, f, true_c, model.faces)
                 row.update({f"{key}_to_true_cm": 100 * a, f"{key}_true_to_cm": 100 * b, f"{key}_scaled_to_true_cm": 100 * sa,
                             f"{key}_scaled_true_to_cm": 100 * sb, f"{key}_scale": sc})  # fmt: skip
+                # The meshes as they are (every figure before 2026-12-24's fifth session).
+                a, b = raw_distances(pc, f, true_c, model.faces, outer=False)
+                sa, sb, _ = _scaled_surface_distance(pc, f, true_c, model.faces, outer=False)
+                row.update({f"{key}_mesh_to_true_cm": 100 * a, f"{key}_mesh_true_to_cm": 100 * b, f"{key}_mesh_scaled_to_true_cm": 100 * sa,
+                            f"{key}_mesh_scaled_true_to_cm": 100 * sb})  # fmt: skip
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     return {"case": "deephuman-dressed", "checkpoint": ckpt, "detail": detail, "seed": seed, "rows": rows}

@@ -315,7 +315,7 @@ def reconstruct(
         report["detail"] = {"method": "full" if detail.normals is not None else "vol2vol", "grid": list(detail.probability.shape),
                             "voxel_size_m": detail.voxel, "threshold": detail.threshold,
                             "occupied": int(detail.occupancy.sum()), "body_occupied": int(detail.body.sum()),
-                            "network_seconds": round(detail.seconds["network"], 3), "rays_filled": detail.rays_filled,
+                            "network_seconds": round(detail.seconds["network"], 3), "rays_filled": detail.rays_filled, "floaters_dropped": detail.floaters_dropped,
                             "outline_weight": detail.outline_weight}  # fmt: skip
         if detail.refine_info:
             report["detail"]["normal_refinement"] = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in detail.refine_info.items()}

@@ -61,6 +61,25 @@ def point_to_surface(points: torch.Tensor, vertices: torch.Tensor, faces: torch.
     return f(points[None].to(vertices.dtype), with_semantics=False).sdf.abs().mean()
 
 
+def outer_faces(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 0.002, accuracy: float = 2.0) -> torch.Tensor:
+    """(F,) bool: the faces on the *outside* of a closed, possibly self-intersecting mesh
+    ((V, 3) metres, faces (F, 3) counter-clockwise from outside): those whose centroid, moved
+    ``eps`` metres along the face normal, lies outside the mesh by its generalised winding
+    number (< 0.5). A self-intersecting mesh (overlapping garment offsets at the crotch or the
+    armpits, an arm pressed into the torso) has faces *inside* its own volume: no camera or
+    scanner sees them, and no reconstruction should have them, so a surface distance to the
+    person measures against the outer faces only. Faces that straddle an intersection curve go
+    by their centroid. Not differentiable."""
+    from humanfield.fields.mesh_field import MeshField
+
+    v = vertices.detach().double()
+    t = v[faces]
+    n = torch.nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), dim=1)
+    probe = t.mean(1) + eps * n
+    field = MeshField(v.float(), faces, sign="winding", accuracy=accuracy)
+    return field.query(probe.float()[None], with_semantics=False).sdf[0] > 0
+
+
 def p2s_s2p(
     scan_points: torch.Tensor, body_vertices: torch.Tensor, body_faces: torch.Tensor, body_points: torch.Tensor,
     scan_vertices: torch.Tensor, scan_faces: torch.Tensor,
@@ -168,5 +187,5 @@ def iou_zshift(occ_pred: torch.Tensor, occ_gt: torch.Tensor, max_shift: int | No
 
 __all__ = [
     "chamfer_distance", "normal_consistency", "point_to_surface", "p2s_s2p", "fscore",
-    "mpjpe", "pa_mpjpe", "pve", "esv", "iou_occupancy", "volumetric_iou", "iou_zshift",
+    "mpjpe", "pa_mpjpe", "pve", "esv", "iou_occupancy", "volumetric_iou", "iou_zshift", "outer_faces",
 ]

@@ -345,6 +345,40 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
     return (out, filled, done) if with_pixels else (out, filled)
 
 
+def drop_floaters(prob: torch.Tensor, body: torch.Tensor, threshold: float) -> tuple[torch.Tensor, int]:
+    """``prob`` (X, Y, Z) with every piece of its ``threshold`` occupancy that touches no voxel
+    of ``body`` (X, Y, Z) bool (the body estimate's occupancy) lowered just below the level: the
+    pieces (26-connected) not joined to the person, e.g. a ray-rule wall where the detector's
+    mask took in a shadow. Nothing joined to the body changes; with no piece on the body, the
+    largest is kept. Returns the new probability and the number of voxels dropped. Not
+    differentiable."""
+    from scipy import ndimage
+
+    occ = (prob >= threshold).numpy()
+    if not occ.any():
+        return prob, 0
+    idx = np.argwhere(occ)
+    lo, hi = idx.min(0), idx.max(0) + 1
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    lab, n = ndimage.label(occ[box], structure=np.ones((3, 3, 3), dtype=bool))
+    if n <= 1:
+        return prob, 0
+    keep = np.zeros(n + 1, dtype=bool)
+    keep[np.unique(lab[body.numpy()[box] & occ[box]])] = True
+    keep[0] = False
+    if not keep.any():
+        keep[int(np.argmax(np.bincount(lab.ravel())[1:])) + 1] = True
+    drop = torch.from_numpy(~keep[lab] & occ[box])
+    count = int(drop.sum())
+    if count == 0:
+        return prob, 0
+    out = prob.clone()
+    sub = out[box]
+    sub[drop] = torch.clamp_max(sub[drop], float(np.nextafter(np.float32(threshold), np.float32(0))))
+    out[box] = sub
+    return out, count
+
+
 # ---------------------------------------------------------------------- inference
 @dataclasses.dataclass
 class DetailResult:
@@ -364,6 +398,8 @@ class DetailResult:
         refine_info: after :meth:`mesh` with normals, what the move did.
         rays_filled: the camera rays through the mask that the ray rule made meet the surface
             (the network's output left them empty), or None when the rule did not run.
+        floaters_dropped: the voxels of the pieces joined to no body voxel that were dropped
+            (:func:`drop_floaters`), or None when the rule did not run.
         outline_weight: the share of the outline layer blended into the network's growth and
             removal (None: the network alone).
     """
@@ -379,6 +415,7 @@ class DetailResult:
     refine_info: dict = dataclasses.field(default_factory=dict)
     rays_filled: int | None = None
     outline_weight: float | None = None
+    floaters_dropped: int | None = None
 
     @property
     def occupancy(self) -> np.ndarray:
@@ -468,7 +505,7 @@ class Detailer:
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
                 parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True,
                 smooth_fill: bool = True, outline: np.ndarray | torch.Tensor | None = None, outline_weight: float | None = None,
-                threshold: float | None = None) -> DetailResult:  # fmt: skip
+                threshold: float | None = None, keep_connected: bool = True) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
@@ -489,7 +526,11 @@ class Detailer:
         (:func:`outline_residual`), ``outline_weight`` of it (default :data:`OUTLINE_WEIGHT`),
         before the bounds, the hull and the ray rule (which hold as without it); the surface
         level is then :data:`OUTLINE_LEVEL` unless ``threshold`` is given (default: the
-        checkpoint's level)."""
+        checkpoint's level).
+
+        ``keep_connected`` (a residual H): the pieces of the surface joined to no body voxel are
+        dropped last (:func:`drop_floaters`; ``DetailResult.floaters_dropped`` counts their
+        voxels)."""
         if silhouette not in ("photo", "columns"):
             raise ValueError(f"silhouette must be 'photo' or 'columns', got {silhouette!r}")
         if refine and not self.has_refiner:
@@ -604,7 +645,10 @@ class Detailer:
 
             inside = -torch.nn.functional.max_pool2d(-(mask_cols >= 0.5).float()[None, None], 3, 1, 1)[0] > 0.5  # eroded by a column
             p = fill_rays(p[None], inside, threshold)[0]
-        prob = p.permute(2, 1, 0).contiguous().numpy()
+        prob_t, dropped = p.permute(2, 1, 0).contiguous(), None  # (X, Y, Z), as out_body
+        if self.residual and keep_connected:
+            prob_t, dropped = drop_floaters(prob_t, out_body, threshold)
+        prob = prob_t.numpy()
         seconds = {"inputs": t1 - t0, "network": t2 - t1, "output": time.perf_counter() - t2}
         normals = None
         if refine:
@@ -615,4 +659,4 @@ class Detailer:
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2
         return DetailResult(prob, out_body.numpy(), out_origin.numpy(), out_voxel, cam, seconds, threshold, normals, rays_filled=filled,
-                            outline_weight=w if outline is not None and self.residual else None)  # fmt: skip
+                            outline_weight=w if outline is not None and self.residual else None, floaters_dropped=dropped)  # fmt: skip
