@@ -684,3 +684,55 @@ def test_floaters_off_the_body_are_dropped_and_nothing_joined_to_it_changes():
     lone[4:6, 4:6, 3:6] = 0.9
     out, dropped = drop_floaters(lone, torch.zeros(6, 6, 6, dtype=torch.bool), 0.5)
     assert dropped == 8 and bool((out[4:6, 4:6, 3:6] >= 0.5).all()) and not bool((out[0:2, 0:2, 0:2] >= 0.5).any())
+
+
+def test_rays_that_graze_the_level_get_the_least_raise():
+    """fill_photo_rays with ``graze``: a ray whose peak lies within ``graze`` below the level is
+    met by raising its peak cell's corners by what its sample lacks (the surface moves a
+    fraction of a cell), not by a wall at threshold + 0.05; rays farther below keep the wall.
+    Checked with an independent trilinear sampler (scipy's map_coordinates)."""
+    from scipy.ndimage import map_coordinates
+
+    from humanfield.geometry.camera import Camera
+    from humanfield.models.deephuman_detail import fill_photo_rays
+
+    cam = Camera.photo(40, 40, 60.0).to(dtype=torch.float32)
+    origin, voxel, shape = torch.tensor([-0.3, -0.3, 0.7]), 0.02, (31, 31, 31)
+    idx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing="ij"), -1).float()
+    pc = origin + voxel * idx
+    near_blob = 0.27 * torch.exp(-((pc - torch.tensor([-0.1, 0.0, 1.0])).norm(dim=-1) / 0.06) ** 2)  # peaks just below 0.3
+    faint = 0.1 * torch.exp(-((pc - torch.tensor([0.12, 0.0, 1.0])).norm(dim=-1) / 0.05) ** 2)  # far below
+    prob = (near_blob + faint).contiguous()
+    inside = torch.zeros(40, 40, dtype=torch.bool)
+    inside[18:22, 10:30] = True
+
+    def ray(p, u, v, steps=400):
+        z = np.linspace(0.7, 0.7 + voxel * 30, steps)
+        pts = np.stack([(u - cam.cx[0].item()) / 60.0 * z, (v - cam.cy[0].item()) / 60.0 * z, z], 1)
+        return map_coordinates(p.numpy(), ((pts - origin.numpy()) / voxel).T, order=1, mode="constant", cval=0.0)
+
+    before = {(v, u): float(ray(prob, u, v).max()) for v, u in inside.nonzero().tolist()}
+    grazing = {k for k, m in before.items() if 0.3 - 0.1 <= m < 0.3}
+    deep = {k for k, m in before.items() if 0 < m < 0.3 - 0.1}
+    assert grazing and deep
+    out, filled = fill_photo_rays(prob, cam, origin, voxel, inside, 0.3, graze=0.1)
+    assert filled == len(grazing) + len(deep)
+    for (v, u) in before:
+        assert float(ray(out, u, v).max()) >= 0.3 - 1e-4  # every ray meets the level
+    # Through the grazing pixels alone: no voxel goes up by more than the most any ray lacks
+    # (0.3 + 0.05 - its peak <= 0.15), where a wall lifts cells to 0.35 (far more at the cell's
+    # low corners); nothing goes down.
+    only = torch.zeros_like(inside)
+    for v, u in grazing:
+        only[v, u] = True
+    least, n_least = fill_photo_rays(prob, cam, origin, voxel, only, 0.3, graze=0.1)
+    wall, n_wall = fill_photo_rays(prob, cam, origin, voxel, only, 0.3)
+    lack = max(0.35 - before[k] for k in grazing)
+    assert n_least == n_wall == len(grazing)
+    # (The rule samples its rays at half-voxel steps, so its peaks read up to ~0.01 lower.)
+    assert float((least - prob).max()) <= lack + 0.01 and float((least - prob).min()) >= 0.0
+    assert float((wall - prob).max()) > lack + 0.05
+    for (v, u) in grazing:
+        assert float(ray(least, u, v).max()) >= 0.3 - 1e-4
+    # The far-below rays still get their wall at 0.35.
+    assert bool(((out - 0.35).abs() < 1e-6).any())

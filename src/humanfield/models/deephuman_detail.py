@@ -203,6 +203,7 @@ def outline_residual(vertices_c: torch.Tensor, offsets: torch.Tensor, origin: to
 # higher level (the outline blend's 0.35: s = 0.62 cm) Detailer.predict caps the bounds 1 mm
 # inside the level's s.
 PART_BOUNDS: dict[str, float] = {"lowerleg_l": 0.01, "lowerleg_r": 0.01, "foot_l": 0.01, "foot_r": 0.01, "head": 0.01}
+RAY_GRAZE = 0.2  # rays this close below the level get the least raise (fill_photo_rays' graze): no seam of bumps at the rim
 HULL_MARGIN = 0.01  # the detector's median boundary error, a share of the person's height (deephuman-mask-error: 0.0086)
 
 
@@ -285,7 +286,7 @@ def photo_hull(inside: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel
 
 def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, voxel: float, inside: torch.Tensor, threshold: float,
                     max_rays: int = 120_000, chunk: int = 4096, half_depth_px: torch.Tensor | None = None,
-                    with_pixels: bool = False) -> tuple:  # fmt: skip
+                    with_pixels: bool = False, graze: float = 0.0) -> tuple:  # fmt: skip
     """Every camera ray through a True pixel of ``inside`` (H, W) bool meets the surface:
     ``prob`` (X, Y, Z) occupancy probability (camera frame, ``origin + voxel * index``) is
     sampled trilinearly along each pixel's ray at half-voxel steps across the grid; where the
@@ -296,9 +297,13 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
     gives the wall a depth instead: the cells of every sample within that many pixels' worth of
     metres at the peak's depth (``half_depth_px * z / fx``) before and after the peak are raised
     too (e.g. each pixel's distance to the mask's edge: a lens thickest next to the body, thin at
-    the outline, where a sleeve or a skirt would be, instead of a fin seen edge-on). Pixels are
-    thinned by a stride to at most ``max_rays``. Returns the new probability and the number of
-    rays filled (and, ``with_pixels``, the (H, W) bool pixels whose rays were filled). Not
+    the outline, where a sleeve or a skirt would be, instead of a fin seen edge-on). ``graze``:
+    a ray whose largest sample is within ``graze`` of the level (one that grazes the surface, at
+    the outline's rim) gets the least raise instead: its peak cell's 8 voxels go up by what the
+    sample lacks of ``threshold + 0.05``, so its trilinear sample meets the level and the surface moves by a
+    fraction of a cell, not a cell-sized bump per ray (a seam of bumps along the sides). Pixels
+    are thinned by a stride to at most ``max_rays``. Returns the new probability and the number
+    of rays filled (and, ``with_pixels``, the (H, W) bool pixels whose rays were filled). Not
     differentiable (a rule after the network)."""
     cam = camera.to(dtype=torch.float32)
     fx, fy, cx, cy = (float(v[0]) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
@@ -313,7 +318,7 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
     vol = prob.permute(2, 1, 0)[None, None].float()  # (1, 1, Z, Y, X) for grid_sample
     n = torch.tensor([X - 1, Y - 1, Z - 1], dtype=torch.float32).clamp_min(1)
     raise_to = min(1.0, threshold + 0.05)
-    out = prob.clone()
+    out = prob.clone(memory_format=torch.contiguous_format)  # (flat indices below)
     filled = 0
     for i in range(0, pix.shape[0], chunk):
         p = pix[i : i + chunk].float()
@@ -326,6 +331,25 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
         empty = (top < threshold) & (top > 0)
         if not bool(empty.any()):
             continue
+        off = torch.stack(torch.meshgrid(*[torch.arange(0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        lim = torch.tensor([X - 1, Y - 1, Z - 1])
+        near = empty & (top >= threshold - graze) if graze > 0 else torch.zeros_like(empty)
+        if bool(near.any()):
+            # The least raise: every corner of the peak cell up by what the sample lacks (the
+            # most any ray through it asks), so the trilinear sample reaches the level.
+            corner = torch.floor(idx[near, arg[near]]).long()
+            cells = torch.minimum((corner[:, None] + off[None]).clamp_min(0), lim).reshape(-1, 3)
+            need = (raise_to - top[near]).repeat_interleave(8)
+            flat = (cells[:, 0] * Y + cells[:, 1]) * Z + cells[:, 2]
+            inc = torch.zeros(X * Y * Z).scatter_reduce_(0, flat, need, "amax")
+            hit = torch.unique(flat)
+            o = out.view(-1)
+            o[hit] = (o[hit] + inc[hit]).clamp_max(1.0)
+            filled += int(near.sum())
+            done[pix[i : i + chunk][near, 0], pix[i : i + chunk][near, 1]] = True
+            empty = empty & ~near
+            if not bool(empty.any()):
+                continue
         if half_depth_px is None:
             corner = torch.floor(idx[empty, arg[empty]]).long()  # (E, 3) the cell's lowest corner
         else:
@@ -336,9 +360,7 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
             corner = torch.floor(idx[empty][span]).long()
         filled += int(empty.sum())
         done[pix[i : i + chunk][empty, 0], pix[i : i + chunk][empty, 1]] = True
-        off = torch.stack(torch.meshgrid(*[torch.arange(0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
         cells = (corner[:, None] + off[None]).reshape(-1, 3)
-        lim = torch.tensor([X - 1, Y - 1, Z - 1])
         cells = torch.minimum(cells.clamp_min(0), lim)
         cur = out[cells[:, 0], cells[:, 1], cells[:, 2]]
         out[cells[:, 0], cells[:, 1], cells[:, 2]] = torch.clamp_min(cur, raise_to)
@@ -505,7 +527,7 @@ class Detailer:
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
                 parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True,
                 smooth_fill: bool = True, outline: np.ndarray | torch.Tensor | None = None, outline_weight: float | None = None,
-                threshold: float | None = None, keep_connected: bool = True) -> DetailResult:  # fmt: skip
+                threshold: float | None = None, keep_connected: bool = True, ray_graze: float = RAY_GRAZE) -> DetailResult:  # fmt: skip
         """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
@@ -528,7 +550,8 @@ class Detailer:
         level is then :data:`OUTLINE_LEVEL` unless ``threshold`` is given (default: the
         checkpoint's level).
 
-        ``keep_connected`` (a residual H): the pieces of the surface joined to no body voxel are
+        ``ray_graze``: the ray rule's ``graze`` (:func:`fill_photo_rays`; 0: every empty ray
+        gets a wall). ``keep_connected`` (a residual H): the pieces of the surface joined to no body voxel are
         dropped last (:func:`drop_floaters`; ``DetailResult.floaters_dropped`` counts their
         voxels)."""
         if silhouette not in ("photo", "columns"):
@@ -620,7 +643,8 @@ class Detailer:
             inside = mask_pixels(mask, -1)
             depth_px = torch.from_numpy(distance_transform_edt(inside.numpy())).float() if fill_depth else None
             before = p.permute(2, 1, 0)
-            p, filled, rays = fill_photo_rays(before, cam, out_origin, out_voxel, inside, threshold, half_depth_px=depth_px, with_pixels=True)
+            p, filled, rays = fill_photo_rays(before, cam, out_origin, out_voxel, inside, threshold, half_depth_px=depth_px, with_pixels=True,
+                                              graze=ray_graze)  # fmt: skip
             if smooth_fill and filled:
                 # The walls come in whole cells (boxes seen from the side): blur them into their
                 # neighbourhood inside the mask, never below the network's own output, then make
@@ -637,7 +661,7 @@ class Detailer:
                 p = p.clone()
                 p[box] = torch.where(near, torch.maximum(blur, bb), pb)
                 # Only the rays filled above can have been emptied (elsewhere the blur never lowers).
-                p, again = fill_photo_rays(p, cam, out_origin, out_voxel, rays, threshold)
+                p, again = fill_photo_rays(p, cam, out_origin, out_voxel, rays, threshold, graze=ray_graze)
                 filled += again
             p = p.permute(2, 1, 0)
         elif self.residual:
