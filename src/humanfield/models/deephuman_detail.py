@@ -341,10 +341,10 @@ def fill_photo_rays(prob: torch.Tensor, camera: Camera, origin: torch.Tensor, vo
             cells = torch.minimum((corner[:, None] + off[None]).clamp_min(0), lim).reshape(-1, 3)
             need = (raise_to - top[near]).repeat_interleave(8)
             flat = (cells[:, 0] * Y + cells[:, 1]) * Z + cells[:, 2]
-            inc = torch.zeros(X * Y * Z).scatter_reduce_(0, flat, need, "amax")
-            hit = torch.unique(flat)
+            hit, which = torch.unique(flat, return_inverse=True)
+            inc = torch.zeros(hit.shape[0]).scatter_reduce_(0, which, need, "amax")  # per touched voxel, not the grid
             o = out.view(-1)
-            o[hit] = (o[hit] + inc[hit]).clamp_max(1.0)
+            o[hit] = (o[hit] + inc).clamp_max(1.0)
             filled += int(near.sum())
             done[pix[i : i + chunk][near, 0], pix[i : i + chunk][near, 1]] = True
             empty = empty & ~near
