@@ -13,7 +13,7 @@ campaign's validation people (the "test" mocap subjects, engine seed 1; never th
 seed 7), each fitted afresh (5-13 s a person): the Detailer's IoU and the fit's mean error per
 vertex across the image and in depth (after the z-shift) against the true naked body.
 
-    .venv/bin/python benchmarks/deephuman_fit_limits.py decompose [--people 32]
+    .venv/bin/python benchmarks/deephuman_fit_limits.py decompose [--people 32] [--bodies fit truth ...]
     .venv/bin/python benchmarks/deephuman_fit_limits.py variants [--people 16] [--variant NAME JSON ...]
 """
 
@@ -41,6 +41,9 @@ VARIANTS = {
     "silhouette 30 steps at lr 0.01": {"iters_silhouette": 30, "lr_silhouette": 0.01},
     "no clothing weights": {"clothing": False},
 }
+
+
+DECOMPOSE = ("fit", "truth", "fit_projection_true_depth", "true_projection_fit_depth")
 
 
 def _detail_iou(det, model, ex, vertices_w, truth_c) -> float:
@@ -87,7 +90,7 @@ def _pairs(model, eng, k, cfg, fits):
         yield ex, min(truths, key=gap)
 
 
-def decompose(people: int) -> dict:
+def decompose(people: int, bodies: tuple[str, ...] = DECOMPOSE) -> dict:
     from areas.deephuman import _held_out_fits
     from humanfield.fit.reconstruct import default_detail_checkpoint
     from humanfield.models.deephuman_data import Detailer
@@ -103,9 +106,9 @@ def decompose(people: int) -> dict:
             dressed = cam.world_to_camera(ex["truth_vertices"][None].float())[0]
             fc = cam.world_to_camera(ex["estimate"][None].float())[0]
             tc = _naked_truth(model, tx, cam, dressed)
-            bodies = {"fit": fc, "truth": tc, "fit_projection_true_depth": fc * (tc[:, 2:] / fc[:, 2:]),
-                      "true_projection_fit_depth": tc * (fc[:, 2:] / tc[:, 2:])}  # fmt: skip
-            row = {name: _detail_iou(det, model, ex, (v - cam.t[0]) @ cam.R[0], dressed) for name, v in bodies.items()}
+            variants = {"fit": fc, "truth": tc, "fit_projection_true_depth": fc * (tc[:, 2:] / fc[:, 2:]),
+                        "true_projection_fit_depth": tc * (fc[:, 2:] / tc[:, 2:])}  # fmt: skip
+            row = {name: _detail_iou(det, model, ex, (v - cam.t[0]) @ cam.R[0], dressed) for name, v in variants.items() if name in bodies}
             rows.append(row)
             print(len(rows), {n: round(x, 4) for n, x in row.items()}, file=sys.stderr, flush=True)
         k += 1
@@ -158,12 +161,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mode", choices=["decompose", "variants"])
     ap.add_argument("--people", type=int, default=None, help="people (decompose: 32; variants: 16)")
+    ap.add_argument("--bodies", nargs="+", choices=DECOMPOSE, default=list(DECOMPOSE), help="decompose: which bodies (default all four)")
     ap.add_argument("--variant", nargs=2, action="append", metavar=("NAME", "JSON"), help="variants: a PhotoFitConfig override (default: VARIANTS)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.mode == "decompose":
-        res = decompose(args.people or 32)
+        res = decompose(args.people or 32, tuple(args.bodies))
         for k, v in res.items():
             if k.startswith("mean_"):
                 print(f"{k[len('mean_iou_'):]:28s} IoU {v:.4f}")

@@ -560,13 +560,16 @@ def test_part_bounds_keep_every_lower_leg_foot_and_head_voxel_against_an_eraser(
     occ = parity_occupancy((pc - origin) / voxel, posed_output.faces, shape)
     sdf = body_sdf(pc, posed_output.faces, occ, origin, voxel)
     scale = part_removal_scale(pc, posed_output.faces, parts, sdf, origin, voxel, PART_BOUNDS, 0.03)
-    shell = (sdf <= 0) & (sdf > -0.03)
+    ramp = 2 * voxel  # outside, the cap ramps back to the full removal over two voxels
+    shell = (sdf > -0.03) & (sdf < ramp)
     assert torch.equal(scale[~shell], torch.ones_like(scale[~shell]))
     pts = origin + voxel * shell.nonzero().float()
     nearest = parts[torch.cdist(pts, pc).argmin(1)]  # brute force: the nearest vertex's part
     limb = torch.tensor([PART_NAMES[int(k)] in PART_BOUNDS for k in nearest])
-    expect = torch.where(limb, torch.tensor(1 / 3), torch.tensor(1.0))
-    assert float((scale[shell] - expect).abs().lt(1e-6).float().mean()) > 0.95  # nearest vertex vs nearest triangle corner
+    cap = torch.where(limb, torch.tensor(1 / 3), torch.tensor(1.0))
+    expect = cap + (1 - cap) * (sdf[shell] / ramp).clamp(0, 1)
+    assert float((scale[shell] - expect).abs().lt(1e-5).float().mean()) > 0.95  # nearest vertex vs nearest triangle corner
+    assert float(scale[shell & (sdf > 0) & (sdf < voxel)].min()) < 1.0  # the cap reaches outside the body
     with pytest.raises(ValueError, match="unknown body parts"):
         part_removal_scale(pc, posed_output.faces, parts, sdf, origin, voxel, {"tail": 0.01}, 0.03)
 
@@ -591,6 +594,48 @@ def test_part_bounds_keep_every_lower_leg_foot_and_head_voxel_against_an_eraser(
     # the bounds are capped below the level's s: still every voxel.
     kept35 = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, parts=parts, threshold=0.35)
     assert bool(kept35.occupancy[limb_voxels].all())
+
+
+def test_an_eraser_leaves_the_bounded_parts_at_the_body_surface_not_its_voxels(body_model, posed_output, monkeypatch):
+    """Where H removes all it may, the part bounds hold the lower legs, feet and head at the
+    body: the surface there must be the body's own smooth surface (the level s = d + R - A
+    crosses within a millimetre or two of d = 0, since the capped removal ramps continuously
+    across it), not the staircase of the body's voxels. Measured as the output mesh's distance
+    to the body mesh on those parts (MeshField's exact distance), against the cap applied
+    inside only (the ramp shrunk to nothing, as before the sixth session), which leaves the
+    surface where the voxel signs flip."""
+    import functools
+
+    import humanfield.models.deephuman_detail as dd
+    from humanfield.body.parts import PART_NAMES
+    from humanfield.fields import MeshField
+    from humanfield.fit.photo import photo_camera
+    from humanfield.models.deephuman_data import Detailer, Vol2VolDataConfig
+    from humanfield.render.raster import render_mesh
+
+    v = posed_output.vertices[0] + torch.tensor([0.0, 3.0, 0.0])
+    faces = posed_output.faces
+    cam, _ = photo_camera((192, 256), fov=50.0)
+    mask = render_mesh(v, faces, cam).hit[0].numpy().astype(np.float32)
+    net = DeepHuman(DeepHumanConfig(**TINY))
+    with torch.no_grad():
+        net.vol2vol.up[-1].bias.copy_(torch.tensor([-1e4, 1e4]))  # no growth, the full removal everywhere
+    det = Detailer(net, Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted"), {"threshold": 0.25})
+    body = MeshField(v[None].float(), faces, None, body_model.part)
+
+    def bounded_distance(res):
+        m = res.mesh()
+        q = body.query(m.vertices[None].float(), with_semantics=True)
+        on = torch.tensor([PART_NAMES[int(k)] in dd.PART_BOUNDS for k in q.part[0]])
+        assert int(on.sum()) > 500
+        return float(q.sdf[0][on].abs().median()) / res.voxel, float(q.sdf[0][on].abs().quantile(0.9)) / res.voxel
+
+    smooth = bounded_distance(det.predict(v, faces, posed_output.semantics, cam, mask, parts=body_model.part, threshold=0.35))
+    monkeypatch.setattr(dd, "part_removal_scale", functools.partial(dd.part_removal_scale, ramp=1e-9))
+    stairs = bounded_distance(det.predict(v, faces, posed_output.semantics, cam, mask, parts=body_model.part, threshold=0.35))
+    print("median, 90th percentile (voxels): ramp", smooth, "inside only", stairs)
+    assert smooth[0] < 0.06 and smooth[1] < 0.15
+    assert stairs[0] > 2 * smooth[0] and stairs[1] > 2 * smooth[1]
 
 
 def test_the_outline_blend_displaces_the_body_by_its_offsets(body_model, posed_output):

@@ -208,13 +208,17 @@ HULL_MARGIN = 0.01  # the detector's median boundary error, a share of the perso
 
 
 def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: torch.Tensor, sdf: torch.Tensor, origin: torch.Tensor,
-                       voxel: float, part_bounds: dict[str, float], bound: float, field=None) -> torch.Tensor:  # fmt: skip
+                       voxel: float, part_bounds: dict[str, float], bound: float, field=None, ramp: float | None = None) -> torch.Tensor:  # fmt: skip
     """(X, Y, Z) float in [0, 1]: each voxel's removal bound as a share of ``bound``, from the
     body part nearest it (``parts`` (V,) Anny's part index per vertex, nearest corner of the
-    closest triangle): ``part_bounds[name] / bound`` on the named parts, 1 elsewhere. Only the
-    voxels the removal can reach (inside the body by less than ``bound``, by ``sdf`` (X, Y, Z)
-    metres) are queried. ``field``: a :class:`~humanfield.fields.MeshField` of the same mesh
-    with ``parts``, when one is built already. Not differentiable."""
+    closest triangle): ``part_bounds[name] / bound`` on the named parts, 1 elsewhere, inside
+    the body by less than ``bound`` (by ``sdf`` (X, Y, Z) metres: the voxels the removal can
+    reach); outside, the share ramps linearly back to 1 over ``ramp`` metres (default two
+    voxels), so that the signed field s = d + R - A stays continuous across the body's surface.
+    (A cap inside only made s jump there from the cap to the full removal, and where H removes,
+    the surface became the body's voxel staircase: scales on the lower legs, feet and head.)
+    ``field``: a :class:`~humanfield.fields.MeshField` of the same mesh with ``parts``, when
+    one is built already. Not differentiable."""
     from humanfield.body.parts import PART_NAMES
     from humanfield.fields import MeshField
 
@@ -222,7 +226,8 @@ def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: tor
     if unknown:
         raise ValueError(f"unknown body parts {unknown}; the parts are {PART_NAMES}")
     out = torch.ones(sdf.shape, dtype=torch.float32)
-    shell = (sdf <= 0) & (sdf > -bound)
+    ramp = 2.0 * voxel if ramp is None else float(ramp)
+    shell = (sdf > -bound) & (sdf < ramp)
     idx = shell.nonzero()
     if idx.shape[0] == 0 or not part_bounds:
         return out
@@ -232,7 +237,9 @@ def part_removal_scale(vertices_c: torch.Tensor, faces: torch.Tensor, parts: tor
     # Only the closest triangle matters, not the sign: the unsigned query (no winding number).
     field = MeshField(vertices_c.float(), faces, None, parts) if field is None else field
     part = field.query_outside(_grid_points(origin, voxel, idx)[None], with_semantics=True).part[0]
-    out[shell] = table[part.long()]
+    cap = table[part.long()]
+    t = (sdf[shell] / max(ramp, 1e-9)).clamp(0.0, 1.0)  # 0 inside, 1 at ``ramp`` outside
+    out[shell] = cap + (1.0 - cap) * t
     return out
 
 
