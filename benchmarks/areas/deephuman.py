@@ -103,7 +103,7 @@ def case_deephuman(count: int = 32, fine: bool = False, body_kind: str | None = 
             cam = ex["camera"]
             truth = unpack(ex["truth"], cfg.volume_shape)
             body = unpack(ex["body"], cfg.volume_shape)
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part)
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part, image=ex.get("photo"))
             # The Detailer re-derives the body's voxels from the world-frame estimate; the round
             # trip through the camera can flip a voxel where a parity ray grazes an edge.
             differ = int((res.body != body.numpy()).sum())
@@ -338,7 +338,7 @@ def _detailer_speed(runs: int, median_s) -> dict:
         t = time.perf_counter()
         offsets, _ = outline_offsets(out.vertices[0], out.faces, rest, out.part, sp.camera, mask)  # as reconstruct blends it in
         t_outline = time.perf_counter() - t
-        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine, parts=out.part, outline=offsets)
+        r = det.predict(out.vertices[0], out.faces, out.semantics, sp.camera, mask, refine=refine, parts=out.part, outline=offsets, image=sp.rgb)
         t = time.perf_counter()
         r.mesh()
         last.update(r.seconds, mesh=time.perf_counter() - t, outline_offsets=t_outline, grid=list(r.probability.shape))
@@ -468,7 +468,7 @@ def case_deephuman_fine(count: int = 32, body: str = "fitted", outline: bool = T
             t0 = time.perf_counter()
             # As reconstruct runs it: the outline layer's offsets blended in (outline=).
             offsets, _ = outline_offsets(ex["estimate"], faces, rest, model.part, cam, ex["mask"])
-            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part,
+            res = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], refine=det.has_refiner, parts=model.part, image=ex.get("photo"),
                               outline=offsets if outline else None)  # fmt: skip
             seconds = time.perf_counter() - t0
             level = res.threshold
@@ -731,8 +731,9 @@ def _held_out_fits(det):
 
     cfg = dataclasses.replace(det.data, body="fitted", dressed=1.0)
     model = load_body_model("anny")
-    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints"), batch_size=cfg.batch,
-                                                 split="test", dressed=1.0, perturb=0.0), seed=7)  # fmt: skip
+    eng = TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=("mask", "vertices", "keypoints") + (("image",) if cfg.rgb else ()),
+                                                 batch_size=cfg.batch, split="test", dressed=1.0, perturb=0.0,
+                                                 shading="garments" if cfg.rgb else "person"), seed=7)  # fmt: skip
     return cfg, model, eng, pathlib.Path(__file__).resolve().parents[1] / "results" / "deephuman_fits"
 
 

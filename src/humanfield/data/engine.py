@@ -102,6 +102,12 @@ class EngineConfig:
         volume_margin: fraction of padding around the person's box in the volumes.
         semantics_stride: the semantic volume's codes are looked up once per stride^3 block
             (:func:`volume_semantics`; 1: per voxel, about 4x slower).
+        shading: how ``image`` is drawn: "person" (one colour per person under a fixed light,
+            as the ImpHMR campaigns were trained) or "garments" (the clothes and hair in a cloth
+            colour, the skin that shows in the skin tone, as :func:`~humanfield.data.synthetic.make_photo`
+            draws them, under a random key light with a random ambient share and pixel noise of
+            ``image_noise`` levels (std): what DeepHuman's image cue is trained on, see
+            :func:`garment_shading`).
     """
 
     width: int = 128
@@ -119,8 +125,12 @@ class EngineConfig:
     volume_margin: float = 0.05
     semantics_stride: int = 2
     camera: CameraRanges = CameraRanges()
+    shading: str = "person"
+    image_noise: float = 3.0
 
     def __post_init__(self) -> None:
+        if self.shading not in ("person", "garments"):
+            raise ValueError(f"shading must be 'person' or 'garments', got {self.shading!r}")
         bad = [o for o in self.outputs if o not in OUTPUTS]
         if bad:
             raise ValueError(f"unknown engine outputs {bad} (available: {', '.join(OUTPUTS)})")
@@ -409,7 +419,9 @@ class TrainingDataEngine:
         if "semantic_map" in want:
             # of the visible surface: dressed people carry the code of the body point beneath
             res["semantic_map"] = ras.interpolate(model.semantics, faces)
-        if "image" in want:
+        if "image" in want and cfg.shading == "garments":
+            res["image"] = self._shade_garments(ras, normals, mask, outfits, g)
+        elif "image" in want:
             res["image"] = self._shade(normals, mask, outfits, g)
         if want & {"semantic_volume", "occupancy"}:
             vols = [self._volumes(v[b], dressed_v[b], cams[b], want) for b in range(B)]
@@ -434,6 +446,32 @@ class TrainingDataEngine:
             out.append(img.clamp(0, 255).to(torch.uint8))
         return torch.stack(out)
 
+    def _shade_garments(self, ras, normals: torch.Tensor, mask: torch.Tensor, outfits, g: torch.Generator) -> torch.Tensor:
+        """(B, H, W, 3) uint8: :func:`garment_shading` of each person over a flat background."""
+        model = self.model
+        B, V = normals.shape[0], model.part.shape[0]
+        albedo, looks = [], []
+        for b in range(B):
+            skin = torch.tensor(SKIN[int(torch.randint(len(SKIN), (1,), generator=g))], dtype=torch.float32)
+            # half the cloth colours from the palette, half anywhere in the colour cube
+            if float(torch.rand(1, generator=g)) < 0.5:
+                cloth = torch.tensor(CLOTH[int(torch.randint(len(CLOTH), (1,), generator=g))], dtype=torch.float32)
+            else:
+                cloth = 20.0 + 210.0 * torch.rand(3, generator=g)
+            covered = torch.zeros(V)
+            if outfits[b] is not None:  # the smoothed offsets fade over a few millimetres
+                covered = (outfit_offsets(outfits[b], model.part, model.semantics, model.faces) > 0.003).float()
+            albedo.append(covered[:, None] * cloth + (1 - covered[:, None]) * skin)
+            light = torch.stack([1.4 * torch.rand((), generator=g) - 0.7, torch.rand((), generator=g) - 0.8, -torch.ones(())])
+            looks.append((torch.nn.functional.normalize(light, dim=0), 0.2 + 0.3 * float(torch.rand(1, generator=g)), torch.rand(3, generator=g) * 200 + 20))
+        pix = ras.interpolate(torch.stack(albedo), model.faces)  # (B, H, W, 3)
+        out = []
+        for b, (light, ambient, bg) in enumerate(looks):
+            noise = self.config.image_noise * torch.randn(pix[b].shape, generator=g)
+            img = torch.where(mask[b][..., None], garment_shading(normals[b], pix[b], light, ambient) + noise, bg)
+            out.append(img.clamp(0, 255).to(torch.uint8))
+        return torch.stack(out)
+
     def _volumes(self, body_v: torch.Tensor, true_v: torch.Tensor, cam: Camera, want: set[str]) -> dict[str, torch.Tensor]:
         """DeepHuman's camera-space grid around the (dressed) person: occupancy of the naked
         body with nearest-point semantics, and the true (dressed) occupancy."""
@@ -455,6 +493,13 @@ class TrainingDataEngine:
             out["body_occupancy"] = body_occ
             out["semantic_volume"] = volume_semantics(body_occ, pc_body, faces, self.model.semantics, origin, voxel, cfg.semantics_stride)
         return out
+
+
+def garment_shading(normals: torch.Tensor, albedo: torch.Tensor, light: torch.Tensor, ambient: float) -> torch.Tensor:
+    """Lambert plus ambient: (..., 3) camera-space unit normals (facing the camera: -z), (..., 3)
+    albedo (0-255), ``light`` (3,) the unit direction towards the light (camera space) ->
+    (..., 3) colour, albedo x (ambient + (1 - ambient) max(n . l, 0)). Differentiable."""
+    return albedo * (ambient + (1.0 - ambient) * (normals @ light).clamp_min(0))[..., None]
 
 
 def volume_semantics(occ: torch.Tensor, vertices_c: torch.Tensor, faces: torch.Tensor, semantics: torch.Tensor,

@@ -273,7 +273,7 @@ def reconstruct(
         offsets, _ = outline_offsets(output.vertices[0], output.faces, rest, output.part, camera, obs.mask, config.dressed_config)
         detail = _cached(Detailer, None, config.detail_checkpoint or default_detail_checkpoint()).predict(
             output.vertices[0], output.faces, output.semantics, camera, obs.mask, refine=config.detail == "full", parts=output.part,
-            outline=offsets,
+            outline=offsets, image=photo.rgb,
         )
         detail_mesh = detail.mesh()
         seconds["detail"] = time.perf_counter() - t

@@ -43,7 +43,10 @@ class DeepHumanConfig:
     """Network sizes (a shipped checkpoint records the ones it was trained with).
 
     Attributes:
-        image_channels: channels of the column image (default: mask + semantic map code).
+        image_channels: channels of the column image H sees (default 4: mask + semantic map
+            code; 7 with the photo's colours after them, :func:`~humanfield.models.deephuman_detail.photo_colours`).
+        refiner_channels: the first channels of the (fine) column image R sees (None: all
+            ``image_channels``).
         volume_channels: channels of the input volume (occupancy + the 3 semantic codes).
         features: the encoders' widths per level (the paper's 8-16-32-64-128).
         vft: fuse the image into the volume at every level (False: the image is not used).
@@ -67,6 +70,7 @@ class DeepHumanConfig:
     """
 
     image_channels: int = 4
+    refiner_channels: int | None = None
     volume_channels: int = 4
     features: tuple[int, ...] = ENCODER
     vft: bool = True
@@ -489,7 +493,8 @@ class NormalRefiner(nn.Module):
     def __init__(self, cfg: DeepHumanConfig = DeepHumanConfig()) -> None:
         super().__init__()
         f = tuple(cfg.normal_features)
-        chans = (cfg.image_channels + 3,) + f
+        self.channels = cfg.image_channels if cfg.refiner_channels is None else cfg.refiner_channels
+        chans = (self.channels + 3,) + f
         self.down = nn.ModuleList(nn.Conv2d(a, b, 4, 2, 1) for a, b in zip(chans[:-1], chans[1:]))
         ups = []
         for lvl in range(len(f) - 1, -1, -1):
@@ -506,7 +511,7 @@ class NormalRefiner(nn.Module):
     def forward(self, image: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
         if any(s % self.multiple for s in image.shape[2:]):
             raise ValueError(f"image sides {tuple(image.shape[2:])} must be multiples of {self.multiple}")
-        x0 = torch.cat([image, coarse], 1)
+        x0 = torch.cat([image[:, : self.channels], coarse], 1)
         skips, x = [], x0
         for conv in self.down:
             x = self.act(conv(x))

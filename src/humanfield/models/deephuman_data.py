@@ -39,7 +39,7 @@ import torch
 from humanfield.geometry.camera import Camera
 # The input geometry and the inference side live with the network's use, not its training data:
 from humanfield.models.deephuman import SDF_CLAMP
-from humanfield.models.deephuman_detail import DetailResult, Detailer, Vol2VolDataConfig, body_sdf, columns_image, grid_around  # noqa: F401
+from humanfield.models.deephuman_detail import DetailResult, Detailer, Vol2VolDataConfig, body_sdf, columns_image, grid_around, photo_colours  # noqa: F401
 
 
 # ---------------------------------------------------------------------- pure functions
@@ -167,7 +167,8 @@ def fitted_bodies(model, batch: dict, cams: Camera, cfg: Vol2VolDataConfig, g: t
 def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extras: bool = False, fine: bool = False,
                          fit_cache: str | pathlib.Path | None = None) -> list[dict]:  # fmt: skip
     """The examples (see the module doc) of engine batch ``index``: dicts of numpy arrays.
-    ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), "estimate" (V, 3) and
+    ``extras`` adds, for benchmarks, "camera" (Camera), "mask" (H, W), with ``cfg.rgb`` "photo"
+    (H, W, 3) uint8 (the engine's garment-shaded render), "estimate" (V, 3) and
     "truth_vertices" (V, 3) in the world (``fitted``: scaled to the fit's depth, as the truth's
     occupancy), and "estimate_params" (BodyParams). ``fine`` adds,
     for the normal refinement, "fine_image" (uint8 (4, 2Y, 2X): the column image at twice the
@@ -226,11 +227,15 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
         img = torch.cat([mask[b][None], sem_map[b].permute(2, 0, 1)], 0)
         depth = float(est_c[b, :, 2].mean())
         col = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth)
+        if cfg.rgb:
+            rgb = columns_image(photo_colours(batch["image"][b], mask[b]), cams[b], origin, voxel, cfg.volume_shape, depth)
         out.append({
             "body": pack(body_occ), "truth": pack(true_occ), "vertices": est_c[b].half().numpy(),
             "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
             "voxel": np.float32(voxel), "dressed": bool(dressed[b]), "sdf": sdf_int8(sdf),
         })  # fmt: skip
+        if cfg.rgb:
+            out[-1]["rgb"] = (rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
         if fine:
             fimg = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
             nmap = columns_image(batch["normals"][b].permute(2, 0, 1).float(), cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
@@ -242,6 +247,8 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
             j = people.index(b) if cfg.body == "fitted" else b
             # (fitted: the truth at the fit's depth, as its occupancy was made)
             tv = (true_c[b] - cams.t[b]) @ cams.R[b]
+            if cfg.rgb:
+                out[-1]["photo"] = batch["image"][b].numpy()
             out[-1].update({"camera": cams[b], "mask": mask[b].numpy(), "estimate": est_w[b], "truth_vertices": tv,
                             "estimate_params": BodyParams(ep.global_orient[j : j + 1], ep.body_pose[j : j + 1], ep.transl[j : j + 1], ep.shape[j : j + 1])})  # fmt: skip
     return out
@@ -253,10 +260,12 @@ def _cameras(batch: dict, cfg: Vol2VolDataConfig) -> Camera:
 
 
 def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tensor, semantics: torch.Tensor,
-                   sdf: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+                   sdf: bool = False, rgb: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """A stored example -> (volume (4, Z, Y, X), column image (4, Y, X), truth (Z, Y, X) bool).
     ``sdf``: the volume gets a fifth channel, the body's signed distance / SDF_CLAMP (in
-    [-1, 1]; a residual vol2vol's input, see :class:`~humanfield.models.deephuman.DeepHumanConfig`)."""
+    [-1, 1]; a residual vol2vol's input, see :class:`~humanfield.models.deephuman.DeepHumanConfig`).
+    ``rgb``: the column image gets the photo's colours as channels 4-6 (:func:`photo_colours`;
+    examples made with ``Vol2VolDataConfig(rgb=True)``)."""
     from humanfield.data.engine import volume_semantics
     from humanfield.models.deephuman import volume_tensor
 
@@ -272,6 +281,10 @@ def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tens
         vol = torch.cat([vol, d.permute(2, 1, 0)[None]], 0)
     truth = unpack(example["truth"], shape).permute(2, 1, 0)
     img = torch.from_numpy(np.asarray(example["image"])).float() / 255.0
+    if rgb:
+        if "rgb" not in example:
+            raise ValueError("this example has no photo colours; make the examples with Vol2VolDataConfig(rgb=True)")
+        img = torch.cat([img, torch.from_numpy(np.asarray(example["rgb"])).float() / 255.0], 0)
     return vol, img, truth
 
 
@@ -299,7 +312,8 @@ def make_examples(model, out_dir: str | pathlib.Path, count: int, split: str, se
     X, Y, Z = cfg.volume_shape
     # The noise levels name the shards too: a run with other errors must not reuse these.
     noise = {"perturbed": f"-p{cfg.pose_noise:g}-s{cfg.shape_noise:g}-k{cfg.scale_noise:g}", "fitted": f"-w{cfg.world_noise:g}"}.get(cfg.body, "")
-    tag = f"v2-{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}{'' if shard == 64 else f'-n{shard}'}"
+    tag = (f"v2-{split}-{seed}-{X}x{Y}x{Z}-{cfg.body}{noise}-d{cfg.dressed:g}-m{cfg.margin:g}{'-fine' if fine else ''}{'-rgb' if cfg.rgb else ''}"
+           f"{'' if shard == 64 else f'-n{shard}'}")  # fmt: skip
     shards = math.ceil(count / shard)
     paths = [out / f"{tag}-{s:04d}.npz" for s in range(shards)]
     todo = [s for s, p in enumerate(paths) if not _complete(p)]
@@ -344,9 +358,10 @@ def _complete(path: pathlib.Path) -> bool:
 def _engine(model, split: str, seed: int, cfg: Vol2VolDataConfig, fine: bool):
     from humanfield.data.engine import EngineConfig, TrainingDataEngine
 
-    outputs = ("mask", "vertices") + (("normals",) if fine else ()) + (("keypoints",) if cfg.body == "fitted" else ())
+    outputs = ("mask", "vertices") + (("normals",) if fine else ()) + (("keypoints",) if cfg.body == "fitted" else ()) + (("image",) if cfg.rgb else ())
     return TrainingDataEngine(model, EngineConfig(width=cfg.width, height=cfg.height, outputs=outputs, batch_size=cfg.batch, split=split,
-                                                  dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03), seed=seed)  # fmt: skip
+                                                  dressed=cfg.dressed, perturb=0.0 if split != "train" else 0.03,
+                                                  shading="garments" if cfg.rgb else "person"), seed=seed)  # fmt: skip
 
 
 def _write_shard(model, eng, cfg: Vol2VolDataConfig, fine: bool, s: int, path: pathlib.Path, n: int, first: int, fit_cache=None) -> None:

@@ -33,6 +33,9 @@ class Vol2VolDataConfig:
         world_noise: with "fitted", the metric landmarks' error (metres, per axis).
         dressed: share of dressed people.
         batch: engine batch size.
+        rgb: the examples also carry the photo's colours at the columns (the engine's garment
+            shading, ``EngineConfig(shading="garments")``, through :func:`photo_colours`), and
+            a :class:`Detailer` of such a checkpoint needs the photo.
     """
 
     volume_shape: tuple[int, int, int] = (64, 96, 64)
@@ -46,6 +49,7 @@ class Vol2VolDataConfig:
     world_noise: float = 0.04
     dressed: float = 0.9
     batch: int = 8
+    rgb: bool = False
 
     @classmethod
     def from_dict(cls, d: dict) -> "Vol2VolDataConfig":
@@ -95,6 +99,22 @@ def columns_image(image: torch.Tensor, camera: Camera, origin: torch.Tensor, vox
     gv = (2 * v / max(H - 1, 1) - 1)[:, None].expand(-1, X * scale)
     grid = torch.stack([gu, gv], -1)[None]
     return torch.nn.functional.grid_sample(image[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
+
+
+def photo_colours(rgb: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """The photo's colours as the network sees them: (H, W, 3) uint8 (or 0-255 float) and the
+    person mask (H, W) probability -> (3, H, W) float in [0, 1], the colours times the mask,
+    divided by twice the mean luminance (Rec. 601) of the person's pixels (mask >= 0.5), so that
+    the person's mean grey is 0.5 whatever the exposure. Zero where the mask is. Differentiable
+    in ``rgb``."""
+    c = torch.as_tensor(np.asarray(rgb) if not torch.is_tensor(rgb) else rgb).float().permute(2, 0, 1) / 255.0
+    m = torch.as_tensor(np.asarray(mask) if not torch.is_tensor(mask) else mask).float()
+    if tuple(c.shape[1:]) != tuple(m.shape) or c.shape[0] != 3:
+        raise ValueError(f"the photo must be (H, W, 3) with the mask's (H, W) = {tuple(m.shape)}, got {tuple(c.shape[1:]) + (c.shape[0],)}")
+    lum = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
+    on = m >= 0.5
+    mean = lum[on].mean() if bool(on.any()) else lum.new_tensor(0.5)
+    return (0.5 * c * m / mean.clamp_min(1e-3)).clamp(0, 1)
 
 
 def _unsigned_distance(vertices_c: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, cap: float | None = None, field=None) -> torch.Tensor:
@@ -534,8 +554,11 @@ class Detailer:
                 refine: bool = False, scale: int | None = None, silhouette: str = "photo", hull_margin: float = HULL_MARGIN,
                 parts: torch.Tensor | None = None, part_bounds: dict[str, float] | None = None, fill_depth: bool = True,
                 smooth_fill: bool = True, outline: np.ndarray | torch.Tensor | None = None, outline_weight: float | None = None,
-                threshold: float | None = None, keep_connected: bool = True, ray_graze: float = RAY_GRAZE) -> DetailResult:  # fmt: skip
-        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size.
+                threshold: float | None = None, keep_connected: bool = True, ray_graze: float = RAY_GRAZE,
+                image: np.ndarray | torch.Tensor | None = None) -> DetailResult:  # fmt: skip
+        """``vertices`` (V, 3) world; ``mask`` (H, W) person probability at the camera's size;
+        ``image`` (H, W, 3) uint8 the photo, needed by a checkpoint trained on its colours
+        (``data.rgb``; :func:`photo_colours`) and ignored by the others.
         ``refine``: also the normal refinement's map (the checkpoint must have a trained one).
         ``parts`` (V,) the body's part index per vertex (Anny's ``part``): with it, a residual
         H's removal bound is ``part_bounds`` (default :data:`PART_BOUNDS`) on those parts.
@@ -563,6 +586,8 @@ class Detailer:
         voxels)."""
         if silhouette not in ("photo", "columns"):
             raise ValueError(f"silhouette must be 'photo' or 'columns', got {silhouette!r}")
+        if self.data.rgb and image is None:
+            raise ValueError("this DeepHuman checkpoint reads the photo's colours: pass image=(H, W, 3) uint8")
         if refine and not self.has_refiner:
             raise ValueError("this DeepHuman checkpoint has no trained normal refinement "
                              "(train one: humanfield train deephuman-normals --from CKPT --out RUN)")  # fmt: skip
@@ -583,6 +608,8 @@ class Detailer:
         ras = rasterize(v, faces, cam, attributes=True)
         sem_map = ras.interpolate(semantics.float(), faces)[0]
         img = torch.cat([torch.tensor(np.asarray(mask), dtype=torch.float32)[None], sem_map.permute(2, 0, 1)], 0)
+        if self.data.rgb:
+            img = torch.cat([img, photo_colours(image, mask)], 0)
         depth = float(pc[:, 2].mean())
         col = columns_image(img, cam, origin, voxel, shape, depth)
         # The column image as the training examples stored it (uint8).
@@ -685,7 +712,7 @@ class Detailer:
         if refine:
             from humanfield.models.deephuman import coarse_and_refined
 
-            fine = (columns_image(img, cam, origin, voxel, shape, depth, scale=2).clamp(0, 1) * 255).round() / 255
+            fine = (columns_image(img[: self.net.refiner.channels], cam, origin, voxel, shape, depth, scale=2).clamp(0, 1) * 255).round() / 255
             _, ref = coarse_and_refined(self.net, vol, col[None], fine[None], coarse_logits)
             normals = ref[0].numpy()
             seconds["refiner"] = time.perf_counter() - t2

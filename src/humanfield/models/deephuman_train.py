@@ -109,10 +109,10 @@ class _Inputs:
     """Examples -> network tensors, the semantic volumes computed once and kept (uint8; the
     body's signed distance, with ``sdf``, as int8 / 127)."""
 
-    def __init__(self, examples: list[dict], shape, faces, semantics, sdf: bool = False) -> None:
+    def __init__(self, examples: list[dict], shape, faces, semantics, sdf: bool = False, rgb: bool = False) -> None:
         self.rows = []
         for e in examples:
-            vol, img, truth = network_inputs(e, shape, faces, semantics, sdf=sdf)
+            vol, img, truth = network_inputs(e, shape, faces, semantics, sdf=sdf, rgb=rgb)
             d = (vol[4:] * 127).round().to(torch.int8)
             self.rows.append(((vol[:4] * 255).round().to(torch.uint8), d, (img * 255).round().to(torch.uint8), truth))
 
@@ -149,6 +149,26 @@ def jitter_mask(img: torch.Tensor, grow: torch.Tensor) -> torch.Tensor:
     out = img.clone()
     out[:, :1] = torch.where(grow.view(-1, 1, 1, 1), up, down)
     return out
+
+
+def init_state(start: DeepHuman, net: DeepHuman) -> dict[str, torch.Tensor]:
+    """``start``'s vol2vol weights for ``net``'s vol2vol: the same network configuration, or one
+    whose column image has more channels after the same first ones (e.g. the photo's colours
+    added): the image encoder's first convolution then gets zero weights for the new channels,
+    so ``net`` starts as exactly ``start`` (it ignores them until trained)."""
+    a, b = dataclasses.asdict(start.cfg), dataclasses.asdict(net.cfg)
+    grown = b["image_channels"] > a["image_channels"]
+    for k in ("image_channels", "refiner_channels"):
+        a.pop(k), b.pop(k)
+    if a != b or not (grown or start.cfg.image_channels == net.cfg.image_channels):
+        raise ValueError("init: its network configuration differs from this run's model (beyond added image channels)")
+    state = dict(start.vol2vol.state_dict())
+    key = "image.convs.0.weight"
+    if grown and key in state:
+        w = net.vol2vol.state_dict()[key].clone().zero_()
+        w[:, : state[key].shape[1]] = state[key]
+        state[key] = w
+    return state
 
 
 def learning_rate(cfg: Vol2VolTrainConfig, step: int) -> float:
@@ -230,20 +250,21 @@ def train(
                        fit_cache=cfg.fit_cache)  # fmt: skip
     shape = run.data.volume_shape
     sdf = run.model.output == "residual"
-    data = _Inputs(load_examples(tr), shape, model.faces, model.semantics, sdf)
-    val = _Inputs(load_examples(va), shape, model.faces, model.semantics, sdf)
+    rgb = run.data.rgb
+    if rgb and run.model.image_channels != 7:
+        raise ValueError("examples with the photo's colours (data.rgb) need model.image_channels=7 (and refiner_channels=4 to keep R's input)")
+    data = _Inputs(load_examples(tr), shape, model.faces, model.semantics, sdf, rgb)
+    val = _Inputs(load_examples(va), shape, model.faces, model.semantics, sdf, rgb)
     mixed = None
     if cfg.mix_examples:
         mp = make_examples(model, data_dir, cfg.mix_examples, "train", cfg.mix_seed, run.mix, progress=say, workers=data_workers)
-        mixed = _Inputs(load_examples(mp), shape, model.faces, model.semantics, sdf)
+        mixed = _Inputs(load_examples(mp), shape, model.faces, model.semantics, sdf, run.mix.rgb)
     data_seconds = time.perf_counter() - t0
     torch.manual_seed(cfg.seed)
     net = DeepHuman(run.model)
     if cfg.init:
         start, _ = load_network(cfg.init)
-        if start.metadata()["config"] != net.metadata()["config"]:
-            raise ValueError(f"init {cfg.init}: its network configuration differs from this run's model")
-        net.vol2vol.load_state_dict(start.vol2vol.state_dict())
+        net.vol2vol.load_state_dict(init_state(start, net))
     opt = torch.optim.Adam(net.vol2vol.parameters(), lr=cfg.lr)
     step = 0
     last = out / "last.safetensors"
@@ -407,7 +428,7 @@ def train_refiner(
                               shard=16 if data_cfg.body == "fitted" else 64)  # fmt: skip
         rows = []
         for e in load_examples(paths):
-            vol, img, _ = network_inputs(e, shape, model.faces, model.semantics, sdf=net.cfg.output == "residual")
+            vol, img, _ = network_inputs(e, shape, model.faces, model.semantics, sdf=net.cfg.output == "residual", rgb=data_cfg.rgb)
             rows.append((vol, img, *refiner_inputs(e)))
         return rows
 
