@@ -132,3 +132,58 @@ def test_a_detailer_that_reads_colours_needs_the_photo_and_uses_it(body_model, p
     b = det.predict(v, posed_output.faces, posed_output.semantics, cam, mask, image=red, refine=True)
     assert a.probability.shape == (128, 192, 128)
     assert float(np.abs(a.probability - b.probability).max()) > 1e-3
+
+
+def test_a_refinement_warm_started_with_colour_channels_is_the_one_it_came_from():
+    """``refiner_init_state``: an R that reads the colours too, started from one that does not,
+    refines any coarse map exactly as that one does whatever the colours; its gradient reaches
+    the new channels' weights; a narrower R cannot start from a wider one."""
+    from humanfield.models.deephuman_train import refiner_init_state
+
+    torch.manual_seed(1)
+    old = DeepHuman(DeepHumanConfig(**TINY))
+    with torch.no_grad():
+        for p in old.refiner.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    new = DeepHuman(DeepHumanConfig(**TINY, image_channels=7))
+    assert new.refiner.channels == 7 and old.refiner.channels == 4
+    new.refiner.load_state_dict(refiner_init_state(old, new))
+    img = torch.rand(2, 4, 32, 48)
+    coarse = torch.nn.functional.normalize(torch.randn(2, 3, 32, 48), dim=1)
+    a = old.refiner(img, coarse)
+    b = new.refiner(torch.cat([img, torch.rand(2, 3, 32, 48)], 1), coarse)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    (b * torch.randn_like(b)).sum().backward()
+    assert float(new.refiner.down[0].weight.grad[:, 4:7].abs().sum()) > 0
+    assert float(new.refiner.out.weight.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="reads 7 image channels"):
+        refiner_init_state(new, old)
+
+
+def test_reconstruct_hands_a_colour_checkpoint_the_photo(tmp_path, monkeypatch):
+    """``reconstruct --detail full`` on the real example photo with a checkpoint whose H and R
+    read the colours: the Detailer gets the photo itself (the colours it saw are the photo's,
+    masked, at the mask's size) and every file is written."""
+    import json
+    import pathlib
+
+    from humanfield.cli.main import main
+    from humanfield.models.deephuman_train import Vol2VolRun, save_network
+    from humanfield.observe.photo import load_photo
+
+    ryota = pathlib.Path(__file__).resolve().parents[1] / "examples" / "ryota.png"
+    run = Vol2VolRun(model=DeepHumanConfig(**TINY, image_channels=7), data=Vol2VolDataConfig(volume_shape=(64, 96, 64), body="fitted", rgb=True))
+    ckpt = tmp_path / "colours.safetensors"
+    save_network(ckpt, DeepHuman(run.model), {"run": json.dumps(run.to_dict()), "refiner_val": "{}", "threshold": 0.5})
+    seen = []
+    predict = Detailer.predict
+
+    def spy(self, *a, **k):
+        seen.append(k.get("image"))
+        return predict(self, *a, **k)
+
+    monkeypatch.setattr(Detailer, "predict", spy)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(ryota), "--out", str(out), "--no-hands", "--detail", "full", "--detail-checkpoint", str(ckpt)]) == 0
+    assert {"detailed.ply", "occupancy.npz", "dressed.ply", "report.json"} <= {p.name for p in out.iterdir()}
+    assert len(seen) == 1 and np.array_equal(seen[0], load_photo(ryota).rgb)

@@ -242,6 +242,9 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
             nmap = torch.nn.functional.normalize(nmap, dim=0)  # bilinear blends of unit vectors
             out[-1].update({"fine_image": (fimg.clamp(0, 1) * 255).round().to(torch.uint8).numpy(),
                             "normals": (nmap * 127).round().to(torch.int8).numpy()})  # fmt: skip
+            if cfg.rgb:
+                frgb = columns_image(photo_colours(batch["image"][b], mask[b]), cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
+                out[-1]["fine_rgb"] = (frgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
         if extras:
             ep = params if cfg.body == "truth" else est  # (fitted: in the fit's own camera frame)
             j = people.index(b) if cfg.body == "fitted" else b
@@ -288,11 +291,15 @@ def network_inputs(example: dict, shape: tuple[int, int, int], faces: torch.Tens
     return vol, img, truth
 
 
-def refiner_inputs(example: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def refiner_inputs(example: dict, rgb: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A stored ``fine`` example -> (fine column image (4, 2Y, 2X) in [0, 1], true normals
     (3, 2Y, 2X) unit or zero, the pixels where they are defined (2Y, 2X) bool: inside the
-    person's mask)."""
+    person's mask). ``rgb``: the image gets the photo's colours as channels 4-6."""
     img = torch.from_numpy(np.asarray(example["fine_image"])).float() / 255.0
+    if rgb:
+        if "fine_rgb" not in example:
+            raise ValueError("this example has no photo colours; make the examples with Vol2VolDataConfig(rgb=True)")
+        img = torch.cat([img, torch.from_numpy(np.asarray(example["fine_rgb"])).float() / 255.0], 0)
     n = torch.nn.functional.normalize(torch.from_numpy(np.asarray(example["normals"])).float(), dim=0)
     return img, n, (img[0] >= 0.5) & (n.norm(dim=0) > 0.5)
 

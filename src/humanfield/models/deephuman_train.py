@@ -348,7 +348,10 @@ class RefinerTrainConfig:
     ``--from`` one); ``body``: the examples' body estimate ("perturbed", "truth", "fitted";
     None: the kind H was trained on), e.g. the cheap perturbed examples for an R fine-tuned
     on an H that a fitted-body run refined. ``fit_cache``: the kept photo fits (as for H; with
-    the seeds of H's examples, R reuses H's fits)."""
+    the seeds of H's examples, R reuses H's fits). ``rgb``: R also reads the photo's colours
+    (the shading the visible side's normals come from; H must read them too,
+    ``Vol2VolDataConfig(rgb=True)``); an ``init`` R without them starts with zero weights on
+    them (:func:`refiner_init_state`)."""
 
     train_examples: int = 768
     val_examples: int = 32
@@ -363,6 +366,28 @@ class RefinerTrainConfig:
     init: str | None = None
     body: str | None = None
     fit_cache: str | None = None
+    rgb: bool = False
+
+
+def refiner_init_state(start: DeepHuman, net: DeepHuman) -> dict[str, torch.Tensor]:
+    """``start``'s R weights for ``net``'s R, which may read more image channels (the photo's
+    colours after the mask and semantic code): the new channels' weights in R's first
+    convolution and in its output layer (which sees the input again) start at zero, so ``net``'s
+    R starts as ``start``'s."""
+    a, b = start.refiner.channels, net.refiner.channels
+    state = dict(start.refiner.state_dict())
+    if a == b:
+        return state
+    if b < a:
+        raise ValueError(f"init: its refinement reads {a} image channels, this one {b}")
+    new = net.refiner.state_dict()
+    first = new["down.0.weight"].clone().zero_()  # input: image (channels) then the coarse normals (3)
+    first[:, :a], first[:, b:] = state["down.0.weight"][:, :a], state["down.0.weight"][:, a:]
+    f = new["out.weight"].shape[1] - (b + 3)  # the output layer's input: the U-Net's features, then the input
+    out = new["out.weight"].clone().zero_()
+    out[:, : f + a], out[:, f + b :] = state["out.weight"][:, : f + a], state["out.weight"][:, f + a :]
+    state.update({"down.0.weight": first, "out.weight": out})
+    return state
 
 
 def angle_errors_deg(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -407,6 +432,12 @@ def train_refiner(
 
     net, h_meta = load_network(vol2vol_checkpoint)
     run = Vol2VolRun.from_dict(json.loads(h_meta["run"]))
+    if cfg.rgb:
+        if not run.data.rgb:
+            raise ValueError("a refinement that reads the photo's colours (rgb) needs a vol2vol trained on them (data.rgb)")
+        h = net.vol2vol.state_dict()
+        net = DeepHuman(dataclasses.replace(net.cfg, refiner_channels=None))  # R reads every channel H does
+        net.vol2vol.load_state_dict(h)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     record = {"vol2vol_checkpoint": str(vol2vol_checkpoint), "refiner": dataclasses.asdict(cfg)}
@@ -421,7 +452,7 @@ def train_refiner(
         raise ValueError(f"the refiner's examples ({data_cfg.volume_shape}) must match H's volume {shape}")
     if cfg.init:
         start, _ = load_network(cfg.init)
-        net.refiner.load_state_dict(start.refiner.state_dict())
+        net.refiner.load_state_dict(refiner_init_state(start, net))
 
     def rows_of(count: int, split: str, seed: int) -> list:
         paths = make_examples(model, data_dir, count, split, seed, data_cfg, progress=on_data, fine=True, fit_cache=cfg.fit_cache,
@@ -429,7 +460,7 @@ def train_refiner(
         rows = []
         for e in load_examples(paths):
             vol, img, _ = network_inputs(e, shape, model.faces, model.semantics, sdf=net.cfg.output == "residual", rgb=data_cfg.rgb)
-            rows.append((vol, img, *refiner_inputs(e)))
+            rows.append((vol, img, *refiner_inputs(e, rgb=cfg.rgb)))
         return rows
 
     data = rows_of(cfg.train_examples, "train", cfg.data_seed)
