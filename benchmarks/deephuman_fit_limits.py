@@ -58,7 +58,7 @@ def _detail_iou(det, model, ex, vertices_w, truth_c) -> float:
     with torch.no_grad():
         rest = model(BodyParams(torch.zeros(1, 3), torch.zeros_like(ep.body_pose), torch.zeros(1, 3), ep.shape)).vertices[0]
     offsets, _ = outline_offsets(vertices_w, faces, rest, model.part, cam, ex["mask"])
-    res = det.predict(vertices_w, faces, model.semantics, cam, ex["mask"], refine=False, parts=model.part, outline=offsets)
+    res = det.predict(vertices_w, faces, model.semantics, cam, ex["mask"], refine=False, parts=model.part, outline=offsets, image=ex.get("photo"))
     origin = torch.as_tensor(np.asarray(res.origin)).float()
     truth = parity_occupancy((truth_c - origin) / float(res.voxel), faces, res.occupancy.shape)
     return float(iou_zshift(torch.from_numpy(res.occupancy), truth)[0])
