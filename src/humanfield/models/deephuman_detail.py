@@ -107,8 +107,8 @@ def photo_colours(rgb: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tenso
     divided by twice the mean luminance (Rec. 601) of the person's pixels (mask >= 0.5), so that
     the person's mean grey is 0.5 whatever the exposure. Zero where the mask is. Differentiable
     in ``rgb``."""
-    c = torch.as_tensor(np.asarray(rgb) if not torch.is_tensor(rgb) else rgb).float().permute(2, 0, 1) / 255.0
-    m = torch.as_tensor(np.asarray(mask) if not torch.is_tensor(mask) else mask).float()
+    c = (rgb if torch.is_tensor(rgb) else torch.tensor(np.asarray(rgb))).float().permute(2, 0, 1) / 255.0  # (a copy: photos may be read-only)
+    m = (mask if torch.is_tensor(mask) else torch.tensor(np.asarray(mask))).float()
     if tuple(c.shape[1:]) != tuple(m.shape) or c.shape[0] != 3:
         raise ValueError(f"the photo must be (H, W, 3) with the mask's (H, W) = {tuple(m.shape)}, got {tuple(c.shape[1:]) + (c.shape[0],)}")
     lum = 0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
