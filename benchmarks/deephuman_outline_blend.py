@@ -61,7 +61,7 @@ def main() -> None:
             offsets, _ = outline_offsets(ex["estimate"], faces, rest, model.part, cam, ex["mask"])
             for w, t in SETTINGS:
                 r = det.predict(ex["estimate"], faces, model.semantics, cam, ex["mask"], parts=model.part, outline=None if w is None else offsets,
-                                outline_weight=w, threshold=t)  # fmt: skip
+                                outline_weight=w, threshold=t, image=ex.get("photo"))  # fmt: skip
                 ious[str((w, t))].append(float(iou_zshift(torch.from_numpy(r.occupancy), truth2)[0]))
             print(len(ious[str(SETTINGS[0])]), {s: round(float(np.mean(v)), 4) for s, v in ious.items()}, file=sys.stderr, flush=True)
         k += 1
