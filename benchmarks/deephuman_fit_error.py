@@ -27,10 +27,11 @@ def main() -> None:
     args = ap.parse_args()
     from areas.deephuman import _held_out_fits
     from humanfield.fit.reconstruct import default_detail_checkpoint
-    from humanfield.models.deephuman_data import Detailer, examples_from_engine
+    from deephuman_fit_limits import _pairs
+    from humanfield.models.deephuman_data import Detailer
 
     cfg, model, eng, fits = _held_out_fits(Detailer.load(str(default_detail_checkpoint())))
-    fitted, truth = dataclasses.replace(cfg, body="fitted"), dataclasses.replace(cfg, body="truth")
+    fitted = dataclasses.replace(cfg, body="fitted")
 
     def volume(v):
         t = v[model.faces]
@@ -38,7 +39,7 @@ def main() -> None:
 
     rows = []
     for k in range(4):  # the table's 32 people: engine batches 0-3
-        for a, b in zip(examples_from_engine(model, eng, k, fitted, extras=True, fit_cache=fits), examples_from_engine(model, eng, k, truth, extras=True)):
+        for a, b in _pairs(model, eng, k, fitted, fits):  # matched by the dressed truth: a missed person leaves no gap
             cam = a["camera"]
             fc = cam.world_to_camera(a["estimate"][None].float())[0]
             tc = cam.world_to_camera(b["estimate"][None].float())[0]
