@@ -436,13 +436,12 @@ class TrainingDataEngine:
         light = torch.nn.functional.normalize(torch.tensor([-0.3, -0.5, -1.0]), dim=0)
         out = []
         for b in range(B):
-            shade = (0.35 + 0.65 * (normals[b] @ light).clamp_min(0))[..., None]
             skin = torch.tensor(SKIN[int(torch.randint(len(SKIN), (1,), generator=g))], dtype=torch.float32)
             colour = skin
             if outfits[b] is not None:
                 colour = 0.5 * skin + 0.5 * torch.tensor(CLOTH[int(torch.randint(len(CLOTH), (1,), generator=g))], dtype=torch.float32)
             bg = torch.rand(3, generator=g) * 200 + 20
-            img = torch.where(mask[b][..., None], shade * colour, bg)
+            img = torch.where(mask[b][..., None], garment_shading(normals[b], colour, light, 0.35), bg)
             out.append(img.clamp(0, 255).to(torch.uint8))
         return torch.stack(out)
 
@@ -496,8 +495,8 @@ class TrainingDataEngine:
 
 
 def garment_shading(normals: torch.Tensor, albedo: torch.Tensor, light: torch.Tensor, ambient: float) -> torch.Tensor:
-    """Lambert plus ambient: (..., 3) camera-space unit normals (facing the camera: -z), (..., 3)
-    albedo (0-255), ``light`` (3,) the unit direction towards the light (camera space) ->
+    """Lambert plus ambient, both shadings' (``EngineConfig.shading``): (..., 3) camera-space unit
+    normals (facing the camera: -z), (..., 3) or (3,) albedo (0-255), ``light`` (3,) the unit direction towards the light (camera space) ->
     (..., 3) colour, albedo x (ambient + (1 - ambient) max(n . l, 0)). Differentiable."""
     return albedo * (ambient + (1.0 - ambient) * (normals @ light).clamp_min(0))[..., None]
 

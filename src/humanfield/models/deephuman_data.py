@@ -228,7 +228,8 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
         depth = float(est_c[b, :, 2].mean())
         col = columns_image(img, cams[b], origin, voxel, cfg.volume_shape, depth)
         if cfg.rgb:
-            rgb = columns_image(photo_colours(batch["image"][b], mask[b]), cams[b], origin, voxel, cfg.volume_shape, depth)
+            colours = photo_colours(batch["image"][b], mask[b])
+            rgb = columns_image(colours, cams[b], origin, voxel, cfg.volume_shape, depth)
         out.append({
             "body": pack(body_occ), "truth": pack(true_occ), "vertices": est_c[b].half().numpy(),
             "image": (col.clamp(0, 1) * 255).round().to(torch.uint8).numpy(), "origin": origin.numpy(),
@@ -243,7 +244,7 @@ def examples_from_engine(model, engine, index: int, cfg: Vol2VolDataConfig, extr
             out[-1].update({"fine_image": (fimg.clamp(0, 1) * 255).round().to(torch.uint8).numpy(),
                             "normals": (nmap * 127).round().to(torch.int8).numpy()})  # fmt: skip
             if cfg.rgb:
-                frgb = columns_image(photo_colours(batch["image"][b], mask[b]), cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
+                frgb = columns_image(colours, cams[b], origin, voxel, cfg.volume_shape, depth, scale=2)
                 out[-1]["fine_rgb"] = (frgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
         if extras:
             ep = params if cfg.body == "truth" else est  # (fitted: in the fit's own camera frame)
